@@ -1,0 +1,548 @@
+"""Outer loop: the distributed MPC of Problem 1, solved as the condensed QP of Problem 4.
+
+Per truck and per outer step ``k`` (every tau1), with the LPV model (17) frozen at ``v_x(k)``:
+
+    minimise   sum_{t=0}^{h-1} ||x(t|k)||_Q^2 + ||u(t|k)||_R^2 + ||x(h|k)||_P^2     (30), (31)
+    subject to x(0|k) = x(k), u(-1|k) = u(k-1)                                   (29a), (29b)
+               x(t+1|k) = A(v_x(k)) x(t|k) + B u(t|k)                            (29c)
+               x(t+1|k) in X(k)               (soft, exact penalty)              (29d)
+               u(t|k) in U                    (hard)                             (29e)
+               u(t|k) - u(t-1|k) in ΔU, t = 0..h-1   (hard)                      (29f)
+               K x(h|k) - u(h-1|k) in ΔU      (soft, terminal slack)             (29g)
+               x(h|k) in Omega                (soft, terminal slack)             (29h)
+
+Infeasibility is a first-class case (DESIGN.md §6): Case 2 of Section V.A starts outside
+``X`` and cannot enter it in one step. The state constraints (29d) get one slack per state
+component over the horizon, and the terminal conditions (29g), (29h) one shared slack, each with an
+exact (linear) penalty plus a small quadratic term, so that whenever the hard problem is feasible
+its solution is returned unchanged. Inputs and the increments of the applied sequence stay hard.
+If the backend still fails, the shifted previous sequence with ``K x(h)`` appended (69) is used
+and counted.
+
+``(29f)`` is written for ``t = 0..h-1``: the first increment is taken against ``u(k-1)``, as in
+the first rows of (59), which is what makes phase switches bumpless.
+
+The condensed matrices depend on ``v_x`` only through ``A(v) = I + v A1`` with ``A1`` nilpotent,
+so ``S_x`` and ``S_u`` (60)-(61) are affine in ``v`` and the QP data is a polynomial of degree 2;
+the coefficients are computed once here and evaluated per step (DESIGN.md §7).
+"""
+
+from __future__ import annotations
+
+import enum
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controllers.kinematics import OuterLoopParams, lpv_coefficients
+from controllers.qp import DEFAULT_BACKEND, INF, QpBackend, make_backend
+from controllers.terminal import TerminalIngredients
+
+FloatArray = NDArray[np.float64]
+
+_SLACK_TOL = 1e-6  # a slack above this counts as a softened step
+
+
+class OuterStatus(enum.Enum):
+    """How an outer-loop input sequence was obtained."""
+
+    OPTIMAL = "optimal"  # the hard problem's solution (all slacks zero)
+    SOFTENED = "softened"  # state or terminal constraints had to be relaxed
+    FALLBACK = "fallback"  # the backend failed: shifted previous sequence (69)
+
+
+@dataclass(frozen=True)
+class OuterResult:
+    """Result of one outer-loop solve."""
+
+    u: FloatArray  # input sequence u(0|k) .. u(n-1|k), shape (n, 3)
+    x: FloatArray  # predicted states x(0|k) .. x(n|k), shape (n + 1, 3)
+    status: OuterStatus
+    solve_time_s: float  # build + solve wall time [s]
+    iterations: int  # backend iterations
+    slack: FloatArray  # [e_x, e_y, e_psi, terminal] constraint relaxation used
+    cost: float  # value of (30) for the returned sequence (without slack penalties)
+    message: str = ""
+
+    @property
+    def u0(self) -> FloatArray:
+        """The input applied now, ``u(0|k)``."""
+        return self.u[0]
+
+
+class CondensedLpv:
+    """Coefficients of the condensed prediction (60)-(61): ``S(v) = S0 + v S1``.
+
+    Parameters
+    ----------
+    tau1
+        Outer-loop sampling period [s].
+    h
+        Horizon [steps].
+    """
+
+    def __init__(self, tau1: float, h: int) -> None:
+        A0, A1, B = lpv_coefficients(tau1)
+        self.h = h
+        self.B = B
+        self.A1 = A1
+        # A(v)^t = A0 + t v A1 because A1 @ A1 = 0 and A0 = I.
+        self.Sx0 = np.vstack([A0 for _ in range(h)])
+        self.Sx1 = np.vstack([t * A1 for t in range(1, h + 1)])
+        self.Su0 = np.zeros((3 * h, 3 * h))
+        self.Su1 = np.zeros((3 * h, 3 * h))
+        for t in range(1, h + 1):  # block row of x(t)
+            for s in range(t):  # block column of u(s)
+                rows, cols = slice(3 * (t - 1), 3 * t), slice(3 * s, 3 * s + 3)
+                self.Su0[rows, cols] = B  # A^{t-1-s} B = B + (t-1-s) v A1 B
+                self.Su1[rows, cols] = (t - 1 - s) * (A1 @ B)
+
+        self._S = np.hstack([self.Sx0, self.Sx1, self.Su0, self.Su1])
+
+    def predict(self, x0: FloatArray, v: float, U: FloatArray) -> FloatArray:
+        """Predicted states ``x(1) .. x(h)`` (stacked) for the input sequence ``U``."""
+        return self._S.dot(np.concatenate([x0, v * x0, U, v * U]))
+
+
+def simulate_lpv(x0: FloatArray, v: float, u_seq: FloatArray, tau1: float) -> FloatArray:
+    """States ``x(0) .. x(n)`` of (17) at fixed speed ``v`` under ``u_seq`` (n, 3)."""
+    A0, A1, B = lpv_coefficients(tau1)
+    A = A0 + v * A1
+    xs = [np.asarray(x0, dtype=float)]
+    for u in u_seq:
+        xs.append(A @ xs[-1] + B @ u)
+    return np.array(xs)
+
+
+class _QpTemplate:
+    """Problem 4 with its v-dependence in coefficient form, for one formulation (hard/soft).
+
+    ``H = H0 + v H1 + v^2 H2``, ``g = (G0 + v G1 + v^2 G2) x0 + g_c``, ``C = C0 + v C1``,
+    ``lo/hi = lo_c/hi_c + (M0 + v M1) x0`` plus the state bounds and ``u(k-1)`` on their rows.
+    The coefficients are stacked so that each evaluation is one matrix-vector product.
+    """
+
+    def __init__(
+        self,
+        H: list[FloatArray],
+        G: list[FloatArray],
+        g_c: FloatArray,
+        C: list[FloatArray],
+        M: list[FloatArray],
+        lo_c: FloatArray,
+        hi_c: FloatArray,
+        lb: FloatArray,
+        ub: FloatArray,
+        x_max_rows: slice,
+        x_min_rows: slice,
+        u_prev_rows: slice | None,
+    ) -> None:
+        self.n = H[0].shape[0]
+        self.m = C[0].shape[0]
+        self.H0 = H[0]
+        self.C0 = C[0]
+        self._H = np.column_stack([Hk.ravel() for Hk in H])  # (n*n, 3)
+        self._C = np.column_stack([Ck.ravel() for Ck in C])  # (m*n, 2)
+        self._G = np.hstack(G)  # (n, 9)
+        self._M = np.hstack(M)  # (m, 6)
+        self._g_c = g_c
+        # DAQP's layout: simple bounds on z first, then the rows of C.
+        self._lo_c = np.concatenate([lb, lo_c])
+        self._hi_c = np.concatenate([ub, hi_c])
+        n = self.n
+        self._x_max_rows = slice(n + x_max_rows.start, n + x_max_rows.stop)
+        self._x_min_rows = slice(n + x_min_rows.start, n + x_min_rows.stop)
+        self._u_prev_rows = (
+            None if u_prev_rows is None else slice(n + u_prev_rows.start, n + u_prev_rows.stop)
+        )
+        self._bounds_id: tuple[int, int] | None = None
+        self._lo_b, self._hi_b = lo_c, hi_c
+
+    def _with_state_bounds(self, x_min_t: FloatArray, x_max_t: FloatArray) -> None:
+        key = (id(x_min_t), id(x_max_t))
+        if key != self._bounds_id:
+            self._lo_b, self._hi_b = self._lo_c.copy(), self._hi_c.copy()
+            self._hi_b[self._x_max_rows] += x_max_t
+            self._lo_b[self._x_min_rows] += x_min_t
+            self._bounds_id = key
+
+    def data(
+        self, x0: FloatArray, v: float, u_prev: FloatArray, x_min_t: FloatArray, x_max_t: FloatArray
+    ) -> tuple[FloatArray, ...]:
+        """Evaluate the QP at speed ``v``; ``x_min_t``, ``x_max_t`` are the tiled state bounds."""
+        self._with_state_bounds(x_min_t, x_max_t)
+        w = np.array([1.0, v, v * v])
+        xw = np.concatenate([x0, v * x0, (v * v) * x0])
+        H = self._H.dot(w).reshape(self.n, self.n)
+        C = self._C.dot(w[:2]).reshape(self.m, self.n)
+        g = self._G.dot(xw) + self._g_c
+        shift = self._M.dot(xw[:6])
+        lower = self._lo_b.copy()
+        upper = self._hi_b.copy()
+        lower[self.n :] += shift
+        upper[self.n :] += shift
+        if self._u_prev_rows is not None:
+            lower[self._u_prev_rows] += u_prev
+            upper[self._u_prev_rows] += u_prev
+        return H, g, C, lower, upper
+
+
+class Dmpc:
+    """The proposed DMPC (Problem 1 / Problem 4) of one truck.
+
+    Each step first solves the hard problem (every constraint of (29) hard, 3h variables). Only if
+    the backend reports it infeasible is the softened problem solved (3h + 4 variables: the slacks
+    of (29d) per state component and of (29g)-(29h)); with an exact penalty, both give the same
+    solution whenever the hard problem is feasible, and the hard one is several times cheaper.
+
+    Parameters
+    ----------
+    params
+        Outer-loop parameters (weights, horizon, sets).
+    terminal
+        Terminal ingredients P, K, Omega (``controllers.terminal``).
+    backend
+        QP backend name (``controllers.qp.make_backend``).
+    increments
+        Impose the increment constraints (29f), (29g). ``False`` is Controller B.
+    """
+
+    def __init__(
+        self,
+        params: OuterLoopParams,
+        terminal: TerminalIngredients,
+        *,
+        backend: str = DEFAULT_BACKEND,
+        increments: bool = True,
+    ) -> None:
+        self.params = params
+        self.terminal = terminal
+        self.increments = increments
+        self.name = "dmpc" if increments else "dmpc-no-increment"
+        self.fallbacks = 0
+        self.softened = 0
+        h = params.h
+        self._nu = 3 * h
+        self._lpv = CondensedLpv(params.tau1, h)
+        self._hard = self._template(soft=False)
+        self._soft = self._template(soft=True)
+        self.backend: QpBackend = make_backend(backend, self._nu, self._hard.m)
+        self.soft_backend: QpBackend = make_backend(
+            backend, self._nu + 4, self._soft.m, feasible=True
+        )
+        self._bounds_key: tuple[float, ...] | None = None
+        self._tiled: tuple[FloatArray, FloatArray] = (np.empty(0), np.empty(0))
+        x_min0, x_max0 = params.state_bounds(0)
+        self._tiled_default = (np.tile(x_min0, h), np.tile(x_max0, h))
+        self._q_diag = np.tile(np.asarray(params.Q, dtype=float), h)
+        self._r_diag = np.tile(np.asarray(params.R, dtype=float), h)
+        self._prev: OuterResult | None = None
+
+    def _template(self, *, soft: bool) -> _QpTemplate:
+        """Assemble the coefficient form of Problem 4 (54)-(68), hard or softened."""
+        p, lpv, h, nu = self.params, self._lpv, self.params.h, self._nu
+        ns = 4 if soft else 0  # slacks [s_ex, s_ey, s_epsi, s_terminal]
+        n = nu + ns
+        K, omega, P = self.terminal.K, self.terminal.omega, self.terminal.P
+        Q, R = np.diag(p.Q), np.diag(p.R)
+        Qbar = np.kron(np.eye(h), Q)
+        Qbar[nu - 3 :, nu - 3 :] = P  # (62): diag{Q, ..., Q, P}
+        Rbar = np.kron(np.eye(h), R)  # (63)
+        Su0, Su1, Sx0, Sx1 = lpv.Su0, lpv.Su1, lpv.Sx0, lpv.Sx1
+        # Cost (54)-(57) as 1/2 z^T H z + g^T z (factor 2 of the 1/2 convention).
+        Hs = [np.zeros((n, n)) for _ in range(3)]
+        Hs[0][:nu, :nu] = 2.0 * (Su0.T @ Qbar @ Su0 + Rbar)
+        Hs[1][:nu, :nu] = 2.0 * (Su0.T @ Qbar @ Su1 + Su1.T @ Qbar @ Su0)
+        Hs[2][:nu, :nu] = 2.0 * (Su1.T @ Qbar @ Su1)
+        Gs = [np.zeros((n, 3)) for _ in range(3)]
+        Gs[0][:nu] = 2.0 * Su0.T @ Qbar @ Sx0
+        Gs[1][:nu] = 2.0 * (Su0.T @ Qbar @ Sx1 + Su1.T @ Qbar @ Sx0)
+        Gs[2][:nu] = 2.0 * Su1.T @ Qbar @ Sx1
+        g_c = np.zeros(n)
+        if soft:
+            Hs[0][nu:, nu:] = 2.0 * p.slack_weight_quadratic * np.eye(ns)
+            g_c[nu:] = p.slack_weight  # exact (linear) penalty
+        D = np.zeros((3, nu))
+        D[:, nu - 3 :] = np.eye(3)  # (68): picks x(h), or u(h-1)
+        rows: list[tuple[FloatArray, ...]] = []  # (C0, C1, M0, M1, lo_c, hi_c)
+        start: dict[str, int] = {}
+
+        def add(name: str, *block: FloatArray) -> None:
+            start[name] = sum(r[0].shape[0] for r in rows)
+            rows.append(block)
+
+        def cols(A: FloatArray, slack: FloatArray | None = None) -> FloatArray:
+            """Pad a block over U with its slack columns."""
+            out = np.zeros((A.shape[0], n))
+            out[:, :nu] = A
+            if soft and slack is not None:
+                out[:, nu:] = slack
+            return out
+
+        big = np.full(nu, INF)
+        z3 = np.zeros((nu, 3))
+        if self.increments:  # (29f) for t = 0..h-1, first against u(k-1): L U in ΔU (65)
+            du_min, du_max = p.increment_bounds()
+            L = np.eye(nu) - np.eye(nu, k=-3)
+            add(
+                "increment",
+                cols(L),
+                cols(np.zeros((nu, nu))),
+                z3,
+                z3,
+                np.tile(du_min, h),
+                np.tile(du_max, h),
+            )
+        # (29d): x_min <= Sx x0 + Su U <= x_max, softened by one slack per component.
+        E = np.zeros((nu, 4))
+        E[:, :3] = np.tile(np.eye(3), (h, 1))
+        if soft:
+            add("state_upper", cols(Su0, -E), cols(Su1), -Sx0, -Sx1, -big, np.zeros(nu))
+            add("state_lower", cols(Su0, E), cols(Su1), -Sx0, -Sx1, np.zeros(nu), big)
+        else:
+            add("state_upper", cols(Su0), cols(Su1), -Sx0, -Sx1, np.zeros(nu), np.zeros(nu))
+            start["state_lower"] = start["state_upper"]
+        # (29h): Omega_A x(h) <= Omega_b, softened by the terminal slack.
+        nO = omega.A.shape[0]
+        eT = np.zeros((1, 4))
+        eT[0, 3] = 1.0
+        OD = omega.A @ D
+        add(
+            "terminal_set",
+            cols(OD @ Su0, -np.ones((nO, 1)) @ eT),
+            cols(OD @ Su1),
+            -OD @ Sx0,
+            -OD @ Sx1,
+            np.full(nO, -INF),
+            omega.b.copy(),
+        )
+        if self.increments:  # (29g): K x(h) - u(h-1) in ΔU, softened by the terminal slack.
+            du_min, du_max = p.increment_bounds()
+            KD = K @ D
+            e3 = np.ones((3, 1)) @ eT
+            if soft:
+                add(
+                    "terminal_increment_upper",
+                    cols(KD @ Su0 - D, -e3),
+                    cols(KD @ Su1),
+                    -KD @ Sx0,
+                    -KD @ Sx1,
+                    np.full(3, -INF),
+                    du_max,
+                )
+                add(
+                    "terminal_increment_lower",
+                    cols(KD @ Su0 - D, e3),
+                    cols(KD @ Su1),
+                    -KD @ Sx0,
+                    -KD @ Sx1,
+                    du_min,
+                    np.full(3, INF),
+                )
+            else:
+                add(
+                    "terminal_increment",
+                    cols(KD @ Su0 - D),
+                    cols(KD @ Su1),
+                    -KD @ Sx0,
+                    -KD @ Sx1,
+                    du_min,
+                    du_max,
+                )
+        C0, C1, M0, M1, lo_c, hi_c = (np.concatenate(part) for part in zip(*rows, strict=True))
+        u_min, u_max = p.input_bounds()
+        lb = np.concatenate([np.tile(u_min, h), np.zeros(ns)])  # (29e); slacks >= 0
+        ub = np.concatenate([np.tile(u_max, h), np.full(ns, INF)])
+        return _QpTemplate(
+            H=Hs,
+            G=Gs,
+            g_c=g_c,
+            C=[C0, C1],
+            M=[M0, M1],
+            lo_c=lo_c,
+            hi_c=hi_c,
+            lb=lb,
+            ub=ub,
+            x_max_rows=slice(start["state_upper"], start["state_upper"] + nu),
+            x_min_rows=slice(start["state_lower"], start["state_lower"] + nu),
+            u_prev_rows=slice(start["increment"], start["increment"] + 3)
+            if self.increments
+            else None,
+        )
+
+    def _tiled_bounds(
+        self, x_bounds: tuple[FloatArray, FloatArray] | None
+    ) -> tuple[FloatArray, FloatArray]:
+        """State bounds of X(k) tiled over the horizon, recomputed only when they change."""
+        if x_bounds is None:
+            return self._tiled_default
+        x_min, x_max = (np.asarray(b, dtype=float) for b in x_bounds)
+        key = (*x_min.tolist(), *x_max.tolist())
+        if key != self._bounds_key:
+            h = self.params.h
+            self._tiled = (np.tile(x_min, h), np.tile(x_max, h))
+            self._bounds_key = key
+        return self._tiled
+
+    def qp_data(
+        self,
+        x0: FloatArray,
+        v_x: float,
+        u_prev: FloatArray,
+        x_bounds: tuple[FloatArray, FloatArray] | None = None,
+        *,
+        soft: bool = False,
+    ) -> tuple[FloatArray, ...]:
+        """The QP ``(H, g, C, lower, upper)`` of Problem 4 at this step (see ``controllers.qp``).
+
+        Parameters
+        ----------
+        x0
+            Current error state ``x(k)`` (29a).
+        v_x
+            Current speed of the truck [m/s], the LPV parameter of (29c).
+        u_prev
+            Previously applied input ``u(k-1)`` (29b).
+        x_bounds
+            ``(x_min, x_max)`` of the state set X(k) given by the decision layer (Algorithm 1,
+            step 4); default: the first centreline's set.
+        soft
+            The softened formulation (variables ``[U, s]``) instead of the hard one (``U``).
+        """
+        x_min_t, x_max_t = self._tiled_bounds(x_bounds)
+        template = self._soft if soft else self._hard
+        return template.data(
+            np.asarray(x0, dtype=float),
+            float(v_x),
+            np.asarray(u_prev, dtype=float),
+            x_min_t,
+            x_max_t,
+        )
+
+    def solve(
+        self,
+        x0: FloatArray,
+        v_x: float,
+        u_prev: FloatArray,
+        x_bounds: tuple[FloatArray, FloatArray] | None = None,
+    ) -> OuterResult:
+        """Solve Problem 1 at one outer step; never raises on infeasibility.
+
+        Parameters are those of :meth:`qp_data`.
+
+        Returns
+        -------
+        OuterResult
+            Status ``OPTIMAL`` (hard problem solved), ``SOFTENED`` (slack used, reported in
+            ``slack``) or ``FALLBACK`` (the backend failed; the shifted sequence (69)).
+        """
+        t0 = time.perf_counter()
+        u_prev = np.asarray(u_prev, dtype=float)
+        x0 = np.asarray(x0, dtype=float)
+        h, nu = self.params.h, self._nu
+        sol = self.backend.solve(*self.qp_data(x0, v_x, u_prev, x_bounds))
+        iterations = sol.iterations
+        slack = np.zeros(4)
+        status, message = OuterStatus.OPTIMAL, ""
+        if not sol.ok:
+            sol = self.soft_backend.solve(*self.qp_data(x0, v_x, u_prev, x_bounds, soft=True))
+            iterations += sol.iterations
+            if sol.ok:
+                slack = np.maximum(sol.z[nu:], 0.0)
+                status = OuterStatus.SOFTENED if slack.max() > _SLACK_TOL else OuterStatus.OPTIMAL
+                message = "state/terminal constraints softened" if slack.max() > _SLACK_TOL else ""
+        if sol.ok:
+            u_seq = sol.z[:nu].reshape(h, 3)
+        else:
+            u_seq = self._shifted_previous(u_prev)
+            slack = np.full(4, np.nan)
+            status = OuterStatus.FALLBACK
+            message = f"QP backend {self.backend.name} failed ({sol.status}); shifted sequence (69)"
+        xs = np.empty((h + 1, 3))
+        xs[0] = x0
+        xs[1:] = self._lpv.predict(x0, float(v_x), u_seq.ravel()).reshape(h, 3)
+        result = OuterResult(
+            u=u_seq,
+            x=xs,
+            status=status,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iterations,
+            slack=slack,
+            cost=self.cost(xs, u_seq),
+            message=message,
+        )
+        if status is OuterStatus.FALLBACK:
+            self.fallbacks += 1
+        elif status is OuterStatus.SOFTENED:
+            self.softened += 1
+        self._prev = result
+        return result
+
+    def cost(self, xs: FloatArray, u_seq: FloatArray) -> float:
+        """Objective (30) of a predicted trajectory ``xs`` (h+1, 3) under ``u_seq`` (h, 3)."""
+        x_stage = xs[:-1].ravel()
+        u_flat = u_seq.ravel()
+        x_h = xs[-1]
+        return float(
+            (x_stage * x_stage) @ self._q_diag
+            + (u_flat * u_flat) @ self._r_diag
+            + x_h @ self.terminal.P @ x_h
+        )
+
+    def _shifted_previous(self, u_prev: FloatArray) -> FloatArray:
+        """Candidate (69): previous sequence shifted, ``K x(h|k-1)`` appended, made admissible."""
+        h = self.params.h
+        if self._prev is not None and self._prev.u.shape[0] == h:
+            seq = np.vstack([self._prev.u[1:], self.terminal.K @ self._prev.x[-1]])
+        else:
+            seq = np.tile(u_prev, (h, 1))
+        u_min, u_max = self.params.input_bounds()
+        du_min, du_max = self.params.increment_bounds()
+        out = np.empty_like(seq)
+        last = u_prev
+        for t in range(h):
+            step = np.clip(seq[t], u_min, u_max)
+            if self.increments:
+                step = np.clip(step, last + du_min, last + du_max)
+            out[t] = step
+            last = step
+        return out
+
+    def reset(self) -> None:
+        """Forget the warm start and the previous solution (a new manoeuvre or a new truck)."""
+        self.backend.reset()
+        self.soft_backend.reset()
+        self._prev = None
+
+
+def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArray:
+    """Linear interpolation of ``u*(t|k)`` (32) onto the inner loop's grid, as used by (33).
+
+    Knot ``t`` of the sequence sits at time ``t tau1``; the result holds the values at
+    ``j tau2`` for ``j = 0 .. (n - 1) tau1 / tau2`` (the last knot is reached exactly).
+
+    Parameters
+    ----------
+    u_seq
+        Outer-loop input sequence, shape (n, 3).
+    tau1, tau2
+        Outer and inner sampling periods [s]; ``tau1 / tau2`` must be a whole number.
+
+    Returns
+    -------
+    ndarray
+        Shape ``((n - 1) r + 1, 3)`` with ``r = tau1 / tau2``.
+    """
+    ratio = tau1 / tau2
+    r = round(ratio)
+    if r < 1 or abs(ratio - r) > 1e-9:
+        from controllers.errors import ParameterError
+
+        raise ParameterError("tau1", f"tau1/tau2 must be a whole number, got {tau1}/{tau2}")
+    u_seq = np.asarray(u_seq, dtype=float)
+    n = u_seq.shape[0]
+    t_knots = np.arange(n) * tau1
+    t_fine = np.arange((n - 1) * r + 1) * tau2
+    return np.column_stack([np.interp(t_fine, t_knots, u_seq[:, j]) for j in range(3)])

@@ -1,0 +1,671 @@
+"""Three-DOF single-track truck model: the one source of truth for the plant and the NMPC.
+
+The body dynamics are the paper's (2a)-(2c) with Magic Formula tyres (3)-(4) and the slip
+angles (5). The same Python code evaluates them on floats and numpy arrays (the plant, the
+tests) and on casadi ``SX``/``MX`` symbols (the NMPC prediction model, :func:`casadi_dynamics`,
+:func:`casadi_discrete`): a tiny dispatch picks ``casadi.sin``/``casadi.atan``/``casadi.vertcat``
+when an argument is a casadi object and ``math``/``numpy`` otherwise. casadi is imported only
+when a casadi object is met or a casadi function is built.
+
+Frames and states
+-----------------
+* Body frame: ``v_x`` longitudinal speed [m/s], ``v_y`` lateral speed [m/s] (positive to the
+  left), yaw rate ``gamma`` [rad/s] (counter-clockwise positive).
+* Global pose: ``x``, ``y`` of the centre of gravity [m], heading ``psi`` [rad] from the global
+  x axis, counter-clockwise.
+* ``xhat = [v_x, v_y, gamma]`` and ``uhat = [F_x, delta_f]`` as in (6); the plant state is
+  ``[x, y, psi, v_x, v_y, gamma]``.
+
+Magic Formula sign (DESIGN.md section 6)
+----------------------------------------
+The paper prints (3)-(4) as ``F = -D sin(C atan(B a - E (B a - atan(B a))))``. Together with the
+slip angles (5), ``alpha_f = delta_f - (v_y + l_f gamma) / v_x`` and
+``alpha_r = (l_r gamma - v_y) / v_x``, and the dynamics (2), that sign pushes the truck further
+into the slip: straight driving is unstable (open-loop eigenvalues about +1.2 and +28 1/s at
+20 m/s). Here the force opposes the slip,
+``F = +D sin(C atan(B a - E (B a - atan(B a))))``, with (5) exactly as printed. Straight driving
+is then stable and a constant steer gives a steady, understeering turn (see the tests).
+
+Validity
+--------
+The slip angles divide by ``v_x``: the model needs ``v_x > 0`` (the state bounds (8) keep
+``v_x >= v_x_min = 10 m/s``). As in the paper, the front lateral force is not rotated by the
+steer angle and ``F_x`` acts along the body x axis.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Any, TypeAlias
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from controllers._checks import finite, ordered, positive, positive_int
+from controllers.errors import ParameterError
+
+__all__ = [
+    "VehicleParams",
+    "casadi_discrete",
+    "casadi_dynamics",
+    "dynamics",
+    "lateral_forces",
+    "linearise",
+    "magic_formula",
+    "plant_rhs",
+    "plant_step",
+    "pose_rates",
+    "rk4_step",
+    "slip_angles",
+]
+
+Expr: TypeAlias = Any
+"""A number, a numpy array or a casadi ``SX``/``MX`` expression (casadi ships no type hints)."""
+
+FloatArray: TypeAlias = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """Parameters of the single-track truck model, paper defaults (Tables II and III).
+
+    Parameters
+    ----------
+    m
+        Vehicle mass [kg] (Table II). See :meth:`heavy_truck` for why 18 t fits the rest better.
+    l_f, l_r
+        Distances from the centre of gravity to the front and the rear axle [m] (Table II).
+    I_z
+        Yaw moment of inertia [kg m^2] (Table II).
+    B_f, C_f, D_f, E_f
+        Front-axle Magic Formula stiffness, shape, peak [N] and curvature factors (Table II).
+    B_r, C_r, D_r, E_r
+        Rear-axle Magic Formula factors (Table II).
+    F_x_min, F_x_max
+        Bounds of the longitudinal force [N], input set (7), Table III.
+    delta_f_min, delta_f_max
+        Bounds of the front steer angle [rad], input set (7), Table III.
+    v_x_min, v_x_max
+        Bounds of the longitudinal speed [m/s], state set (8), Table III.
+    v_y_min, v_y_max
+        Bounds of the lateral speed [m/s], state set (8), Table III.
+    gamma_min, gamma_max
+        Bounds of the yaw rate [rad/s], state set (8), Table III.
+
+    Raises
+    ------
+    ParameterError
+        If a mass, length, inertia or a B, C, D factor is not a positive finite number, an E
+        factor is not finite, a bound pair is not ordered, ``v_x_min <= 0``, or 0 is not inside
+        the F_x, delta_f, v_y or gamma interval. ``.field`` is the dataclass field's name.
+    """
+
+    m: float = 1800.0  # vehicle mass [kg] (Table II)
+    l_f: float = 2.5  # CoG to front axle [m] (Table II)
+    l_r: float = 1.5  # CoG to rear axle [m] (Table II)
+    I_z: float = 130421.8  # yaw moment of inertia [kg m^2] (Table II)
+    B_f: float = 4.579  # front stiffness factor [1/rad] (Table II)
+    C_f: float = 1.5237  # front shape factor [-] (Table II)
+    D_f: float = 43226.0  # front peak lateral force [N] (Table II)
+    E_f: float = -3.6477  # front curvature factor [-] (Table II)
+    B_r: float = 4.579  # rear stiffness factor [1/rad] (Table II)
+    C_r: float = 1.5237  # rear shape factor [-] (Table II)
+    D_r: float = 100862.0  # rear peak lateral force [N] (Table II)
+    E_r: float = -3.6477  # rear curvature factor [-] (Table II)
+    F_x_min: float = -211200.0  # longitudinal force lower bound [N] (7), Table III
+    F_x_max: float = 105600.0  # longitudinal force upper bound [N] (7), Table III
+    delta_f_min: float = -0.7  # front steer lower bound [rad] (7), Table III
+    delta_f_max: float = 0.7  # front steer upper bound [rad] (7), Table III
+    v_x_min: float = 10.0  # longitudinal speed lower bound [m/s] (8), Table III
+    v_x_max: float = 35.0  # longitudinal speed upper bound [m/s] (8), Table III
+    v_y_min: float = -2.0  # lateral speed lower bound [m/s] (8), Table III
+    v_y_max: float = 2.0  # lateral speed upper bound [m/s] (8), Table III
+    gamma_min: float = -0.5  # yaw rate lower bound [rad/s] (8), Table III
+    gamma_max: float = 0.5  # yaw rate upper bound [rad/s] (8), Table III
+
+    def __post_init__(self) -> None:
+        for name in ("m", "l_f", "l_r", "I_z", "B_f", "C_f", "D_f", "B_r", "C_r", "D_r"):
+            positive(name, getattr(self, name))
+        finite("E_f", self.E_f)
+        finite("E_r", self.E_r)
+        # v_x: the slip angles (5) divide by v_x, so the whole interval must be > 0.
+        positive("v_x_min", self.v_x_min)
+        positive("v_x_max", self.v_x_max)
+        ordered("v_x_min", self.v_x_min, "v_x_max", self.v_x_max, contains_zero=False)
+        # The equilibrium (straight driving, no force) must be admissible: 0 strictly inside.
+        for lo_name, hi_name in (
+            ("F_x_min", "F_x_max"),
+            ("delta_f_min", "delta_f_max"),
+            ("v_y_min", "v_y_max"),
+            ("gamma_min", "gamma_max"),
+        ):
+            _contains_zero(lo_name, getattr(self, lo_name), hi_name, getattr(self, hi_name))
+
+    @classmethod
+    def heavy_truck(cls) -> VehicleParams:
+        """Return the paper's parameters with an 18 t mass instead of Table II's 1800 kg.
+
+        Table II's ``m = 1800 kg`` does not fit the rest of the table (DESIGN.md section 6):
+        ``I_z = 130,422 kg m^2``, tyre peaks ``D_f + D_r = 144 kN`` and the force bounds
+        ``F_x in [-211, 106] kN`` all fit a truck of about 18 t (peaks of 0.8 g, accelerations of
+        +6/-12 m/s^2). With 1800 kg the lateral dynamics are stiff (about 28 1/s at 20 m/s)
+        and the tyre peaks would be 8 g. The default keeps the paper's value for reproduction.
+
+        Returns
+        -------
+        VehicleParams
+            Table II/III values with ``m = 18000.0`` kg.
+        """
+        return cls(m=18000.0)
+
+
+def _contains_zero(lo_name: str, lo: float, hi_name: str, hi: float) -> None:
+    """Refuse an interval that does not hold 0 in its interior, naming the side at fault."""
+    finite(lo_name, lo)
+    finite(hi_name, hi)
+    if not lo < 0:
+        raise ParameterError(
+            lo_name,
+            f"expected a negative number (0 must lie inside [{lo_name}, {hi_name}]), got {lo!r}",
+        )
+    if not hi > 0:
+        raise ParameterError(
+            hi_name,
+            f"expected a positive number (0 must lie inside [{lo_name}, {hi_name}]), got {hi!r}",
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Backend dispatch: math for plain numbers, numpy for arrays, casadi for symbols.
+# --------------------------------------------------------------------------------------------
+
+
+def _is_casadi(*values: object) -> bool:
+    """Tell whether any value is a casadi object, without importing casadi."""
+    return any(type(v).__module__.startswith("casadi") for v in values)
+
+
+_MATH = "math"
+_NUMPY = "numpy"
+_CASADI = "casadi"
+
+
+def _backend(*values: object) -> str:
+    """Pick the backend for ``values``: casadi if any is casadi, math if all are numbers."""
+    kind = _MATH
+    for v in values:
+        t = type(v)
+        if t is float or t is int:  # the hot path: plain Python numbers
+            continue
+        if t.__module__.startswith("casadi"):
+            return _CASADI
+        if not isinstance(v, int | float):  # numpy float64 is a float: math handles it
+            kind = _NUMPY
+    return kind
+
+
+def _ops(kind: str) -> tuple[Callable[[Any], Any], Callable[[Any], Any], Callable[[Any], Any]]:
+    """Return ``(sin, cos, atan)`` of a backend."""
+    if kind == _MATH:
+        return math.sin, math.cos, math.atan
+    if kind == _NUMPY:
+        return np.sin, np.cos, np.arctan
+    import casadi
+
+    return casadi.sin, casadi.cos, casadi.atan
+
+
+def _stack(kind: str, *rows: Expr) -> Expr:
+    """Stack scalars/rows into a column: a numpy array (rows broadcast) or casadi ``vertcat``."""
+    if kind == _MATH:
+        return np.array(rows, dtype=float)
+    if kind == _NUMPY:
+        return np.stack(np.broadcast_arrays(*rows))
+    import casadi
+
+    return casadi.vertcat(*rows)
+
+
+def _components(v: Expr, n: int) -> list[Any]:
+    """Split ``v`` along its first axis into ``n`` entries (Python floats for a 1-D array)."""
+    if type(v) is np.ndarray and v.ndim == 1:
+        out: list[Any] = v.tolist()  # plain floats: the fast scalar path
+    elif _is_casadi(v):
+        out = [v[j] for j in range(n)]
+    elif isinstance(v, np.ndarray):
+        out = list(v)  # rows of a batch, shape (n, N)
+    else:
+        out = list(v)
+    if len(out) != n:
+        raise ValueError(f"expected {n} components along the first axis, got {len(out)}")
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# The equations. Each is written once, generic over (sin, atan).
+# --------------------------------------------------------------------------------------------
+
+
+def _mf(alpha: Expr, B: float, C: float, D: float, E: float, sin: Any, atan: Any) -> Expr:
+    # (3)-(4) with the corrected sign: the force opposes the slip.
+    Ba = B * alpha
+    return D * sin(C * atan(Ba - E * (Ba - atan(Ba))))
+
+
+def _slip(v_x: Expr, v_y: Expr, gamma: Expr, delta_f: Expr, p: VehicleParams) -> tuple[Expr, Expr]:
+    alpha_f = delta_f - (v_y + p.l_f * gamma) / v_x  # (5a)
+    alpha_r = (p.l_r * gamma - v_y) / v_x  # (5b)
+    return alpha_f, alpha_r
+
+
+def _forces(
+    v_x: Expr, v_y: Expr, gamma: Expr, delta_f: Expr, p: VehicleParams, sin: Any, atan: Any
+) -> tuple[Expr, Expr]:
+    alpha_f, alpha_r = _slip(v_x, v_y, gamma, delta_f, p)
+    F_yf = _mf(alpha_f, p.B_f, p.C_f, p.D_f, p.E_f, sin, atan)  # (3)
+    F_yr = _mf(alpha_r, p.B_r, p.C_r, p.D_r, p.E_r, sin, atan)  # (4)
+    return F_yf, F_yr
+
+
+def _body_rates(
+    v_x: Expr,
+    v_y: Expr,
+    gamma: Expr,
+    F_x: Expr,
+    delta_f: Expr,
+    p: VehicleParams,
+    sin: Any,
+    atan: Any,
+) -> tuple[Expr, Expr, Expr]:
+    F_yf, F_yr = _forces(v_x, v_y, gamma, delta_f, p, sin, atan)
+    v_x_dot = v_y * gamma + F_x / p.m  # (2a)
+    v_y_dot = -v_x * gamma + (F_yf + F_yr) / p.m  # (2b)
+    gamma_dot = (p.l_f * F_yf - p.l_r * F_yr) / p.I_z  # (2c)
+    return v_x_dot, v_y_dot, gamma_dot
+
+
+def _pose(
+    psi: Expr, v_x: Expr, v_y: Expr, gamma: Expr, sin: Any, cos: Any
+) -> tuple[Expr, Expr, Expr]:
+    # Body velocity rotated into the global frame; psi_dot = gamma (the paper's phi_dot = gamma).
+    c = cos(psi)
+    s = sin(psi)
+    return v_x * c - v_y * s, v_x * s + v_y * c, gamma
+
+
+# --------------------------------------------------------------------------------------------
+# Public functions.
+# --------------------------------------------------------------------------------------------
+
+
+def magic_formula(alpha: Expr, B: float, C: float, D: float, E: float) -> Expr:
+    """Lateral tyre force of one axle, Magic Formula (3)-(4) with the sign corrected.
+
+    ``F = +D sin(C atan(B alpha - E (B alpha - atan(B alpha))))``: the paper prints ``-D``,
+    which with the slip angles (5) makes straight driving unstable (module docstring). With
+    this sign the force has the sign of the slip angle, i.e. it opposes the sliding.
+
+    Parameters
+    ----------
+    alpha
+        Slip angle [rad]: a number, a numpy array (elementwise) or a casadi expression.
+    B, C, D, E
+        Stiffness [1/rad], shape [-], peak [N] and curvature [-] factors.
+
+    Returns
+    -------
+    float or numpy.ndarray or casadi expression
+        Lateral force [N], same kind and shape as ``alpha``.
+    """
+    sin, _, atan = _ops(_backend(alpha))
+    return _mf(alpha, B, C, D, E, sin, atan)
+
+
+def slip_angles(
+    v_x: Expr, v_y: Expr, gamma: Expr, delta_f: Expr, p: VehicleParams
+) -> tuple[Expr, Expr]:
+    """Front and rear slip angles (5), exactly as printed in the paper.
+
+    Parameters
+    ----------
+    v_x, v_y, gamma
+        Longitudinal speed [m/s] (> 0), lateral speed [m/s], yaw rate [rad/s].
+    delta_f
+        Front steer angle [rad].
+    p
+        Vehicle parameters (``l_f``, ``l_r``).
+
+    Returns
+    -------
+    alpha_f, alpha_r
+        ``delta_f - (v_y + l_f gamma) / v_x`` (5a) and ``(l_r gamma - v_y) / v_x`` (5b) [rad].
+    """
+    return _slip(v_x, v_y, gamma, delta_f, p)
+
+
+def lateral_forces(
+    v_x: Expr, v_y: Expr, gamma: Expr, delta_f: Expr, p: VehicleParams
+) -> tuple[Expr, Expr]:
+    """Front and rear axle lateral forces, (3)-(4) with the corrected sign applied to (5).
+
+    Parameters
+    ----------
+    v_x, v_y, gamma
+        Longitudinal speed [m/s] (> 0), lateral speed [m/s], yaw rate [rad/s].
+    delta_f
+        Front steer angle [rad].
+    p
+        Vehicle parameters.
+
+    Returns
+    -------
+    F_yf, F_yr
+        Lateral forces of the front and the rear axle [N], positive to the left.
+    """
+    sin, _, atan = _ops(_backend(v_x, v_y, gamma, delta_f))
+    return _forces(v_x, v_y, gamma, delta_f, p, sin, atan)
+
+
+def dynamics(xhat: Expr, uhat: Expr, p: VehicleParams) -> Expr:
+    """Body-frame dynamics (2a)-(2c): ``d/dt [v_x, v_y, gamma]``.
+
+    Tyre forces from the Magic Formula with the sign corrected (``F = +D sin(...)``, see
+    :func:`magic_formula`) and the slip angles (5) as printed.
+
+    Parameters
+    ----------
+    xhat
+        ``[v_x, v_y, gamma]`` in [m/s, m/s, rad/s], ``v_x > 0``: a sequence or 1-D array of
+        length 3, an array of shape ``(3, N)`` (a batch, one column per state), or a casadi
+        ``SX``/``MX`` column.
+    uhat
+        ``[F_x, delta_f]`` in [N, rad]: same kinds; a batch broadcasts against ``xhat``.
+    p
+        Vehicle parameters.
+
+    Returns
+    -------
+    numpy.ndarray or casadi expression
+        ``[v_x_dot, v_y_dot, gamma_dot]``: shape ``(3,)`` or ``(3, N)`` for numbers, a 3x1
+        casadi column for symbols.
+    """
+    v_x, v_y, gamma = _components(xhat, 3)
+    F_x, delta_f = _components(uhat, 2)
+    kind = _backend(v_x, v_y, gamma, F_x, delta_f)
+    sin, _, atan = _ops(kind)
+    return _stack(kind, *_body_rates(v_x, v_y, gamma, F_x, delta_f, p, sin, atan))
+
+
+def pose_rates(psi: Expr, v_x: Expr, v_y: Expr, gamma: Expr) -> Expr:
+    """Global kinematics of the centre of gravity: ``[x_dot, y_dot, psi_dot]``.
+
+    Parameters
+    ----------
+    psi
+        Heading [rad] from the global x axis, counter-clockwise.
+    v_x, v_y, gamma
+        Body longitudinal and lateral (left-positive) speed [m/s], yaw rate [rad/s].
+
+    Returns
+    -------
+    numpy.ndarray or casadi expression
+        ``[v_x cos psi - v_y sin psi, v_x sin psi + v_y cos psi, gamma]``.
+    """
+    kind = _backend(psi, v_x, v_y, gamma)
+    sin, cos, _ = _ops(kind)
+    return _stack(kind, *_pose(psi, v_x, v_y, gamma, sin, cos))
+
+
+def plant_rhs(state: Expr, uhat: Expr, p: VehicleParams) -> Expr:
+    """Right-hand side of the 6-state plant ``[x, y, psi, v_x, v_y, gamma]``.
+
+    Parameters
+    ----------
+    state
+        ``[x, y, psi, v_x, v_y, gamma]`` [m, m, rad, m/s, m/s, rad/s]; length 6, shape
+        ``(6, N)`` or a casadi column.
+    uhat
+        ``[F_x, delta_f]`` [N, rad].
+    p
+        Vehicle parameters.
+
+    Returns
+    -------
+    numpy.ndarray or casadi expression
+        ``[x_dot, y_dot, psi_dot, v_x_dot, v_y_dot, gamma_dot]``: :func:`pose_rates` on top of
+        :func:`dynamics` (2a)-(2c).
+    """
+    _, _, psi, v_x, v_y, gamma = _components(state, 6)
+    F_x, delta_f = _components(uhat, 2)
+    kind = _backend(psi, v_x, v_y, gamma, F_x, delta_f)
+    sin, cos, atan = _ops(kind)
+    return _stack(
+        kind,
+        *_pose(psi, v_x, v_y, gamma, sin, cos),
+        *_body_rates(v_x, v_y, gamma, F_x, delta_f, p, sin, atan),
+    )
+
+
+def rk4_step(
+    f: Callable[[Expr, Expr], Expr], x: Expr, u: Expr, dt: float, n_substeps: int = 1
+) -> Expr:
+    """One fixed-step classical Runge-Kutta (RK4) step of ``x_dot = f(x, u)``.
+
+    ``u`` is held constant over ``dt``; the step is split into ``n_substeps`` equal sub-steps.
+
+    Parameters
+    ----------
+    f
+        Right-hand side ``f(x, u) -> x_dot``, returning the same kind as ``x``.
+    x
+        State: a numpy array (or sequence, converted) or a casadi expression.
+    u
+        Input, passed through to ``f``.
+    dt
+        Step length [s], > 0.
+    n_substeps
+        Number of equal RK4 sub-steps in ``dt``, >= 1.
+
+    Returns
+    -------
+    numpy.ndarray or casadi expression
+        The state after ``dt``.
+
+    Raises
+    ------
+    ParameterError
+        If ``dt`` is not a positive finite number or ``n_substeps`` not a whole number >= 1.
+    """
+    positive("dt", dt)
+    positive_int("n_substeps", n_substeps)
+    if not _is_casadi(x):
+        x = np.asarray(x, dtype=float)
+    h = dt / n_substeps
+    for _ in range(n_substeps):
+        k1 = f(x, u)
+        k2 = f(x + (0.5 * h) * k1, u)
+        k3 = f(x + (0.5 * h) * k2, u)
+        k4 = f(x + h * k3, u)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return x
+
+
+def plant_step(
+    state: ArrayLike, uhat: ArrayLike, dt: float, p: VehicleParams, n_substeps: int = 4
+) -> FloatArray:
+    """Advance the 6-state plant by ``dt`` with ``uhat`` held constant (RK4 sub-steps).
+
+    With Table II's ``m = 1800 kg`` the lateral dynamics are stiff (about 28 1/s at 20 m/s),
+    hence several RK4 sub-steps inside one inner-loop period ``tau2 = 0.05 s``.
+
+    For a single state this runs :func:`rk4_step`'s scheme unrolled on Python floats over the
+    same equations as :func:`plant_rhs` (the plant's hot path); a batch of shape ``(6, N)``
+    goes through :func:`rk4_step` and :func:`plant_rhs`.
+
+    Parameters
+    ----------
+    state
+        ``[x, y, psi, v_x, v_y, gamma]`` [m, m, rad, m/s, m/s, rad/s], ``v_x > 0``; or ``(6, N)``.
+    uhat
+        ``[F_x, delta_f]`` [N, rad], held over ``dt`` (zero-order hold); or ``(2, N)``.
+    dt
+        Step length [s], > 0.
+    p
+        Vehicle parameters.
+    n_substeps
+        Number of equal RK4 sub-steps, >= 1.
+
+    Returns
+    -------
+    numpy.ndarray
+        The state after ``dt``, same shape as ``state``.
+
+    Raises
+    ------
+    ParameterError
+        If ``dt`` or ``n_substeps`` is invalid, or ``v_x <= 0`` (``"state.v_x"``).
+    """
+    positive("dt", dt)
+    positive_int("n_substeps", n_substeps)
+    s = np.asarray(state, dtype=float)
+    if s.shape != (6,):
+        if s.ndim < 1 or s.shape[0] != 6:
+            raise ValueError(f"expected a state of shape (6,) or (6, N), got {s.shape}")
+        if not np.all(s[3] > 0):
+            raise ParameterError("state.v_x", "the single-track model needs v_x > 0")
+        out: FloatArray = rk4_step(lambda z, w: plant_rhs(z, w, p), s, uhat, dt, n_substeps)
+        return out
+    X, Y, psi, v_x, v_y, gamma = s.tolist()
+    if not v_x > 0:
+        raise ParameterError("state.v_x", f"the single-track model needs v_x > 0, got {v_x!r}")
+    F_x, delta_f = np.asarray(uhat, dtype=float).tolist()
+    sin, cos, atan = math.sin, math.cos, math.atan
+    pose, body = _pose, _body_rates
+    h = dt / n_substeps
+    hh = 0.5 * h
+    h6 = h / 6.0
+    for _ in range(n_substeps):
+        # RK4 stages on floats (x and y do not enter the right-hand side): plant_rhs, unrolled.
+        a1, b1, c1 = pose(psi, v_x, v_y, gamma, sin, cos)
+        d1, e1, f1 = body(v_x, v_y, gamma, F_x, delta_f, p, sin, atan)
+        s2 = (psi + hh * c1, v_x + hh * d1, v_y + hh * e1, gamma + hh * f1)
+        a2, b2, c2 = pose(*s2, sin, cos)
+        d2, e2, f2 = body(*s2[1:], F_x, delta_f, p, sin, atan)
+        s3 = (psi + hh * c2, v_x + hh * d2, v_y + hh * e2, gamma + hh * f2)
+        a3, b3, c3 = pose(*s3, sin, cos)
+        d3, e3, f3 = body(*s3[1:], F_x, delta_f, p, sin, atan)
+        s4 = (psi + h * c3, v_x + h * d3, v_y + h * e3, gamma + h * f3)
+        a4, b4, c4 = pose(*s4, sin, cos)
+        d4, e4, f4 = body(*s4[1:], F_x, delta_f, p, sin, atan)
+        X += h6 * (a1 + 2.0 * a2 + 2.0 * a3 + a4)
+        Y += h6 * (b1 + 2.0 * b2 + 2.0 * b3 + b4)
+        psi += h6 * (c1 + 2.0 * c2 + 2.0 * c3 + c4)
+        v_x += h6 * (d1 + 2.0 * d2 + 2.0 * d3 + d4)
+        v_y += h6 * (e1 + 2.0 * e2 + 2.0 * e3 + e4)
+        gamma += h6 * (f1 + 2.0 * f2 + 2.0 * f3 + f4)
+    return np.array([X, Y, psi, v_x, v_y, gamma])
+
+
+def casadi_dynamics(p: VehicleParams) -> Any:
+    """Build ``casadi.Function('f', [xhat, uhat], [xhat_dot])`` from :func:`dynamics`.
+
+    The expression is :func:`dynamics` itself evaluated on ``SX`` symbols: no second copy of
+    the equations.
+
+    Parameters
+    ----------
+    p
+        Vehicle parameters (baked into the function as constants).
+
+    Returns
+    -------
+    casadi.Function
+        ``f(xhat[3], uhat[2]) -> xhat_dot[3]``, continuous time (2a)-(2c).
+    """
+    import casadi
+
+    xhat = casadi.SX.sym("xhat", 3)
+    uhat = casadi.SX.sym("uhat", 2)
+    return casadi.Function(
+        "f", [xhat, uhat], [dynamics(xhat, uhat, p)], ["xhat", "uhat"], ["xhat_dot"]
+    )
+
+
+def casadi_discrete(p: VehicleParams, dt: float, n_substeps: int) -> Any:
+    """Build a casadi Function of one RK4 step of :func:`dynamics`: the discrete model (6).
+
+    The expression is :func:`rk4_step` applied to :func:`dynamics` on ``SX`` symbols, so it is
+    the same arithmetic as ``rk4_step(lambda x, u: dynamics(x, u, p), x, u, dt, n_substeps)``.
+
+    With Table II's ``m = 1800 kg`` the fast lateral eigenvalue is about -56 1/s at
+    ``v_x = 10`` m/s: one RK4 step of ``tau2 = 0.05`` s is then outside RK4's stability region
+    (discrete spectral radius about 1.013). Use ``n_substeps >= 2`` there; the 18 t truck is
+    fine with one.
+
+    Parameters
+    ----------
+    p
+        Vehicle parameters.
+    dt
+        Step length [s] (e.g. ``tau2 = 0.05`` s, Table III), > 0.
+    n_substeps
+        Number of RK4 sub-steps inside ``dt``, >= 1.
+
+    Returns
+    -------
+    casadi.Function
+        ``F(xhat[3], uhat[2]) -> xhat_next[3]``.
+
+    Raises
+    ------
+    ParameterError
+        If ``dt`` or ``n_substeps`` is invalid.
+    """
+    import casadi
+
+    xhat = casadi.SX.sym("xhat", 3)
+    uhat = casadi.SX.sym("uhat", 2)
+    x_next = rk4_step(lambda x, u: dynamics(x, u, p), xhat, uhat, dt, n_substeps)
+    return casadi.Function("F", [xhat, uhat], [x_next], ["xhat", "uhat"], ["xhat_next"])
+
+
+@lru_cache(maxsize=16)
+def _jacobians(p: VehicleParams) -> Any:
+    import casadi
+
+    xhat = casadi.SX.sym("xhat", 3)
+    uhat = casadi.SX.sym("uhat", 2)
+    f = dynamics(xhat, uhat, p)
+    return casadi.Function(
+        "jacobians", [xhat, uhat], [casadi.jacobian(f, xhat), casadi.jacobian(f, uhat)]
+    )
+
+
+def linearise(xhat: ArrayLike, uhat: ArrayLike, p: VehicleParams) -> tuple[FloatArray, FloatArray]:
+    """Continuous-time Jacobians of :func:`dynamics` at ``(xhat, uhat)``.
+
+    Exact derivatives of the same symbolic expression (casadi ``jacobian``).
+
+    Parameters
+    ----------
+    xhat
+        ``[v_x, v_y, gamma]``, ``v_x > 0``.
+    uhat
+        ``[F_x, delta_f]``.
+    p
+        Vehicle parameters.
+
+    Returns
+    -------
+    A : numpy.ndarray
+        ``d xhat_dot / d xhat``, shape (3, 3).
+    B : numpy.ndarray
+        ``d xhat_dot / d uhat``, shape (3, 2).
+    """
+    x = np.asarray(xhat, dtype=float).reshape(3)
+    u = np.asarray(uhat, dtype=float).reshape(2)
+    A, B = _jacobians(p)(x, u)
+    return np.array(A, dtype=float), np.array(B, dtype=float)
