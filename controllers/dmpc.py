@@ -31,7 +31,9 @@ from __future__ import annotations
 
 import enum
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,6 +72,26 @@ class OuterResult:
     def u0(self) -> FloatArray:
         """The input applied now, ``u(0|k)``."""
         return self.u[0]
+
+
+class OuterController(Protocol):
+    """What the outer loop of a truck offers: the DMPC and the baselines alike."""
+
+    name: str
+
+    def solve(
+        self,
+        x0: FloatArray,
+        v_x: float,
+        u_prev: FloatArray,
+        x_bounds: tuple[FloatArray, FloatArray] | None = None,
+    ) -> OuterResult:
+        """One outer step from the error state ``x0`` at speed ``v_x`` after input ``u_prev``."""
+        ...
+
+    def reset(self) -> None:
+        """Forget all memory (warm starts, integrators, previous solutions)."""
+        ...
 
 
 class CondensedLpv:
@@ -546,3 +568,76 @@ def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArra
     t_knots = np.arange(n) * tau1
     t_fine = np.arange((n - 1) * r + 1) * tau2
     return np.column_stack([np.interp(t_fine, t_knots, u_seq[:, j]) for j in range(3)])
+
+
+@dataclass(frozen=True)
+class LpvRun:
+    """A closed loop of an outer controller on the LPV model (17), one row per outer step."""
+
+    t: FloatArray  # time of step k [s], shape (n,)
+    x: FloatArray  # x(k), shape (n, 3)
+    u: FloatArray  # applied u(k), shape (n, 3)
+    v_x: FloatArray  # follower's speed over [k, k+1): v_x,leader(k) - u1(k) by (16) [m/s]
+    status: tuple[OuterStatus, ...]
+    solve_time_s: FloatArray
+    cost: FloatArray  # predicted cost (30) of each step's sequence (NaN if not reported)
+
+
+def closed_loop_lpv(
+    controller: OuterController,
+    x0: FloatArray,
+    u_prev: FloatArray,
+    v_leader: float | Callable[[float], float],
+    steps: int,
+    tau1: float,
+    disturbance: Callable[[int], FloatArray] | None = None,
+) -> LpvRun:
+    """Run ``controller`` in closed loop on the LPV model (17), as in Section V.A.
+
+    The follower's speed at step ``k`` is ``v_x(k) = v_leader(k) - u1(k-1)`` (16): it is the
+    LPV parameter of the step's prediction (29c).
+
+    Parameters
+    ----------
+    controller
+        Any :class:`OuterController`.
+    x0, u_prev
+        Initial error state and previously applied input (Section V.A gives both).
+    v_leader
+        Leader speed [m/s], a constant or a function of time.
+    steps
+        Number of outer steps.
+    tau1
+        Outer sampling period [s].
+    disturbance
+        Optional additive disturbance on ``x(k+1)``, a function of ``k``.
+    """
+    A0, A1, B = lpv_coefficients(tau1)
+    speed = v_leader if callable(v_leader) else (lambda _t, c=float(v_leader): c)
+    x = np.asarray(x0, dtype=float).copy()
+    u = np.asarray(u_prev, dtype=float).copy()
+    xs, us, vs, times, costs = [], [], [], [], []
+    statuses: list[OuterStatus] = []
+    for k in range(steps):
+        t = k * tau1
+        v = speed(t) - u[0]
+        result = controller.solve(x, v, u)
+        u = result.u0.copy()
+        xs.append(x.copy())
+        us.append(u)
+        vs.append(speed(t) - u[0])
+        statuses.append(result.status)
+        times.append(result.solve_time_s)
+        costs.append(result.cost)
+        x = (A0 + v * A1) @ x + B @ u
+        if disturbance is not None:
+            x = x + disturbance(k)
+    return LpvRun(
+        t=np.arange(steps) * tau1,
+        x=np.array(xs),
+        u=np.array(us),
+        v_x=np.array(vs),
+        status=tuple(statuses),
+        solve_time_s=np.array(times),
+        cost=np.array(costs),
+    )

@@ -1,0 +1,162 @@
+"""The ``platoon-cosim`` command line (thin: it builds a configuration and calls the library).
+
+A user mistake (bad parameter, missing file, existing output folder) prints one line
+``platoon-cosim: error: ...`` naming the file and the key, and exits with status 2; nothing is
+written. An interrupt exits with 130 and leaves no partial output.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from controllers.qp import DEFAULT_BACKEND
+from platoon_cosim import __version__
+from platoon_cosim.errors import PlatoonError
+
+PROG = "platoon-cosim"
+
+
+def _offline_document(config: Any, *, use_cache: bool) -> dict[str, Any]:
+    import numpy as np
+
+    from controllers.terminal import cache_key, terminal_ingredients
+
+    p = config.outer_loop
+    term = terminal_ingredients(p, config.v_range, use_cache=use_cache)
+    x_min, x_max = p.state_bounds(0)
+    u_min, u_max = p.input_bounds()
+    du_min, du_max = p.increment_bounds()
+    return {
+        "tau1": p.tau1,
+        "h": p.h,
+        "v_min": config.v_range[0],
+        "v_max": config.v_range[1],
+        "Q": np.diag(p.Q).tolist(),
+        "R": np.diag(p.R).tolist(),
+        "P": term.P.tolist(),
+        "K": term.K.tolist(),
+        "omega": {"A": term.omega.A.tolist(), "b": term.omega.b.tolist()},
+        "x_min": x_min.tolist(),
+        "x_max": x_max.tolist(),
+        "u_min": u_min.tolist(),
+        "u_max": u_max.tolist(),
+        "du_min": du_min.tolist(),
+        "du_max": du_max.tolist(),
+        "omega_iterations": term.iterations,
+        "cache_key": cache_key(p, config.v_range, True),
+    }
+
+
+def cmd_offline(args: argparse.Namespace) -> int:
+    """``platoon-cosim offline``: terminal ingredients P, K and Omega (cached)."""
+    from platoon_cosim.config import load_controller_config
+
+    config = load_controller_config(args.params)
+    doc = _offline_document(config, use_cache=not args.no_cache)
+    if args.json:
+        print(json.dumps(doc))
+        return 0
+    import numpy as np
+
+    with np.printoptions(precision=4, suppress=True):
+        print(f"Terminal ingredients for tau1 = {doc['tau1']} s, v in [{doc['v_min']}, "
+              f"{doc['v_max']}] m/s (Problem 2, Omega (37))")
+        print("P =\n", np.array(doc["P"]))
+        print("K =\n", np.array(doc["K"]))
+        A, b = np.array(doc["omega"]["A"]), np.array(doc["omega"]["b"])
+        print(f"Omega = {{x : A x <= b}} with {len(b)} rows "
+              f"({doc['omega_iterations']} invariant-set iterations)")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    """``platoon-cosim reproduce outer-loop``: Section V.A, Case 1 or 2."""
+    from platoon_cosim.config import load_controller_config
+    from platoon_cosim.outputs import check_output_dir
+    from platoon_cosim.reproduce import reproduce_outer_loop
+
+    check_output_dir(args.out, force=args.force)  # before any work
+    config = load_controller_config(args.params)
+    doc = reproduce_outer_loop(args.case, args.out, config, backend=args.backend, force=args.force)
+    if not args.quiet:
+        print(f"Section V.A, Case {args.case}: wrote {args.out}/trajectories.csv, summary.json, "
+              "figure.png")
+        for name, s in doc["controllers"].items():
+            settle = s["settling_time_s"]
+            print(f"  {name:18s} settles (20) at {settle if settle is not None else 'never':>5} s, "
+                  f"increment violations {s['increment_violations']:3d}, state violations "
+                  f"{s['state_violations']:3d}, softened steps {s['softened_steps']}, "
+                  f"fallbacks {s['fallback_steps']}")
+    return 0
+
+
+def _backend(name: str) -> str:
+    from controllers.qp import backend_names
+
+    if name not in backend_names():
+        raise argparse.ArgumentTypeError(
+            f"unknown QP backend {name!r}; choose from {', '.join(backend_names())}"
+        )
+    return name
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser (also used by the tests and the README check)."""
+    parser = argparse.ArgumentParser(
+        prog=PROG,
+        description="Truck platoons with cut-in/cut-out under hierarchical DMPC/NMPC control, "
+        "co-simulated in Eclipse SUMO.",
+    )
+    parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    params_help = "TOML file with [vehicle] and/or [outer_loop] overrides (README, Parameters)"
+    off = sub.add_parser("offline", help="compute the terminal ingredients P, K, Omega (cached)")
+    off.add_argument("--json", action="store_true", help="print one JSON object")
+    off.add_argument("--params", type=Path, metavar="FILE", help=params_help)
+    off.add_argument("--no-cache", action="store_true", help="recompute, ignore the disk cache")
+    off.set_defaults(func=cmd_offline)
+
+    rep = sub.add_parser("reproduce", help="reproduce an experiment of the paper")
+    rep_sub = rep.add_subparsers(dest="experiment", required=True, metavar="EXPERIMENT")
+    outer = rep_sub.add_parser(
+        "outer-loop", help="Section V.A: DMPC vs Controllers A and B on the LPV model"
+    )
+    outer.add_argument("--case", type=int, choices=(1, 2), required=True)
+    outer.add_argument("--out", type=Path, required=True, metavar="DIR", help="output folder")
+    outer.add_argument("--force", action="store_true", help="replace an existing output folder")
+    outer.add_argument("--params", type=Path, metavar="FILE", help=params_help)
+    outer.add_argument(
+        "--backend", type=_backend, default=DEFAULT_BACKEND, help="QP backend of the DMPCs"
+    )
+    outer.add_argument("--quiet", action="store_true", help="print nothing on success")
+    outer.set_defaults(func=cmd_reproduce)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the console script; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except PlatoonError as e:
+        print(f"{PROG}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; nothing was written", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
+
+
+def console() -> None:
+    """Console-script wrapper: exit with :func:`main`'s status."""
+    sys.exit(main())

@@ -1,0 +1,89 @@
+"""Figures in the paper's style (matplotlib, headless)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+import pandas as pd
+
+from platoon_cosim.config import ControllerConfig
+
+if TYPE_CHECKING:
+    from platoon_cosim.reproduce import OuterLoopCase
+
+#: Line styles of Figs. 7/8: Controller A dash-dot black, B dashed blue, proposed solid red.
+CONTROLLER_STYLE = {
+    "pid": {"color": "black", "linestyle": "-.", "label": "Controller A (PID)"},
+    "dmpc-no-increment": {"color": "tab:blue", "linestyle": "--", "label": "Controller B"},
+    "dmpc": {"color": "tab:red", "linestyle": "-", "label": "Proposed DMPC"},
+}
+
+
+def _pyplot():  # type: ignore[no-untyped-def]
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def outer_loop_figure(
+    df: pd.DataFrame, case: OuterLoopCase, config: ControllerConfig, path: Path
+) -> None:
+    """Figs. 7/8: states, reference sequence (33) and its increments, bounds dash-dot.
+
+    Rows: the state ``x_1`` (a-c); the reference ``v_x^r, v_y^r, gamma^r`` of (33) on a
+    straight road (d-f); their increments per outer step (g-i).
+    """
+    plt = _pyplot()
+    p, veh = config.outer_loop, config.vehicle
+    x_min, x_max = p.state_bounds(0)
+    u_min, u_max = p.input_bounds()
+    du_min, du_max = p.increment_bounds()
+    fig, axes = plt.subplots(3, 3, figsize=(13, 9), sharex=True)
+    panels = [
+        ("e_x", "$e_x$ [m]", (x_min[0], x_max[0])),
+        ("e_y", "$e_y$ [m]", (x_min[1], x_max[1])),
+        ("e_psi", r"$e_\varphi$ [rad]", (x_min[2], x_max[2])),
+        ("v_x_r", "$v_x^r$ [m/s]", (veh.v_x_min, veh.v_x_max)),
+        ("v_y_r", "$v_y^r$ [m/s]", (u_min[1], u_max[1])),
+        ("gamma_r", r"$\gamma^r$ [rad/s]", (u_min[2], u_max[2])),
+        ("dv_x_r", r"$\Delta v_x^r$ [m/s]", (-du_max[0], -du_min[0])),
+        ("dv_y_r", r"$\Delta v_y^r$ [m/s]", (du_min[1], du_max[1])),
+        ("dgamma_r", r"$\Delta\gamma^r$ [rad/s]", (-du_max[2], -du_min[2])),
+    ]
+    for name, group in df.groupby("controller", sort=False):
+        style = CONTROLLER_STYLE.get(str(name), {"label": str(name)})
+        u = group[["u1", "u2", "u3"]].to_numpy()
+        u_all = np.vstack([case.u_prev, u])
+        # (33) with gamma_des = 0 on the straight road: v_x^r = v_x,0 - u1, v_y^r = u2, g^r = -u3.
+        ref = np.column_stack([case.v_leader - u_all[:, 0], u_all[:, 1], -u_all[:, 2]])
+        series = {
+            "e_x": group["e_x"].to_numpy(),
+            "e_y": group["e_y"].to_numpy(),
+            "e_psi": group["e_psi"].to_numpy(),
+            "v_x_r": ref[1:, 0],
+            "v_y_r": ref[1:, 1],
+            "gamma_r": ref[1:, 2],
+            "dv_x_r": np.diff(ref[:, 0]),
+            "dv_y_r": np.diff(ref[:, 1]),
+            "dgamma_r": np.diff(ref[:, 2]),
+        }
+        t = group["t"].to_numpy()
+        for ax, (key, _label, _bounds) in zip(axes.flat, panels, strict=True):
+            ax.plot(t, series[key], linewidth=1.4, **style)
+    for ax, (_key, label, bounds) in zip(axes.flat, panels, strict=True):
+        for b in bounds:
+            ax.axhline(b, color="0.3", linestyle="-.", linewidth=0.8)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    for ax in axes[-1]:
+        ax.set_xlabel("t [s]")
+    axes[0, 0].legend(loc="best", fontsize=8)
+    fig.suptitle(f"Reference sequence profiles of vehicle V1, Case {case.number} (cf. Figs. 7/8)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,136 @@
+"""The command line: exit codes, one-line errors, JSON contract, nothing written on a mistake."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from platoon_cosim.cli import main
+
+OFFLINE_KEYS = {
+    "tau1", "h", "v_min", "v_max", "Q", "R", "P", "K", "omega",
+    "x_min", "x_max", "u_min", "u_max", "du_min", "du_max",
+}  # fmt: skip
+
+
+def test_offline_json_contract(capsys):
+    assert main(["offline", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert OFFLINE_KEYS <= set(doc)
+    assert set(doc["omega"]) == {"A", "b"}
+    A, b = np.array(doc["omega"]["A"]), np.array(doc["omega"]["b"])
+    assert A.shape == (len(b), 3) and np.all(b > 0)
+    assert doc["x_min"] == [-5.0, -2.0, -0.5] and doc["x_max"] == [20.1, 2.0, 0.5]
+    assert np.array(doc["P"]).shape == (3, 3) and np.array(doc["K"]).shape == (3, 3)
+    assert doc["tau1"] == 0.5 and doc["h"] == 14 and doc["v_min"] == 10.0
+
+
+def test_offline_human(capsys):
+    assert main(["offline"]) == 0
+    assert "Omega" in capsys.readouterr().out
+
+
+def test_console_script_runs_without_traceback(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[vehicle]\nm = -1.0\n")
+    proc = subprocess.run(
+        [sys.executable, "-m", "platoon_cosim.cli", "offline", "--params", str(bad)],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    assert (
+        proc.stderr.strip()
+        == f"platoon-cosim: error: {bad}: vehicle.m: expected a positive number, got -1.0"
+    )
+
+
+@pytest.mark.parametrize(
+    ("toml", "match"),
+    [
+        ("[vehicle]\nm = -1.0\n", r"vehicle\.m: expected a positive number"),
+        ("[vehicle]\nm = nan\n", r"vehicle\.m: expected a finite number"),
+        ("[vehicle]\nv_x_min = 40.0\n", r"vehicle\.v_x_min: must be smaller than v_x_max"),
+        ("[outer_loop]\nQ = [1, 15]\n", r"outer_loop\.Q: expected a list of 3 numbers"),
+        ("[outer_loop]\nu_min = [1, -2, -0.5]\n", r"outer_loop\.u_min\[0\]:.*contain 0"),
+        ("[outer_loop]\nbogus = 1\n", r"outer_loop\.bogus: unknown key"),
+        ("[outer]\nh = 3\n", r"outer: unknown table"),
+        ("[outer_loop\n", r"is not valid TOML"),
+        ("[outer_loop]\ne_x_s = 30.0\n", r"outer_loop\.e_x_s: \(25\)"),
+    ],
+)
+def test_bad_parameters_refused(tmp_path, capsys, toml, match):
+    params = tmp_path / "p.toml"
+    params.write_text(toml)
+    out = tmp_path / "out"
+    assert (
+        main(["reproduce", "outer-loop", "--case", "1", "--out", str(out), "--params", str(params)])
+        == 2
+    )
+    err = capsys.readouterr().err
+    assert err.startswith(f"platoon-cosim: error: {params}: ")
+    assert len(err.strip().splitlines()) == 1
+    import re
+
+    assert re.search(match, err), err
+    assert not out.exists()
+
+
+def test_missing_params_file(tmp_path, capsys):
+    assert main(["offline", "--params", str(tmp_path / "nope.toml")]) == 2
+    assert "file not found" in capsys.readouterr().err
+
+
+def test_unknown_backend_is_a_usage_error(tmp_path, capsys):
+    with pytest.raises(SystemExit) as e:
+        main(
+            [
+                "reproduce",
+                "outer-loop",
+                "--case",
+                "1",
+                "--out",
+                str(tmp_path / "o"),
+                "--backend",
+                "nope",
+            ]
+        )
+    assert e.value.code == 2
+    assert "unknown QP backend" in capsys.readouterr().err
+
+
+def test_reproduce_refuses_existing_output(tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    assert main(["reproduce", "outer-loop", "--case", "1", "--out", str(out)]) == 2
+    assert "output folder exists" in capsys.readouterr().err
+
+
+def test_reproduce_with_overrides(tmp_path, capsys):
+    params = tmp_path / "p.toml"
+    params.write_text("[vehicle]\nm = 18000.0\n[outer_loop]\nh = 10\n")
+    out = tmp_path / "out"
+    assert (
+        main(
+            [
+                "reproduce",
+                "outer-loop",
+                "--case",
+                "1",
+                "--out",
+                str(out),
+                "--params",
+                str(params),
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    assert capsys.readouterr().out == ""
+    doc = json.loads((out / "summary.json").read_text())
+    assert doc["controllers"]["dmpc"]["increment_violations"] == 0
