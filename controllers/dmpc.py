@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from controllers.kinematics import OuterLoopParams, lpv_coefficients
 from controllers.qp import DEFAULT_BACKEND, INF, QpBackend, make_backend
@@ -585,8 +585,8 @@ class LpvRun:
 
 def closed_loop_lpv(
     controller: OuterController,
-    x0: FloatArray,
-    u_prev: FloatArray,
+    x0: ArrayLike,
+    u_prev: ArrayLike,
     v_leader: float | Callable[[float], float],
     steps: int,
     tau1: float,
@@ -633,7 +633,7 @@ def closed_loop_lpv(
         if disturbance is not None:
             x = x + disturbance(k)
     return LpvRun(
-        t=np.arange(steps) * tau1,
+        t=np.arange(steps, dtype=float) * tau1,
         x=np.array(xs),
         u=np.array(us),
         v_x=np.array(vs),

@@ -64,13 +64,17 @@ def cmd_offline(args: argparse.Namespace) -> int:
     import numpy as np
 
     with np.printoptions(precision=4, suppress=True):
-        print(f"Terminal ingredients for tau1 = {doc['tau1']} s, v in [{doc['v_min']}, "
-              f"{doc['v_max']}] m/s (Problem 2, Omega (37))")
+        print(
+            f"Terminal ingredients for tau1 = {doc['tau1']} s, v in [{doc['v_min']}, "
+            f"{doc['v_max']}] m/s (Problem 2, Omega (37))"
+        )
         print("P =\n", np.array(doc["P"]))
         print("K =\n", np.array(doc["K"]))
-        A, b = np.array(doc["omega"]["A"]), np.array(doc["omega"]["b"])
-        print(f"Omega = {{x : A x <= b}} with {len(b)} rows "
-              f"({doc['omega_iterations']} invariant-set iterations)")
+        b = doc["omega"]["b"]
+        print(
+            f"Omega = {{x : A x <= b}} with {len(b)} rows "
+            f"({doc['omega_iterations']} invariant-set iterations)"
+        )
     return 0
 
 
@@ -84,14 +88,18 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     config = load_controller_config(args.params)
     doc = reproduce_outer_loop(args.case, args.out, config, backend=args.backend, force=args.force)
     if not args.quiet:
-        print(f"Section V.A, Case {args.case}: wrote {args.out}/trajectories.csv, summary.json, "
-              "figure.png")
+        print(
+            f"Section V.A, Case {args.case}: wrote {args.out}/trajectories.csv, summary.json, "
+            "figure.png"
+        )
         for name, s in doc["controllers"].items():
             settle = s["settling_time_s"]
-            print(f"  {name:18s} settles (20) at {settle if settle is not None else 'never':>5} s, "
-                  f"increment violations {s['increment_violations']:3d}, state violations "
-                  f"{s['state_violations']:3d}, softened steps {s['softened_steps']}, "
-                  f"fallbacks {s['fallback_steps']}")
+            print(
+                f"  {name:18s} settles (20) at {settle if settle is not None else 'never':>5} s, "
+                f"increment violations {s['increment_violations']:3d}, state violations "
+                f"{s['state_violations']:3d}, softened steps {s['softened_steps']}, "
+                f"fallbacks {s['fallback_steps']}"
+            )
     return 0
 
 

@@ -53,7 +53,9 @@ COLUMNS = ["controller", "t", "e_x", "e_y", "e_psi", "u1", "u2", "u3", "v_x"]
 _TOL = 1e-6  # tolerance on constraint checks (solver accuracy)
 
 
-def controllers_for(config: ControllerConfig, backend: str = DEFAULT_BACKEND) -> list[OuterController]:
+def controllers_for(
+    config: ControllerConfig, backend: str = DEFAULT_BACKEND
+) -> list[OuterController]:
     """The three controllers compared in Section V.A, in the paper's order (A, B, proposed)."""
     p, v_range = config.outer_loop, config.v_range
     return [
@@ -113,7 +115,9 @@ def summarise(run: LpvRun, case: OuterLoopCase, p: OuterLoopParams) -> dict[str,
         "final_abs_max": float(np.abs(run.x[-1]).max()),
         "settling_time_s": settle,  # first time after which x stays in C_i (20)
         "increment_excess": inc_excess.tolist(),  # max over time of the excess, per component
-        "increment_violations": int(np.sum(np.any((du > du_max + _TOL) | (du < du_min - _TOL), axis=1))),
+        "increment_violations": int(
+            np.sum(np.any((du > du_max + _TOL) | (du < du_min - _TOL), axis=1))
+        ),
         "input_violations": int(
             np.sum(np.any((run.u > u_max + _TOL) | (run.u < u_min - _TOL), axis=1))
         ),
