@@ -338,6 +338,7 @@ def run(
     -------
     dict
         One entry per backend name with ``median_s``, ``p99_s``, ``max_s`` (per solve [s]),
+        ``max_at`` (``"scenario[step]"`` of the slowest problem),
         ``speedup`` (baseline median / median), ``speedup_p99``, ``max_diff`` (largest
         ``|u0 - u0_baseline|`` over all problems), ``max_diff_seq`` (the same over the whole
         input sequence), ``softened``, ``fallbacks`` (status counts); and ``baseline``,
@@ -369,6 +370,7 @@ def run(
         return np.concatenate(per_seq)
 
     times = {b: best_times(replays[b]) for b in names}
+    labels = [f"{s.scenario}[{k}]" for s in seqs for k in range(len(s))]
     u_all = {b: np.concatenate([r.u for r in replays[b][0]]) for b in names}
     status_all = {b: [s for r in replays[b][0] for s in r.status] for b in names}
     base_stats = _stats(times[BASELINE])
@@ -378,6 +380,7 @@ def run(
         diff = np.abs(u_all[b] - u_all[BASELINE])
         out[b] = {
             **st,
+            "max_at": labels[int(np.argmax(times[b]))],
             "speedup": base_stats["median_s"] / st["median_s"],
             "speedup_p99": base_stats["p99_s"] / st["p99_s"],
             "max_diff": float(np.max(diff[:, 0, :])),
@@ -518,7 +521,8 @@ def format_table(result: dict[str, Any]) -> str:
 
         lines += [
             "",
-            f"verdict ({default}): p99 {_us(d['p99_s']).strip()} us <= "
+            ("[quick: indicative only] " if result["quick"] else "")
+            + f"verdict ({default}): p99 {_us(d['p99_s']).strip()} us <= "
             f"{TARGET_P99_S * 1e6:.0f} us {ok(tg['p99_ok'])}; median speed-up "
             f"{d['speedup']:.2f}x >= {TARGET_SPEEDUP:.0f}x {ok(tg['speedup_ok'])}; max|du0| "
             f"{d['max_diff']:.1e} <= {TARGET_DIFF:.0e} {ok(tg['diff_ok'])}; fastest (median) "

@@ -126,10 +126,13 @@ def solve_problem2(
     import cvxpy as cp
 
     n, m = B.shape
+    # (34) is homogeneous in (P; Q, R): solve with weights scaled to order 1 and scale P back.
+    # Table III's inner-loop weights span 1e-10 .. 5e7, far beyond a conic solver's tolerance.
+    scale = float(np.max(np.diag(Q)))
+    Qh = np.linalg.cholesky(Q / scale).T  # Q / scale = Qh^T Qh
+    Rh = np.linalg.cholesky(R / scale).T
     Y = cp.Variable((n, n), symmetric=True)
     S = cp.Variable((m, n))
-    Qh = np.linalg.cholesky(Q).T  # Q = Qh^T Qh
-    Rh = np.linalg.cholesky(R).T
     constraints = []
     for A in A_vertices:
         AY = A @ Y + B @ S
@@ -157,7 +160,7 @@ def solve_problem2(
     P = np.linalg.inv(Yv)
     P = 0.5 * (P + P.T)
     K = np.asarray(S.value) @ P
-    return _enforce_34(P, K, Q, R, A_vertices, B), K
+    return _enforce_34(P * scale, K, Q, R, A_vertices, B), K
 
 
 def decrease_matrix(
@@ -375,12 +378,68 @@ def terminal_ingredients(
     except (OSError, ValueError, KeyError, TypeError):
         pass
     result = compute_terminal(params, v_range, increments=increments)
+    _write_cache(path, result.to_json())
+    return result
+
+
+def _write_cache(path: Path, document: dict[str, Any]) -> None:
+    """Write a cache entry atomically; a read-only cache is silently skipped."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
         with os.fdopen(fd, "w") as f:
-            json.dump(result.to_json(), f)
+            json.dump(document, f)
         os.replace(tmp, path)
     except OSError:
         pass  # a read-only home must not stop a run: the result is simply not cached
-    return result
+
+
+def pldi_vertices(tau2: float, gamma_min: float, gamma_max: float) -> list[FloatArray]:
+    """The PLDI vertices (50)-(51) of the inner-loop error system, ``A_hat(gamma)``."""
+
+    def A_hat(g: float) -> FloatArray:
+        return np.array([[1.0, tau2 * g, 0.0], [-tau2 * g, 1.0, 0.0], [0.0, 0.0, 1.0]])
+
+    return [A_hat(gamma_min), A_hat(gamma_max)]
+
+
+def compute_gamma_h(
+    Gamma_x: FloatArray, Gamma_u: FloatArray, tau2: float, gamma_range: tuple[float, float]
+) -> FloatArray:
+    """Terminal penalty Gamma_h of the inner loop: Lemma 2 in its discrete-time form.
+
+    Lemma 2 as printed is a continuous-time condition (``A Y + B Z + (A Y + B Z)^T <= ...``)
+    applied to the discrete matrices (49)-(51), whose ``A_hat`` is close to the identity: it
+    certifies a fictitious continuous system ``dx/dt = A_hat x + B_hat u``, not the sampled
+    error system, so it is meaningless here. Its discrete counterpart is the Schur form of
+    ``(A + B K)^T G (A + B K) - G <= -Gamma_x - K^T Gamma_u K`` at both PLDI vertices, which is
+    Problem 2 with (Gamma_x, Gamma_u, A_hat, B_hat = tau2 I): the same solver is used.
+    """
+    vertices = pldi_vertices(tau2, *gamma_range)
+    G, _ = solve_problem2(Gamma_x, Gamma_u, vertices, tau2 * np.eye(3))
+    return G
+
+
+def gamma_h(params: Any, vehicle: Any, *, use_cache: bool = True) -> FloatArray:
+    """Gamma_h for ``params`` (InnerLoopParams) and ``vehicle`` (yaw-rate bounds (8)), cached."""
+    gx, gu = np.diag(params.Gamma_x), np.diag(params.Gamma_u)
+    g_range = (vehicle.gamma_min, vehicle.gamma_max)
+    if not use_cache:
+        return compute_gamma_h(gx, gu, params.tau2, g_range)
+    relevant = {
+        "version": ALGORITHM_VERSION,
+        "kind": "gamma_h",
+        "Gamma_x": list(params.Gamma_x),
+        "Gamma_u": list(params.Gamma_u),
+        "tau2": params.tau2,
+        "gamma_range": list(g_range),
+    }
+    key = hashlib.sha256(json.dumps(relevant, sort_keys=True).encode()).hexdigest()[:24]
+    path = cache_dir() / f"gamma_h-{key}.json"
+    try:
+        return np.array(json.loads(path.read_text())["gamma_h"], dtype=float).reshape(3, 3)
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    G = compute_gamma_h(gx, gu, params.tau2, g_range)
+    _write_cache(path, {"gamma_h": G.tolist()})
+    return G

@@ -1,0 +1,156 @@
+"""casadi functions compiled to C and called through ctypes on numpy buffers.
+
+Calling a casadi ``Function`` from Python converts every numpy argument to a ``DM`` and every
+result back (about 40 us each with casadi 3.8, more than the evaluation itself). Here the
+function is generated to C with casadi's ``CodeGenerator``, compiled with the system's C
+compiler into a shared library (cached on disk by a hash of the function), and called through its
+C interface with preallocated numpy buffers: a few microseconds of overhead per call.
+
+Without a C compiler, or if compiling fails, :func:`fast_function` returns a wrapper around the
+interpreted casadi function with the same call signature, and logs this once.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import logging
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+_warned = False
+
+
+def _warn_once(message: str, *args: object) -> None:
+    global _warned
+    if not _warned:
+        log.warning(message, *args)
+        _warned = True
+
+
+def c_compiler() -> str | None:
+    """The C compiler to use: ``$CC``, else ``gcc``, else ``cc`` on the PATH (or None)."""
+    return os.environ.get("CC") or shutil.which("gcc") or shutil.which("cc")
+
+
+def cache_folder() -> Path:
+    """Folder of compiled functions: ``$PLATOON_COSIM_CACHE/casadi``."""
+    base = os.environ.get("PLATOON_COSIM_CACHE")
+    return (Path(base) if base else Path.home() / ".cache" / "platoon-cosim") / "casadi"
+
+
+class InterpretedFunction:
+    """A casadi Function called with numpy arrays, returning dense numpy arrays."""
+
+    compiled = False
+
+    def __init__(self, fun: Any) -> None:
+        self.fun = fun
+        self._shapes = [fun.size_out(i) for i in range(fun.n_out())]
+
+    def __call__(self, *args: FloatArray) -> list[FloatArray]:
+        """Evaluate; matrices come back with the function's output shapes."""
+        out = self.fun(*args)
+        out = out if isinstance(out, tuple | list) else [out]
+        return [
+            np.asarray(o.full(), dtype=float).reshape(s, order="F")
+            for o, s in zip(out, self._shapes, strict=True)
+        ]
+
+
+class CompiledFunction:
+    """A casadi Function compiled to C, evaluated through ctypes on preallocated buffers.
+
+    Outputs must be dense (wrap them in ``casadi.densify``); they are returned as arrays of the
+    function's output shapes, which are reused by the next call (copy them to keep them).
+    """
+
+    compiled = True
+
+    def __init__(self, fun: Any, library: Path) -> None:
+        name = fun.name()
+        self._lib = ctypes.CDLL(str(library))
+        int_t = ctypes.c_longlong  # casadi_int
+        real_p = ctypes.POINTER(ctypes.c_double)
+        work = getattr(self._lib, f"{name}_work")
+        work.argtypes = [ctypes.POINTER(int_t)] * 4
+        sz = [int_t() for _ in range(4)]
+        if work(*[ctypes.byref(s) for s in sz]) != 0:
+            raise OSError(f"{name}_work failed")
+        sz_arg, sz_res, sz_iw, sz_w = (int(s.value) for s in sz)
+        self._f = getattr(self._lib, name)
+        self._f.argtypes = [
+            ctypes.POINTER(real_p),
+            ctypes.POINTER(real_p),
+            ctypes.POINTER(int_t),
+            real_p,
+            ctypes.c_int,
+        ]
+        self._f.restype = ctypes.c_int
+        self._inputs = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
+        self._outputs = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
+        for i in range(fun.n_out()):
+            if fun.nnz_out(i) != fun.numel_out(i):
+                raise ValueError(f"output {i} of {name} is sparse: wrap it in casadi.densify")
+        self._shapes = [fun.size_out(i) for i in range(fun.n_out())]
+        self._arg = (real_p * max(sz_arg, len(self._inputs)))()
+        self._res = (real_p * max(sz_res, len(self._outputs)))()
+        for i, buf in enumerate(self._inputs):
+            self._arg[i] = buf.ctypes.data_as(real_p)
+        for i, buf in enumerate(self._outputs):
+            self._res[i] = buf.ctypes.data_as(real_p)
+        self._iw = (int_t * max(sz_iw, 1))()
+        self._w = np.zeros(max(sz_w, 1))
+        self._w_p = self._w.ctypes.data_as(real_p)
+        self._views = [
+            buf.reshape(shape, order="F")
+            for buf, shape in zip(self._outputs, self._shapes, strict=True)
+        ]
+
+    def __call__(self, *args: FloatArray) -> list[FloatArray]:
+        """Evaluate on numpy inputs (flattened column-major into the input buffers)."""
+        for buf, a in zip(self._inputs, args, strict=True):
+            buf[:] = a if a.ndim == 1 else np.ravel(a, order="F")
+        if self._f(self._arg, self._res, self._iw, self._w_p, 0) != 0:
+            raise RuntimeError("compiled casadi function failed")
+        return self._views
+
+
+def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
+    """Compile ``fun`` to C (cached) and wrap it; fall back to the interpreted function."""
+    import casadi as ca
+
+    cc = c_compiler()
+    if cc is None:
+        _warn_once("no C compiler found: the NMPC uses interpreted casadi functions (slower)")
+        return InterpretedFunction(fun)
+    folder = cache_folder()
+    digest = hashlib.sha256(fun.serialize().encode()).hexdigest()[:20]
+    library = folder / f"{fun.name()}_{digest}.so"
+    try:
+        if not library.exists():
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.TemporaryDirectory(dir=folder) as tmp:
+                gen = ca.CodeGenerator(f"{fun.name()}.c")
+                gen.add(fun)
+                c_file = gen.generate(tmp + os.sep)
+                tmp_lib = Path(tmp) / library.name
+                subprocess.run(
+                    [cc, "-O2", "-fPIC", "-shared", c_file, "-o", str(tmp_lib), "-lm"],
+                    check=True,
+                    capture_output=True,
+                )
+                os.replace(tmp_lib, library)
+        return CompiledFunction(fun, library)
+    except (OSError, subprocess.CalledProcessError, ValueError) as e:
+        _warn_once("compiling %s failed (%s): interpreted casadi functions", fun.name(), e)
+        return InterpretedFunction(fun)

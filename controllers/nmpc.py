@@ -1,0 +1,355 @@
+"""Inner loop: the nonlinear MPC of Problem 3 on the 3-DOF Magic Formula model.
+
+Per truck and per inner step (every tau2), from the measured ``xhat = [v_x, v_y, gamma]``
+and the outer loop's reference ``zeta(0..h) = [v_x^r, v_y^r, gamma^r]`` (33) on the inner grid:
+
+    minimise   sum_{t=0}^{h-1} ||xhat(t+1) - zeta(t+1)||^2_{Gamma_x} + ||u_e(t)||^2_{Gamma_u}
+               + ||xhat(h) - zeta(h)||^2_{Gamma_h}                                   (45)
+    subject to xhat(0) = xhat(k)                                                     (44a)
+               xhat(t+1) = f(xhat(t), uhat(t))   (RK4 of controllers.vehicle.dynamics) (44b)
+               xhat(t) in X_hat (8)              (softened only if infeasible)       (44c)
+               uhat(t) in U_hat (7)              (hard)                              (44d)
+
+with the generalised input (47) ``u_e(t) = d xhat/dt (xhat(t), uhat(t)) - (zeta(t+1) - zeta(t))
+/ tau2``: the mismatch between the truck's accelerations and the reference's, so that the
+error ``xhat_e = xhat - zeta`` evolves as ``xhat_e(t+1) ~ xhat_e(t) + tau2 u_e(t)``, the PLDI
+(48)-(51). The index of u_e in (45) is read as t = 0..h-1: ``u_e(h)`` would need an input beyond
+the horizon. Table III's Gamma_u has three entries because it weights this three-component u_e.
+
+The terminal set (44e) ``xhat_e(h)^T Gamma_h xhat_e(h) <= 1`` is evaluated and reported for every
+solve (``InnerResult.terminal_value``) but not imposed: with two inputs (F_x, delta_f) the three
+references cannot be tracked exactly (DESIGN.md §6), and with Gamma_h of the order of Gamma_x
+(1e5..1e7) the set is a ball of about 1e-3 in the errors, so imposing it makes Problem 3
+infeasible in most steps. Its penalty, the terminal cost of (45), is kept.
+
+Two solvers behind one interface (:class:`Nmpc`, ``solver=``):
+
+* ``"gauss-newton"`` (default): single shooting, Gauss-Newton Hessian ``2 J^T J`` of the
+  residuals, one dense QP (DAQP) per iteration over the input increments, warm-started from the
+  shifted previous solution. ``max_iterations=1`` is the real-time iteration; more iterations
+  with a backtracking line search converge to full optimality. The residuals and their Jacobian
+  are one casadi function, compiled to C when a compiler is found (else interpreted, logged once).
+* ``"ipopt"``: the reference, casadi's ``nlpsol`` with IPOPT, silent, warm-started.
+
+A solver failure or a non-finite result falls back to the shifted previous input sequence,
+counted, never raised.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from controllers import _checks
+from controllers.codegen import InterpretedFunction, fast_function
+from controllers.errors import ParameterError
+from controllers.vehicle import VehicleParams, dynamics, rk4_step
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+SOLVERS = ("gauss-newton", "ipopt")
+
+
+@dataclass(frozen=True, slots=True)
+class InnerLoopParams:
+    """Parameters of the inner loop (Table III) and of its solver."""
+
+    tau2: float = 0.05  # inner-loop sampling period [s] (Table III)
+    h: int = 5  # inner-loop horizon h~ [steps] (Table III)
+    # state error weight diag [(s/m)^2, (s/m)^2, (s/rad)^2] (42), Table III
+    Gamma_x: tuple[float, float, float] = (3.0e5, 5.0e7, 1.5e6)
+    # generalised-input (47) weight diag [(s^2/m)^2, (s^2/m)^2, (s^2/rad)^2] (42), Table III
+    Gamma_u: tuple[float, float, float] = (1.0e-10, 1.0e-2, 1.1e-6)
+    n_substeps: int = 2  # RK4 sub-steps per tau2 in the prediction (>= 2 for m = 1800 kg)
+    solver: str = "gauss-newton"  # "gauss-newton" (fast path) or "ipopt" (reference)
+    max_iterations: int = 1  # Gauss-Newton iterations per step: 1 = real-time iteration
+    tolerance: float = 1e-8  # step size [scaled units] at which Gauss-Newton has converged
+
+    def __post_init__(self) -> None:
+        _checks.positive("tau2", self.tau2)
+        _checks.positive_int("h", self.h)
+        for name in ("Gamma_x", "Gamma_u"):
+            _checks.vector(name, getattr(self, name), 3)
+        for j in range(3):
+            _checks.positive(f"Gamma_x[{j}]", self.Gamma_x[j])
+            _checks.positive(f"Gamma_u[{j}]", self.Gamma_u[j])
+        _checks.positive_int("n_substeps", self.n_substeps)
+        if self.solver not in SOLVERS:
+            raise ParameterError("solver", f"expected one of {SOLVERS}, got {self.solver!r}")
+        _checks.positive_int("max_iterations", self.max_iterations)
+        _checks.positive("tolerance", self.tolerance)
+
+
+class InnerStatus(enum.Enum):
+    """How an inner-loop input was obtained."""
+
+    OPTIMAL = "optimal"  # converged (or the real-time iteration's QP solved)
+    STATE_SOFTENED = "state-softened"  # the state bounds (8) had to be dropped to solve
+    FALLBACK = "fallback"  # solver failure or non-finite result: shifted previous sequence
+
+
+@dataclass(frozen=True)
+class InnerResult:
+    """Result of one inner-loop solve."""
+
+    u: FloatArray  # input sequence [F_x [N], delta_f [rad]], shape (h, 2)
+    x: FloatArray  # predicted states xhat(0..h), shape (h + 1, 3)
+    status: InnerStatus
+    solve_time_s: float  # wall time [s]
+    iterations: int
+    cost: float  # value of (45) for the returned sequence
+    state_violation: float  # largest excess of the predicted states over (8) [SI units]
+    terminal_value: float  # xhat_e(h)^T Gamma_h xhat_e(h); (44e) holds if <= 1
+
+    @property
+    def u0(self) -> FloatArray:
+        """The input applied now, ``uhat(0|k)``."""
+        return self.u[0]
+
+    @property
+    def terminal_ok(self) -> bool:
+        """Whether the terminal condition (44e) holds for the returned sequence."""
+        return self.terminal_value <= 1.0
+
+
+class Nmpc:
+    """Problem 3 for one truck.
+
+    Parameters
+    ----------
+    vehicle
+        The truck (the same :class:`~controllers.vehicle.VehicleParams` as its plant).
+    params
+        Inner-loop parameters.
+    gamma_h
+        Terminal penalty matrix Gamma_h (3x3), from :func:`controllers.terminal.gamma_h`.
+    compiled
+        Compile the Gauss-Newton functions to C (when a compiler exists).
+    """
+
+    def __init__(
+        self,
+        vehicle: VehicleParams,
+        params: InnerLoopParams,
+        gamma_h: ArrayLike,
+        *,
+        compiled: bool = True,
+    ) -> None:
+        import casadi as ca
+
+        self.vehicle, self.params = vehicle, params
+        self.name = params.solver
+        self.gamma_h = np.asarray(gamma_h, dtype=float)
+        if self.gamma_h.shape != (3, 3) or not np.all(np.isfinite(self.gamma_h)):
+            raise ParameterError("gamma_h", "expected a finite 3x3 matrix")
+        self.fallbacks = 0
+        h = params.h
+        # Decision variables are scaled: [F_x / m (an acceleration), delta_f].
+        self._scale = np.array([vehicle.m, 1.0])
+        self._u_min = np.array([vehicle.F_x_min, vehicle.delta_f_min]) / self._scale
+        self._u_max = np.array([vehicle.F_x_max, vehicle.delta_f_max]) / self._scale
+        self._x_min = np.array([vehicle.v_x_min, vehicle.v_y_min, vehicle.gamma_min])
+        self._x_max = np.array([vehicle.v_x_max, vehicle.v_y_max, vehicle.gamma_max])
+        self._U_lo, self._U_hi = np.tile(self._u_min, h), np.tile(self._u_max, h)
+        self._X_lo, self._X_hi = np.tile(self._x_min, h), np.tile(self._x_max, h)
+        self._reg = 1e-9 * np.eye(2 * h)  # keeps the Gauss-Newton Hessian positive definite
+        self._no_rows = np.zeros((0, 2 * h))
+        # The cost is divided by the largest weight: same minimiser, numbers of order 1.
+        self._cost_scale = float(max(max(params.Gamma_x), np.max(np.abs(self.gamma_h))))
+        x0 = ca.SX.sym("x0", 3)
+        Us = ca.SX.sym("U", 2 * h)
+        Z = ca.SX.sym("Z", 3 * (h + 1))
+        res, X = self._residuals(x0, Us, Z)
+        residuals = ca.Function("nmpc_residuals", [x0, Us, Z], [res, X])
+        gn = ca.Function(
+            "nmpc_gn",
+            [x0, Us, Z],
+            [res, ca.densify(ca.jacobian(res, Us)), X, ca.densify(ca.jacobian(X, Us))],
+        )
+        wrap = fast_function if compiled else InterpretedFunction
+        self._gn = wrap(gn)
+        self._residual_fun = wrap(residuals)
+        self._U: FloatArray | None = None  # previous solution (scaled)
+        self._ipopt: Any = None
+        self._ipopt_lam: tuple[Any, Any] | None = None
+
+    # -- model and cost ----------------------------------------------------------------------
+    def _residuals(self, x0: Any, Us: Any, Z: Any) -> tuple[Any, Any]:
+        """Residual vector r with ||r||^2 = (45) / cost_scale, and the predicted states."""
+        import casadi as ca
+
+        p, veh, h = self.params, self.vehicle, self.params.h
+        sx = np.sqrt(np.asarray(p.Gamma_x) / self._cost_scale)
+        su = np.sqrt(np.asarray(p.Gamma_u) / self._cost_scale)
+        Lh = np.linalg.cholesky(self.gamma_h / self._cost_scale + 1e-300 * np.eye(3)).T
+
+        def f(x: Any, u: Any) -> Any:
+            return dynamics(x, u, veh)
+
+        x = x0
+        xs, r = [x0], []
+        for t in range(h):
+            u = ca.vertcat(Us[2 * t] * self._scale[0], Us[2 * t + 1])
+            z_now, z_next = Z[3 * t : 3 * t + 3], Z[3 * t + 3 : 3 * t + 6]
+            u_e = f(x, u) - (z_next - z_now) / p.tau2  # (47)
+            x = rk4_step(f, x, u, p.tau2, p.n_substeps)  # (44b)
+            xs.append(x)
+            r.append(sx * (x - z_next))  # ||xhat_e(t+1)||_{Gamma_x}
+            r.append(su * u_e)  # ||u_e(t)||_{Gamma_u}
+        r.append(ca.mtimes(Lh, x - Z[3 * h : 3 * h + 3]))  # ||xhat_e(h)||_{Gamma_h}
+        return ca.vertcat(*r), ca.vertcat(*xs[1:])
+
+    def _evaluate(
+        self, x0: FloatArray, U: FloatArray, Z: FloatArray
+    ) -> tuple[FloatArray, FloatArray]:
+        r, X = self._residual_fun(x0, U, Z)
+        return r.ravel().copy(), X.ravel().copy()
+
+    def reset(self) -> None:
+        """Forget the warm start."""
+        self._U = None
+        self._ipopt_lam = None
+
+    def _initial_guess(self) -> FloatArray:
+        h = self.params.h
+        if self._U is None:
+            return np.zeros(2 * h)
+        return np.concatenate([self._U[2:], self._U[-2:]])  # shift by one step
+
+    # -- solve -------------------------------------------------------------------------------
+    def solve(self, xhat0: ArrayLike, zeta: ArrayLike) -> InnerResult:
+        """Solve Problem 3 at one inner step; never raises on solver failure.
+
+        Parameters
+        ----------
+        xhat0
+            Measured ``[v_x, v_y, gamma]`` (44a).
+        zeta
+            Reference ``zeta(0..h)``, shape (h + 1, 3), on the inner grid (33).
+
+        Returns
+        -------
+        InnerResult
+        """
+        t0 = time.perf_counter()
+        h = self.params.h
+        x0 = np.asarray(xhat0, dtype=float).ravel()
+        Z = np.asarray(zeta, dtype=float).reshape(-1)
+        if Z.size != 3 * (h + 1):
+            raise ParameterError("zeta", f"expected shape ({h + 1}, 3), got {np.shape(zeta)}")
+        guess = self._initial_guess()
+        try:
+            if self.params.solver == "ipopt":
+                U, iterations, status = self._solve_ipopt(x0, guess, Z)
+            else:
+                U, iterations, status = self._solve_gauss_newton(x0, guess, Z)
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:  # casadi raises these
+            log.debug("inner solver failed: %s", e)
+            U, iterations, status = None, 0, InnerStatus.FALLBACK
+        if U is None or not np.isfinite(U).all():
+            U = np.clip(guess, self._U_lo, self._U_hi)
+            status = InnerStatus.FALLBACK
+            self.fallbacks += 1
+        self._U = U
+        r, X = self._evaluate(x0, U, Z)
+        xs = np.vstack([x0, X.reshape(h, 3)])
+        excess = float(np.max(np.maximum(xs[1:] - self._x_max, self._x_min - xs[1:])))
+        e_h = xs[-1] - Z[-3:]
+        return InnerResult(
+            u=U.reshape(h, 2) * self._scale,
+            x=xs,
+            status=status,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iterations,
+            cost=float(r @ r) * self._cost_scale,
+            state_violation=max(excess, 0.0),
+            terminal_value=float(e_h @ self.gamma_h @ e_h),
+        )
+
+    def _solve_gauss_newton(
+        self, x0: FloatArray, U: FloatArray, Z: FloatArray
+    ) -> tuple[FloatArray | None, int, InnerStatus]:
+        import daqp
+
+        lb_u, ub_u, x_lo, x_hi = self._U_lo, self._U_hi, self._X_lo, self._X_hi
+        U = np.clip(U, lb_u, ub_u)
+        status = InnerStatus.OPTIMAL
+        cost = None
+        for iteration in range(1, self.params.max_iterations + 1):
+            r_, J, X_, JX = self._gn(x0, U, Z)
+            r, X = r_.ravel(), X_.ravel()
+            H = 2.0 * J.T.dot(J) + self._reg
+            g = 2.0 * J.T.dot(r)
+            upper = np.concatenate([ub_u - U, x_hi - X])
+            lower = np.concatenate([lb_u - U, x_lo - X])
+            d, _, flag, _ = daqp.solve(H, g, JX, upper, lower)
+            if flag < 1:  # state bounds (8) infeasible from here: solve without them
+                d, _, flag, _ = daqp.solve(H, g, self._no_rows, ub_u - U, lb_u - U)
+                status = InnerStatus.STATE_SOFTENED
+                if flag < 1:
+                    return None, iteration, InnerStatus.FALLBACK
+            d = np.asarray(d, dtype=float)
+            if self.params.max_iterations == 1:
+                return U + d, 1, status  # real-time iteration: one full step
+            # Backtracking on the cost (Gauss-Newton is a descent direction).
+            cost = float(r @ r) if cost is None else cost
+            step = 1.0
+            while step > 1e-4:
+                trial = U + step * d
+                r_t, _ = self._evaluate(x0, trial, Z)
+                c_t = float(r_t @ r_t)
+                if c_t <= cost + 1e-4 * step * float(g @ d):
+                    break
+                step *= 0.5
+            U, cost = trial, c_t
+            if step * float(np.max(np.abs(d))) < self.params.tolerance:
+                return U, iteration, status
+        return U, self.params.max_iterations, status
+
+    def _solve_ipopt(
+        self, x0: FloatArray, U: FloatArray, Z: FloatArray
+    ) -> tuple[FloatArray | None, int, InnerStatus]:
+        import casadi as ca
+
+        h = self.params.h
+        if self._ipopt is None:
+            Us = ca.SX.sym("U", 2 * h)
+            P = ca.SX.sym("P", 3 + 3 * (h + 1))
+            res, X = self._residuals(P[:3], Us, P[3:])
+            nlp = {"x": Us, "p": P, "f": ca.dot(res, res), "g": X}
+            opts: dict[str, Any] = {
+                "ipopt.print_level": 0,
+                "print_time": False,
+                "ipopt.sb": "yes",
+                "ipopt.tol": 1e-10,
+                "ipopt.acceptable_tol": 1e-8,
+                "ipopt.max_iter": 200,
+                "ipopt.warm_start_init_point": "yes",
+                "ipopt.mu_init": 1e-4,
+            }
+            self._ipopt = ca.nlpsol("nmpc_ipopt", "ipopt", nlp, opts)
+        args: dict[str, Any] = {
+            "x0": U,
+            "p": np.concatenate([x0, Z]),
+            "lbx": self._U_lo,
+            "ubx": self._U_hi,
+            "lbg": self._X_lo,
+            "ubg": self._X_hi,
+        }
+        if self._ipopt_lam is not None:
+            args["lam_x0"], args["lam_g0"] = self._ipopt_lam
+        sol = self._ipopt(**args)
+        stats = self._ipopt.stats()
+        ok = bool(stats.get("success", False))
+        iterations = int(stats.get("iter_count", 0))
+        if not ok:
+            return None, iterations, InnerStatus.FALLBACK
+        self._ipopt_lam = (sol["lam_x"], sol["lam_g"])
+        return np.asarray(sol["x"], dtype=float).ravel(), iterations, InnerStatus.OPTIMAL
