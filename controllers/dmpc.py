@@ -542,8 +542,12 @@ class Dmpc:
 def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArray:
     """Linear interpolation of ``u*(t|k)`` (32) onto the inner loop's grid, as used by (33).
 
-    Knot ``t`` of the sequence sits at time ``t tau1``; the result holds the values at
-    ``j tau2`` for ``j = 0 .. (n - 1) tau1 / tau2`` (the last knot is reached exactly).
+    The LPV model (17) holds ``u(t|k)`` constant over ``[t tau1, (t + 1) tau1)``. The knot of
+    ``u(t|k)`` is therefore put at the centre ``(t + 1/2) tau1`` of that interval, so that the
+    interpolated reference has (nearly) the average over each interval that the outer model
+    assumed; before the first centre the first value is held, after the last centre the last.
+    Knots at the interval *starts* shift the realised input by half a period: with them (and with
+    a zero-order hold) the pair of loops lost the lateral motion here (see the README).
 
     Parameters
     ----------
@@ -555,7 +559,7 @@ def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArra
     Returns
     -------
     ndarray
-        Shape ``((n - 1) r + 1, 3)`` with ``r = tau1 / tau2``.
+        Shape ``(n r, 3)`` with ``r = tau1 / tau2``: the values at ``j tau2``, ``j = 0 .. n r - 1``.
     """
     ratio = tau1 / tau2
     r = round(ratio)
@@ -565,8 +569,8 @@ def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArra
         raise ParameterError("tau1", f"tau1/tau2 must be a whole number, got {tau1}/{tau2}")
     u_seq = np.asarray(u_seq, dtype=float)
     n = u_seq.shape[0]
-    t_knots = np.arange(n) * tau1
-    t_fine = np.arange((n - 1) * r + 1) * tau2
+    t_knots = (np.arange(n) + 0.5) * tau1
+    t_fine = np.arange(n * r) * tau2
     return np.column_stack([np.interp(t_fine, t_knots, u_seq[:, j]) for j in range(3)])
 
 

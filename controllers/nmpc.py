@@ -63,8 +63,10 @@ class InnerLoopParams:
 
     tau2: float = 0.05  # inner-loop sampling period [s] (Table III)
     h: int = 5  # inner-loop horizon h~ [steps] (Table III)
-    # state error weight diag [(s/m)^2, (s/m)^2, (s/rad)^2] (42), Table III
-    Gamma_x: tuple[float, float, float] = (3.0e5, 5.0e7, 1.5e6)
+    # state error weight diag [(s/m)^2, (s/m)^2, (s/rad)^2] (42). Table III has
+    # (3e5, 5e7, 1.5e6); with it v_y is tracked and the heading lost, and the pair of loops
+    # diverges (tests/test_hierarchical.py). Yaw rate is weighted above v_y here (README).
+    Gamma_x: tuple[float, float, float] = (3.0e5, 1.0e5, 1.0e7)
     # generalised-input (47) weight diag [(s^2/m)^2, (s^2/m)^2, (s^2/rad)^2] (42), Table III
     Gamma_u: tuple[float, float, float] = (1.0e-10, 1.0e-2, 1.1e-6)
     n_substeps: int = 2  # RK4 sub-steps per tau2 in the prediction (>= 2 for m = 1800 kg)

@@ -1,0 +1,134 @@
+"""The two loops of one truck together (Algorithm 1, steps 3-7), free of any SUMO notion.
+
+Every ``tau1`` the outer DMPC (or a baseline) solves Problem 1 from the truck's error state and
+gives the input sequence ``u*(0..h-1|k)`` (32); it is interpolated linearly onto the inner grid
+(``controllers.dmpc.interpolate_inputs``). Every ``tau2`` the reference (33)
+
+    zeta(t) = [v_x,pred - u1*(t), u2*(t), gamma_des - u3*(t)]
+
+is formed over the inner horizon and the NMPC (Problem 3) gives ``[F_x, delta_f]``. (33) is
+evaluated at each inner step with the predecessor's speed and the desired yaw rate *measured at
+that step*, not frozen at the outer instant: between two outer steps the predecessor keeps
+changing speed, and the outer loop's input is a speed *difference* (16).
+
+The previous outer input ``u(k-1)`` (29b) is kept across everything (a new predecessor, a new
+centreline, a phase switch), so the increment bounds hold across switches (bumpless transfer).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from controllers.dmpc import OuterController, OuterResult, interpolate_inputs
+from controllers.errors import ParameterError
+from controllers.kinematics import kinematic_input
+from controllers.nmpc import InnerResult, Nmpc
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class TruckMeasurement:
+    """What one truck measures and receives at an inner step (plain numbers only)."""
+
+    x: tuple[float, float, float]  # outer error state [e_x [m], e_y [m], e_psi [rad]]
+    xhat: tuple[float, float, float]  # [v_x [m/s], v_y [m/s], gamma [rad/s]]
+    v_x_pred: float  # speed of the desired predecessor [m/s]
+    gamma_des: float = 0.0  # desired yaw rate v_x / R of (13b) [rad/s]
+    # state set X_i(k) of the outer loop (Algorithm 1, step 4); None = the default centreline
+    x_min: tuple[float, float, float] | None = None
+    x_max: tuple[float, float, float] | None = None
+
+
+@dataclass(frozen=True)
+class TruckCommand:
+    """What the truck's controller outputs at an inner step."""
+
+    F_x: float  # longitudinal force [N]
+    delta_f: float  # front steer angle [rad]
+    zeta: FloatArray  # reference used by the inner loop, shape (h~ + 1, 3)
+    inner: InnerResult
+    outer: OuterResult | None  # the outer result if the outer loop ran at this step
+
+
+class TruckController:
+    """Outer loop every ``tau1``, inner loop every ``tau2`` (Algorithm 1) for one truck.
+
+    Parameters
+    ----------
+    outer
+        The outer-loop controller (the DMPC, or a baseline).
+    inner
+        The inner-loop NMPC.
+    tau1, tau2
+        Outer and inner sampling periods [s]; ``tau1 / tau2`` must be a whole number.
+    """
+
+    def __init__(self, outer: OuterController, inner: Nmpc, tau1: float, tau2: float) -> None:
+        ratio = tau1 / tau2
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9:
+            raise ParameterError("tau1", f"tau1 / tau2 must be a whole number, got {tau1} / {tau2}")
+        self.outer, self.inner = outer, inner
+        self.tau1, self.tau2 = tau1, tau2
+        self.ratio = round(ratio)
+        self._step = 0
+        self._u_fine: FloatArray | None = None  # u*(t|k) on the inner grid
+        self._offset = 0  # inner steps since the last outer solve
+        self.u_prev: FloatArray | None = None  # u(k-1) of (29b)
+
+    def reset(self) -> None:
+        """Forget everything, including ``u(k-1)`` (a new truck, not a phase switch)."""
+        self.outer.reset()
+        self.inner.reset()
+        self._step = 0
+        self._u_fine = None
+        self._offset = 0
+        self.u_prev = None
+
+    def step(self, m: TruckMeasurement) -> TruckCommand:
+        """One inner step; runs the outer loop first when ``t`` is an outer instant."""
+        outer_result = None
+        if self._step % self.ratio == 0 or self._u_fine is None:
+            x = np.asarray(m.x, dtype=float)
+            v_x = float(m.xhat[0])
+            if self.u_prev is None:  # start bumplessly from the input the state realises (16)
+                self.u_prev = kinematic_input(m.v_x_pred, v_x, m.xhat[1], m.gamma_des, m.xhat[2])
+            bounds = None
+            if m.x_min is not None and m.x_max is not None:
+                bounds = (np.asarray(m.x_min, dtype=float), np.asarray(m.x_max, dtype=float))
+            outer_result = self.outer.solve(x, v_x, self.u_prev, bounds)
+            self.u_prev = outer_result.u0.copy()
+            self._u_fine = interpolate_inputs(outer_result.u, self.tau1, self.tau2)
+            self._offset = 0
+        zeta = self.reference(m.v_x_pred, m.gamma_des)
+        inner_result = self.inner.solve(m.xhat, zeta)
+        self._step += 1
+        self._offset += 1
+        return TruckCommand(
+            F_x=float(inner_result.u0[0]),
+            delta_f=float(inner_result.u0[1]),
+            zeta=zeta,
+            inner=inner_result,
+            outer=outer_result,
+        )
+
+    def reference(self, v_x_pred: float, gamma_des: float) -> FloatArray:
+        """Reference (33) over the inner horizon from the current point of ``u*`` on."""
+        assert self._u_fine is not None  # set by the first outer solve
+        n = self.inner.params.h + 1
+        idx = np.minimum(np.arange(self._offset, self._offset + n), len(self._u_fine) - 1)
+        u = self._u_fine[idx]
+        zeta = np.empty((n, 3))
+        zeta[:, 0] = v_x_pred - u[:, 0]
+        zeta[:, 1] = u[:, 1]
+        zeta[:, 2] = gamma_des - u[:, 2]
+        return zeta
+
+
+def measured(values: ArrayLike) -> tuple[float, float, float]:
+    """A 3-vector as a tuple of floats (for :class:`TruckMeasurement`)."""
+    a = np.asarray(values, dtype=float).ravel()
+    return (float(a[0]), float(a[1]), float(a[2]))
