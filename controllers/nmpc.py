@@ -93,6 +93,7 @@ class InnerStatus(enum.Enum):
     """How an inner-loop input was obtained."""
 
     OPTIMAL = "optimal"  # converged (or the real-time iteration's QP solved)
+    ITERATION_LIMIT = "iteration-limit"  # Gauss-Newton stopped at max_iterations (> 1)
     STATE_SOFTENED = "state-softened"  # the state bounds (8) had to be dropped to solve
     FALLBACK = "fallback"  # solver failure or non-finite result: shifted previous sequence
 
@@ -313,6 +314,8 @@ class Nmpc:
             U, cost = trial, c_t
             if step * float(np.max(np.abs(d))) < self.params.tolerance:
                 return U, iteration, status
+        if status is InnerStatus.OPTIMAL:
+            status = InnerStatus.ITERATION_LIMIT
         return U, self.params.max_iterations, status
 
     def _solve_ipopt(

@@ -130,7 +130,10 @@ def solve_problem2(
     # Table III's inner-loop weights span 1e-10 .. 5e7, far beyond a conic solver's tolerance.
     scale = float(np.max(np.diag(Q)))
     Qh = np.linalg.cholesky(Q / scale).T  # Q / scale = Qh^T Qh
-    Rh = np.linalg.cholesky(R / scale).T
+    # An R far below Q (Gamma_u of Table III is 1e-17 of Gamma_x) makes the conic problem
+    # ill-conditioned; raising it to 1e-8 keeps (34) valid for the true R (K^T R K only grows)
+    # and the result is checked against the true R by _enforce_34.
+    Rh = np.linalg.cholesky(R / scale + 1e-8 * np.eye(m)).T
     Y = cp.Variable((n, n), symmetric=True)
     S = cp.Variable((m, n))
     constraints = []

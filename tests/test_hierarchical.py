@@ -1,0 +1,87 @@
+"""The two loops together on the plant (no SUMO): spacing, lateral errors, increments."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from controllers.dmpc import OuterStatus, interpolate_inputs
+from controllers.kinematics import Spacing, SpacingPolicy
+from controllers.nmpc import InnerLoopParams, InnerStatus
+from controllers.platoon import PlatoonConfig, SpeedProfile, simulate_platoon
+from controllers.vehicle import VehicleParams
+
+#: The leader of the issue: 20 -> 25 -> 18 m/s, 1 m/s^2 at most.
+PROFILE = SpeedProfile(
+    t=(0.0, 10.0, 15.0, 40.0, 47.0, 80.0), v=(20.0, 20.0, 25.0, 25.0, 18.0, 18.0)
+)
+
+
+def test_profile_is_bounded_in_acceleration():
+    assert PROFILE.max_acceleration() == pytest.approx(1.0)
+
+
+@pytest.fixture(
+    scope="module", params=[VehicleParams(), VehicleParams.heavy_truck()], ids=["1.8t", "18t"]
+)
+def run(request):
+    cfg = PlatoonConfig(
+        n_followers=3, vehicle=request.param, leader=PROFILE, initial_offset=(2.0, 0.3, 0.0)
+    )
+    return cfg, simulate_platoon(cfg, 80.0)
+
+
+def test_spacing_errors_below_half_a_metre_after_settling(run):
+    cfg, r = run
+    settled = (r.t > 20.0) & (r.t < 40.0) | (r.t > 60.0)
+    assert np.abs(r.error[settled, :, 0]).max() < 0.5
+    assert np.abs(r.error[r.t > 60.0, :, 0]).max() < 1e-2
+    assert np.abs(r.error[r.t > 20.0, :, 1]).max() < cfg.outer.e_y_s  # lateral, (20)
+    np.testing.assert_allclose(r.state[-1, :, 3], 18.0, atol=1e-3)  # consensus in speed
+
+
+def test_increment_bounds_never_violated(run):
+    cfg, r = run
+    assert r.increment_excess(cfg.outer) <= 1e-7
+    assert all(s is OuterStatus.OPTIMAL for row in r.outer_status for s in row)
+    assert all(s is InnerStatus.OPTIMAL for row in r.inner_status for s in row)
+
+
+def test_no_collision_and_order_kept(run):
+    _, r = run
+    x = r.state[:, :, 0]
+    assert np.all(np.diff(x, axis=1) < -10.0)  # (19), with room to spare
+
+
+def test_constant_time_headway():
+    cfg = PlatoonConfig(
+        n_followers=2,
+        leader=PROFILE,
+        spacing=Spacing(SpacingPolicy.CONSTANT_TIME_HEADWAY, 10.0, 0.8),
+    )
+    r = simulate_platoon(cfg, 80.0)
+    assert np.abs(r.error[r.t > 60.0, :, 0]).max() < 0.05
+    assert r.increment_excess(cfg.outer) <= 1e-7
+
+
+def test_table_iii_gamma_x_loses_the_heading():
+    """Why the default Gamma_x differs from Table III (README): with (3e5, 5e7, 1.5e6) the inner
+    loop tracks v_y and gives up the yaw rate, and the pair of loops loses the lateral motion."""
+    inner = dataclasses.replace(InnerLoopParams(), Gamma_x=(3.0e5, 5.0e7, 1.5e6))
+    cfg = PlatoonConfig(n_followers=1, inner=inner, initial_offset=(0.0, 0.3, 0.0))
+    try:
+        r = simulate_platoon(cfg, 20.0)
+        lost = np.abs(r.error[:, 0, 1]).max() > 1.0
+    except ValueError:  # the truck spun round (v_x <= 0)
+        lost = True
+    assert lost
+
+
+def test_start_interpolation_would_shift_the_input():
+    """The centred knots give each outer interval the average input that (17) assumed."""
+    u = np.array([[1.0, 0.0, 0.2], [-1.0, 0.0, -0.2], [0.5, 0.0, 0.1]])
+    fine = interpolate_inputs(u, 0.5, 0.05)
+    means = fine.reshape(3, 10, 3).mean(axis=1)
+    assert np.abs(means[0] - u[0]).max() < 0.35 * np.abs(u[1] - u[0]).max()
