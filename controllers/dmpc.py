@@ -179,16 +179,17 @@ class _QpTemplate:
         self._u_prev_rows = (
             None if u_prev_rows is None else slice(n + u_prev_rows.start, n + u_prev_rows.stop)
         )
-        self._bounds_id: tuple[int, int] | None = None
+        self._bounds_of: tuple[FloatArray, FloatArray] | None = None
         self._lo_b, self._hi_b = lo_c, hi_c
 
     def _with_state_bounds(self, x_min_t: FloatArray, x_max_t: FloatArray) -> None:
-        key = (id(x_min_t), id(x_max_t))
-        if key != self._bounds_id:
+        # Identity of the arrays themselves (kept alive here), not of ids that may be reused.
+        held = self._bounds_of
+        if held is None or held[0] is not x_min_t or held[1] is not x_max_t:
             self._lo_b, self._hi_b = self._lo_c.copy(), self._hi_c.copy()
             self._hi_b[self._x_max_rows] += x_max_t
             self._lo_b[self._x_min_rows] += x_min_t
-            self._bounds_id = key
+            self._bounds_of = (x_min_t, x_max_t)
 
     def data(
         self, x0: FloatArray, v: float, u_prev: FloatArray, x_min_t: FloatArray, x_max_t: FloatArray

@@ -49,7 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 from controllers import _checks
 from controllers.codegen import InterpretedFunction, fast_function
 from controllers.errors import ParameterError
-from controllers.vehicle import VehicleParams, dynamics, rk4_step
+from controllers.vehicle import VehicleParams, dynamics, peak_slip_angle, rk4_step, slip_angles
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -72,6 +72,10 @@ class InnerLoopParams:
     n_substeps: int = 2  # RK4 sub-steps per tau2 in the prediction (>= 2 for m = 1800 kg)
     solver: str = "gauss-newton"  # "gauss-newton" (fast path) or "ipopt" (reference)
     max_iterations: int = 1  # Gauss-Newton iterations per step: 1 = real-time iteration
+    # bound on |alpha_f|, |alpha_r| (5) as a fraction of the Magic Formula's peak slip angle
+    # (beyond the paper): keeps the tyres on the rising side of their curve, where a local
+    # solver's linearisation holds; without it a lane change could steer into saturation.
+    slip_limit: float = 1.0
     tolerance: float = 1e-8  # step size [scaled units] at which Gauss-Newton has converged
 
     def __post_init__(self) -> None:
@@ -86,6 +90,7 @@ class InnerLoopParams:
         if self.solver not in SOLVERS:
             raise ParameterError("solver", f"expected one of {SOLVERS}, got {self.solver!r}")
         _checks.positive_int("max_iterations", self.max_iterations)
+        _checks.positive("slip_limit", self.slip_limit)
         _checks.positive("tolerance", self.tolerance)
 
 
@@ -161,7 +166,18 @@ class Nmpc:
         self._x_min = np.array([vehicle.v_x_min, vehicle.v_y_min, vehicle.gamma_min])
         self._x_max = np.array([vehicle.v_x_max, vehicle.v_y_max, vehicle.gamma_max])
         self._U_lo, self._U_hi = np.tile(self._u_min, h), np.tile(self._u_max, h)
-        self._X_lo, self._X_hi = np.tile(self._x_min, h), np.tile(self._x_max, h)
+        alpha = params.slip_limit * np.array(
+            [
+                peak_slip_angle(vehicle.B_f, vehicle.C_f, vehicle.D_f, vehicle.E_f),
+                peak_slip_angle(vehicle.B_r, vehicle.C_r, vehicle.D_r, vehicle.E_r),
+            ]
+        )
+        # Constrained outputs: the predicted states xhat(1..h) (8), then the slip angles
+        # [alpha_f, alpha_r](0..h-1) (5).
+        self._X_lo = np.concatenate([np.tile(self._x_min, h), -np.tile(alpha, h)])
+        self._X_hi = np.concatenate([np.tile(self._x_max, h), np.tile(alpha, h)])
+        # alpha_r(0) depends on the measured state only: not a constraint on the inputs.
+        self._X_lo[3 * h + 1], self._X_hi[3 * h + 1] = -1e30, 1e30
         self._reg = 1e-9 * np.eye(2 * h)  # keeps the Gauss-Newton Hessian positive definite
         self._no_rows = np.zeros((0, 2 * h))
         # The cost is divided by the largest weight: same minimiser, numbers of order 1.
@@ -169,12 +185,13 @@ class Nmpc:
         x0 = ca.SX.sym("x0", 3)
         Us = ca.SX.sym("U", 2 * h)
         Z = ca.SX.sym("Z", 3 * (h + 1))
-        res, X = self._residuals(x0, Us, Z)
-        residuals = ca.Function("nmpc_residuals", [x0, Us, Z], [res, X])
+        res, X, slips = self._residuals(x0, Us, Z)
+        G = ca.vertcat(X, slips)
+        residuals = ca.Function("nmpc_residuals", [x0, Us, Z], [res, G])
         gn = ca.Function(
             "nmpc_gn",
             [x0, Us, Z],
-            [res, ca.densify(ca.jacobian(res, Us)), X, ca.densify(ca.jacobian(X, Us))],
+            [res, ca.densify(ca.jacobian(res, Us)), G, ca.densify(ca.jacobian(G, Us))],
         )
         wrap = fast_function if compiled else InterpretedFunction
         self._gn = wrap(gn)
@@ -184,8 +201,8 @@ class Nmpc:
         self._ipopt_lam: tuple[Any, Any] | None = None
 
     # -- model and cost ----------------------------------------------------------------------
-    def _residuals(self, x0: Any, Us: Any, Z: Any) -> tuple[Any, Any]:
-        """Residual vector r with ||r||^2 = (45) / cost_scale, and the predicted states."""
+    def _residuals(self, x0: Any, Us: Any, Z: Any) -> tuple[Any, Any, Any]:
+        """Residuals r with ||r||^2 = (45) / cost_scale, predicted states and slip angles."""
         import casadi as ca
 
         p, veh, h = self.params, self.vehicle, self.params.h
@@ -197,9 +214,10 @@ class Nmpc:
             return dynamics(x, u, veh)
 
         x = x0
-        xs, r = [x0], []
+        xs, r, slips = [x0], [], []
         for t in range(h):
             u = ca.vertcat(Us[2 * t] * self._scale[0], Us[2 * t + 1])
+            slips.extend(slip_angles(x[0], x[1], x[2], u[1], veh))  # (5)
             z_now, z_next = Z[3 * t : 3 * t + 3], Z[3 * t + 3 : 3 * t + 6]
             u_e = f(x, u) - (z_next - z_now) / p.tau2  # (47)
             x = rk4_step(f, x, u, p.tau2, p.n_substeps)  # (44b)
@@ -207,7 +225,7 @@ class Nmpc:
             r.append(sx * (x - z_next))  # ||xhat_e(t+1)||_{Gamma_x}
             r.append(su * u_e)  # ||u_e(t)||_{Gamma_u}
         r.append(ca.mtimes(Lh, x - Z[3 * h : 3 * h + 3]))  # ||xhat_e(h)||_{Gamma_h}
-        return ca.vertcat(*r), ca.vertcat(*xs[1:])
+        return ca.vertcat(*r), ca.vertcat(*xs[1:]), ca.vertcat(*slips)
 
     def _evaluate(
         self, x0: FloatArray, U: FloatArray, Z: FloatArray
@@ -262,7 +280,7 @@ class Nmpc:
             self.fallbacks += 1
         self._U = U
         r, X = self._evaluate(x0, U, Z)
-        xs = np.vstack([x0, X.reshape(h, 3)])
+        xs = np.vstack([x0, X[: 3 * h].reshape(h, 3)])
         excess = float(np.max(np.maximum(xs[1:] - self._x_max, self._x_min - xs[1:])))
         e_h = xs[-1] - Z[-3:]
         return InnerResult(
@@ -327,8 +345,8 @@ class Nmpc:
         if self._ipopt is None:
             Us = ca.SX.sym("U", 2 * h)
             P = ca.SX.sym("P", 3 + 3 * (h + 1))
-            res, X = self._residuals(P[:3], Us, P[3:])
-            nlp = {"x": Us, "p": P, "f": ca.dot(res, res), "g": X}
+            res, X, slips = self._residuals(P[:3], Us, P[3:])
+            nlp = {"x": Us, "p": P, "f": ca.dot(res, res), "g": ca.vertcat(X, slips)}
             opts: dict[str, Any] = {
                 "ipopt.print_level": 0,
                 "print_time": False,

@@ -1,32 +1,33 @@
 """A small platoon simulator on the plant model alone (no SUMO), to exercise the controllers.
 
-A leader follows a speed profile on a straight road along the x axis, its lane's centreline at
-``y = 0``; N followers, each driven by a :class:`~controllers.hierarchical.TruckController`
-(outer DMPC + inner NMPC), are integrated with the 3-DOF plant
-(:func:`controllers.vehicle.plant_step`). Predecessor-following: follower ``i`` measures the
-position and speed of follower ``i - 1`` (the leader for ``i = 1``). All trucks measure at the same
-instant, then all plants move (one inner step ``tau2``).
+A straight multi-lane road along the x axis (lane ``j``'s centreline at ``y = j * lane_width``,
+lane 0 on the right); a leader V_0 that follows a speed profile exactly (a kinematic point: the
+human driver); controlled trucks driven by one
+:class:`~controllers.coordinator.PlatoonController` (decision layer + outer DMPC + inner NMPC
+per truck) and integrated with the 3-DOF plant (:func:`controllers.vehicle.plant_step`).
+Manoeuvre requests are issued at given times. All trucks measure at the same instant, then all
+plants move by one inner step ``tau2``.
 
-This is the loop that the SUMO co-simulation drives; it knows nothing of SUMO.
+This is the loop that the SUMO co-simulation drives with SUMO's traffic around it; it knows
+nothing of SUMO.
 """
 
 from __future__ import annotations
 
-import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controllers import _checks
-from controllers.dmpc import Dmpc, OuterStatus
+from controllers import decision as fsm
+from controllers.coordinator import CoordinatorParams, PlatoonController, RoadState
+from controllers.dmpc import OuterStatus
 from controllers.errors import ParameterError
-from controllers.hierarchical import TruckController, TruckMeasurement
-from controllers.kinematics import OuterLoopParams, Spacing
-from controllers.nmpc import InnerLoopParams, InnerStatus, Nmpc
-from controllers.qp import DEFAULT_BACKEND
-from controllers.terminal import gamma_h, terminal_ingredients
-from controllers.vehicle import VehicleParams, plant_step
+from controllers.kinematics import OuterLoopParams, kinematic_input
+from controllers.nmpc import InnerStatus
+from controllers.vehicle import plant_step
 
 FloatArray = NDArray[np.float64]
 
@@ -61,156 +62,200 @@ class SpeedProfile:
         return float(np.max(np.abs(np.diff(self.v) / np.diff(self.t))))
 
 
+@dataclass(frozen=True, slots=True)
+class TruckStart:
+    """Where a controlled truck starts: its lane and its offsets from its slot."""
+
+    id: str
+    lane: int = 0  # lane index
+    ds: float = 0.0  # offset along the road from the desired spacing [m] (+ = ahead)
+    dd: float = 0.0  # lateral offset from the lane's centreline [m]
+    dv: float = 0.0  # speed offset from the leader's [m/s]
+
+
 @dataclass(frozen=True)
 class PlatoonConfig:
     """Everything the plant-only platoon simulation needs."""
 
-    n_followers: int = 3
-    vehicle: VehicleParams = field(default_factory=VehicleParams)
-    outer: OuterLoopParams = field(default_factory=OuterLoopParams)
-    inner: InnerLoopParams = field(default_factory=InnerLoopParams)
-    spacing: Spacing = field(default_factory=Spacing)
+    n_followers: int = 3  # members V1..VN when ``members`` is empty
+    controller: CoordinatorParams = field(default_factory=CoordinatorParams)
     leader: SpeedProfile = field(default_factory=SpeedProfile)
-    backend: str = DEFAULT_BACKEND
+    members: tuple[TruckStart, ...] = ()  # front to back; default: V1..VN in lane 0
+    # cut-in candidates: (start, the member or leader it will cut in behind)
+    candidates: tuple[tuple[TruckStart, str], ...] = ()
+    requests: tuple[tuple[float, fsm.Request], ...] = ()  # (time [s], request)
+    n_lanes: int = 3
+    lane_width: float = 3.75  # [m]
     plant_substeps: int = 4  # RK4 sub-steps of the plant per tau2 (stiff for m = 1800 kg)
-    # initial perturbation of each follower from its equilibrium: [dx [m], dy [m], dv_x [m/s]]
+    # initial perturbation of the first follower from its equilibrium, and of every follower's
+    # lateral position and speed: [ds [m], dd [m], dv [m/s]] (shorthand for ``members``)
     initial_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
         _checks.positive_int("n_followers", self.n_followers)
         _checks.positive_int("plant_substeps", self.plant_substeps)
+        _checks.positive_int("n_lanes", self.n_lanes)
+        _checks.positive("lane_width", self.lane_width)
         _checks.vector("initial_offset", self.initial_offset, 3)
+
+    def member_starts(self) -> tuple[TruckStart, ...]:
+        """The members' starts (``members``, or V1..VN with ``initial_offset``)."""
+        if self.members:
+            return self.members
+        ds, dd, dv = self.initial_offset
+        return tuple(
+            TruckStart(f"V{i}", 0, ds if i == 1 else 0.0, dd, dv)
+            for i in range(1, self.n_followers + 1)
+        )
 
 
 @dataclass(frozen=True)
 class PlatoonRun:
-    """Time series of a plant-only platoon run (index 0 of the vehicle axis is the leader)."""
+    """Time series of a plant-only run, per vehicle id (``"V0"`` is the leader)."""
 
     t: FloatArray  # (n,) [s]
-    state: FloatArray  # (n, N + 1, 6): [x, y, psi, v_x, v_y, gamma] per vehicle
-    inputs: FloatArray  # (n, N, 2): [F_x, delta_f] applied to each follower
-    error: FloatArray  # (n, N, 3): outer error state [e_x, e_y, e_psi] measured at t
-    outer_t: FloatArray  # (k,) outer instants [s]
-    outer_u: FloatArray  # (k, N, 3): applied outer input u(k) per follower
-    outer_u_before: FloatArray  # (N, 3): u(-1), the input the initial state realises
-    outer_status: tuple[tuple[OuterStatus, ...], ...]  # (k, N)
-    inner_status: tuple[tuple[InnerStatus, ...], ...]  # (n, N)
-    outer_solve_s: FloatArray  # (k, N)
-    inner_solve_s: FloatArray  # (n, N)
+    state: dict[str, FloatArray]  # (n, 6): [x, y, psi, v_x, v_y, gamma]
+    inputs: dict[str, FloatArray]  # (n, 2): [F_x, delta_f] applied
+    error: dict[str, FloatArray]  # (n, 3): outer error state the truck's controller saw
+    predecessor: dict[str, list[str]]  # (n,) desired predecessor
+    lane_target: dict[str, FloatArray]  # (n,) desired centreline (lane index)
+    phase: list[str]  # (n,)
+    events: list[fsm.Event]
+    rejected: list[tuple[float, fsm.Request, str]]
+    outer_u: dict[str, FloatArray]  # (k, 3): applied outer input u(k), at the outer instants
+    outer_u_before: dict[str, FloatArray]  # (3,): u(-1), the input the initial state realises
+    outer_status: dict[str, list[OuterStatus]]
+    inner_status: dict[str, list[InnerStatus]]
+    outer_solve_s: dict[str, FloatArray]
+    inner_solve_s: dict[str, FloatArray]
 
     def increment_excess(self, params: OuterLoopParams) -> float:
         """Largest excess of an applied outer increment over its bounds (27) (<= 0 is fine)."""
         du_min, du_max = params.increment_bounds()
-        u = np.concatenate([self.outer_u_before[None], self.outer_u], axis=0)
-        du = np.diff(u, axis=0)
-        return float(np.max(np.maximum(du - du_max, du_min - du)))
+        worst = -np.inf
+        for vid, u in self.outer_u.items():
+            seq = np.vstack([self.outer_u_before[vid], u])
+            du = np.diff(seq, axis=0)
+            worst = max(worst, float(np.max(np.maximum(du - du_max, du_min - du))))
+        return worst
 
-
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def build_controllers(config: PlatoonConfig) -> list[TruckController]:
-    """One :class:`TruckController` per follower (terminal ingredients from the cache)."""
-    veh, outer, inner = config.vehicle, config.outer, config.inner
-    terminal = terminal_ingredients(outer, (veh.v_x_min, veh.v_x_max))
-    G = gamma_h(inner, veh)
-    return [
-        TruckController(
-            Dmpc(outer, terminal, backend=config.backend),
-            Nmpc(veh, inner, G),
-            outer.tau1,
-            inner.tau2,
-        )
-        for _ in range(config.n_followers)
-    ]
+    def phase_sequence(self) -> list[str]:
+        """The phases in order of appearance (consecutive repeats merged)."""
+        out: list[str] = []
+        for p in self.phase:
+            if not out or out[-1] != p:
+                out.append(p)
+        return out
 
 
 def simulate_platoon(config: PlatoonConfig, duration: float) -> PlatoonRun:
-    """Run the leader and its followers for ``duration`` seconds.
+    """Run the leader, the members and the candidates for ``duration`` seconds.
 
-    Followers start at their desired spacing behind each other at the leader's initial speed,
-    each moved by ``config.initial_offset``.
+    Each truck starts at its slot behind the one ahead (the desired spacing, at the leader's
+    initial speed), moved by its :class:`TruckStart` offsets; a candidate starts beside its
+    future slot in its own lane.
     """
     _checks.positive("duration", duration)
-    tau2 = config.inner.tau2
+    p = config.controller
+    tau2 = p.inner.tau2
     n_steps = round(duration / tau2)
-    N = config.n_followers
-    controllers = build_controllers(config)
+    lane_offsets = [j * config.lane_width for j in range(config.n_lanes)]
+    members = config.member_starts()
+    ids = [m.id for m in members]
+    cands = [(c.id, behind) for c, behind in config.candidates]
+    ctrl = PlatoonController(p, "V0", ids, cands)
     v0 = config.leader.speed(0.0)
-    states = np.zeros((N + 1, 6))
-    states[0] = [0.0, 0.0, 0.0, v0, 0.0, 0.0]
-    dx, dy, dv = config.initial_offset
-    for i in range(1, N + 1):
-        gap = config.spacing.desired_distance(v0 + dv, 1)
-        states[i] = [states[i - 1, 0] - gap + (dx if i == 1 else 0.0), dy, 0.0, v0 + dv, 0.0, 0.0]
-    T, S, U, E = [], [], [], []
-    outer_t, outer_u, outer_status, outer_solve = [], [], [], []
-    inner_status, inner_solve = [], []
-    u_before = np.zeros((N, 3))
+    state: dict[str, FloatArray] = {"V0": np.array([0.0, lane_offsets[0], 0.0, v0, 0.0, 0.0])}
+    for start in members:
+        ahead = "V0" if start is members[0] else ids[ids.index(start.id) - 1]
+        state[start.id] = _start(state[ahead], start, p, lane_offsets, v0)
+    for c, behind in config.candidates:
+        state[c.id] = _start(state[behind], c, p, lane_offsets, v0)
+    trucks = [*ids, *(c for c, _ in cands)]
+    rec: dict[str, dict[str, list]] = {
+        k: {v: [] for v in ["V0", *trucks]}
+        for k in ("state", "inputs", "error", "pred", "lane", "outer_u", "outer_status",
+                  "inner_status", "outer_solve", "inner_solve")
+    }  # fmt: skip
+    phases: list[str] = []
+    events: list[fsm.Event] = []
+    rejected: list[tuple[float, fsm.Request, str]] = []
+    before: dict[str, FloatArray] = {}
+    pending = sorted(config.requests, key=lambda r: r[0])
+    times = []
     for k in range(n_steps):
         t = k * tau2
-        errors = np.zeros((N, 3))
-        cmds = []
-        for i, ctrl in enumerate(controllers, start=1):
-            me, pred = states[i], states[i - 1]
-            e = np.array(
-                [
-                    pred[0] - me[0] - config.spacing.desired_distance(me[3], 1),  # (14)
-                    0.0 - me[1],  # e_y = centreline - p_y (DESIGN.md §6)
-                    _wrap(0.0 - me[2]),  # e_psi = psi_des - psi
-                ]
-            )
-            errors[i - 1] = e
-            first = ctrl.u_prev is None
-            cmd = ctrl.step(
-                TruckMeasurement(
-                    x=(e[0], e[1], e[2]),
-                    xhat=(me[3], me[4], me[5]),
-                    v_x_pred=float(pred[3]),
-                )
-            )
-            if first and cmd.outer is not None:
-                u_before[i - 1] = _kinematic_before(pred, me)
-            cmds.append(cmd)
-        if cmds[0].outer is not None:
-            outer_t.append(t)
-            outer_u.append([c.outer.u0 for c in cmds if c.outer is not None])
-            outer_status.append(tuple(c.outer.status for c in cmds if c.outer is not None))
-            outer_solve.append([c.outer.solve_time_s for c in cmds if c.outer is not None])
-        inner_status.append(tuple(c.inner.status for c in cmds))
-        inner_solve.append([c.inner.solve_time_s for c in cmds])
-        T.append(t)
-        S.append(states.copy())
-        E.append(errors)
-        U.append([[c.F_x, c.delta_f] for c in cmds])
-        # move: followers on the plant, the leader along its profile (trapezoidal in v)
-        for i, c in enumerate(cmds, start=1):
-            states[i] = plant_step(
-                states[i],
-                np.array([c.F_x, c.delta_f]),
-                tau2,
-                config.vehicle,
+        due = [r for (tr, r) in pending if tr <= t + 1e-9]
+        pending = [(tr, r) for (tr, r) in pending if tr > t + 1e-9]
+        road = {vid: _road(s) for vid, s in state.items()}
+        out = ctrl.step(t, road, lane_offsets, 0, requests=due)
+        events.extend(out.decision.events)
+        rejected.extend((t, r, why) for r, why in out.decision.rejected)
+        phases.append(out.decision.phase.value)
+        times.append(t)
+        rec["state"]["V0"].append(state["V0"].copy())
+        for vid in trucks:
+            cmd = out.commands[vid]
+            a = out.decision.assignments[vid]
+            if vid not in before and cmd.outer is not None:
+                pred = state[a.predecessor]
+                before[vid] = kinematic_input(pred[3], state[vid][3], state[vid][4], 0.0,
+                                              state[vid][5])  # fmt: skip
+            rec["state"][vid].append(state[vid].copy())
+            rec["inputs"][vid].append((cmd.F_x, cmd.delta_f))
+            rec["error"][vid].append(out.errors[vid])
+            rec["pred"][vid].append(a.predecessor)
+            rec["lane"][vid].append(a.lane)
+            rec["inner_status"][vid].append(cmd.inner.status)
+            rec["inner_solve"][vid].append(cmd.inner.solve_time_s)
+            if cmd.outer is not None:
+                rec["outer_u"][vid].append(cmd.outer.u0)
+                rec["outer_status"][vid].append(cmd.outer.status)
+                rec["outer_solve"][vid].append(cmd.outer.solve_time_s)
+        for vid in trucks:
+            cmd = out.commands[vid]
+            state[vid] = plant_step(
+                state[vid], np.array([cmd.F_x, cmd.delta_f]), tau2, p.vehicle,
                 config.plant_substeps,
-            )
+            )  # fmt: skip
         v_now, v_next = config.leader.speed(t), config.leader.speed(t + tau2)
-        states[0, 0] += 0.5 * (v_now + v_next) * tau2
-        states[0, 3] = v_next
+        state["V0"][0] += 0.5 * (v_now + v_next) * tau2
+        state["V0"][3] = v_next
     return PlatoonRun(
-        t=np.array(T),
-        state=np.array(S),
-        inputs=np.array(U),
-        error=np.array(E),
-        outer_t=np.array(outer_t),
-        outer_u=np.array(outer_u),
-        outer_u_before=u_before,
-        outer_status=tuple(outer_status),
-        inner_status=tuple(inner_status),
-        outer_solve_s=np.array(outer_solve),
-        inner_solve_s=np.array(inner_solve),
+        t=np.array(times),
+        state={v: np.array(x) for v, x in rec["state"].items()},
+        inputs={v: np.array(x) for v, x in rec["inputs"].items() if v != "V0"},
+        error={v: np.array(x) for v, x in rec["error"].items() if v != "V0"},
+        predecessor={v: x for v, x in rec["pred"].items() if v != "V0"},
+        lane_target={v: np.array(x) for v, x in rec["lane"].items() if v != "V0"},
+        phase=phases,
+        events=events,
+        rejected=rejected,
+        outer_u={v: np.array(x) for v, x in rec["outer_u"].items() if v != "V0"},
+        outer_u_before=before,
+        outer_status={v: x for v, x in rec["outer_status"].items() if v != "V0"},
+        inner_status={v: x for v, x in rec["inner_status"].items() if v != "V0"},
+        outer_solve_s={v: np.array(x) for v, x in rec["outer_solve"].items() if v != "V0"},
+        inner_solve_s={v: np.array(x) for v, x in rec["inner_solve"].items() if v != "V0"},
     )
 
 
-def _kinematic_before(pred: FloatArray, me: FloatArray) -> FloatArray:
-    """u(-1) that the initial state realises by (16), as the controller starts from it."""
-    return np.array([pred[3] - me[3], me[4], 0.0 - me[5]])
+def _start(
+    ahead: FloatArray,
+    start: TruckStart,
+    p: CoordinatorParams,
+    lane_offsets: Sequence[float],
+    v0: float,
+) -> FloatArray:
+    v = v0 + start.dv
+    gap = p.spacing.desired_distance(v, 1)
+    y = lane_offsets[start.lane] + start.dd
+    return np.array([ahead[0] - gap + start.ds, y, 0.0, v, 0.0, 0.0])
+
+
+def _road(state: FloatArray) -> RoadState:
+    """The straight road along x: s = x, d = y, heading relative to the road = psi."""
+    return RoadState(
+        s=float(state[0]), d=float(state[1]), psi=float(state[2]), v_x=float(state[3]),
+        v_y=float(state[4]), gamma=float(state[5]),
+    )  # fmt: skip

@@ -9,10 +9,12 @@ Every backend solves, for a problem whose dimensions are fixed at construction,
 ``±INF`` (1e30) means "no bound". Backends keep their workspace between calls and warm
 start from the previous solution:
 
-* ``daqp``: DAQP's native ``Model`` (dual active set), updated in place;
+* ``daqp``: DAQP (dual active set), one-shot ``daqp.solve`` (``daqp-warm``: warm-started from
+  the previous active set);
 * ``proxsuite``: ProxQP dense with box constraints, ``WARM_START_WITH_PREVIOUS_RESULT`` after the
   first solve (proxsuite 0.8.0 crashed when the warm-start-from-previous option was combined with
   ``update()`` before any ``solve()``, DESIGN.md §7, so the first solve always follows ``init``);
+  a warm-started solve that fails is retried once from a cold start;
 * ``qpsolvers:<name>``: any solver of the ``qpsolvers`` package, one-shot, no warm start
   (``qpsolvers:quadprog`` is the benchmark's baseline).
 """
@@ -116,7 +118,8 @@ class DaqpBackend:
         lam = np.asarray(info.get("lam", ()), dtype=float)
         self._sense[:] = 0
         if self._warm_start and ok and lam.shape == self._sense.shape:
-            self._sense[lam != 0.0] = 1
+            self._sense[lam > 0.0] = 1  # ACTIVE at the upper bound
+            self._sense[lam < 0.0] = 3  # ACTIVE | LOWER
         return QpSolution(
             z=np.asarray(z, dtype=float),
             ok=ok,
@@ -182,6 +185,9 @@ class ProxsuiteBackend:
             qp = self._qp
             qp.update(H, g, None, None, C, lo_c, hi_c, lb_c, ub_c)
             qp.solve()
+            if qp.results.info.status != px.PROXQP_SOLVED:  # a poor warm start: retry cold
+                self._qp = None
+                return self.solve(H, g, C, lower, upper)
         elapsed = time.perf_counter() - t0
         results = qp.results
         status = results.info.status

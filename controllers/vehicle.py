@@ -55,6 +55,7 @@ __all__ = [
     "lateral_forces",
     "linearise",
     "magic_formula",
+    "peak_slip_angle",
     "plant_rhs",
     "plant_step",
     "pose_rates",
@@ -344,6 +345,20 @@ def slip_angles(
         ``delta_f - (v_y + l_f gamma) / v_x`` (5a) and ``(l_r gamma - v_y) / v_x`` (5b) [rad].
     """
     return _slip(v_x, v_y, gamma, delta_f, p)
+
+
+def peak_slip_angle(B: float, C: float, D: float, E: float) -> float:
+    """Slip angle [rad] at which the Magic Formula (3)-(4) reaches its peak ``D``.
+
+    Found numerically on ``[0, pi/2]`` (the curve rises monotonically up to it).
+    """
+    from scipy.optimize import minimize_scalar
+
+    res = minimize_scalar(
+        lambda a: -float(magic_formula(a, B, C, D, E)), bounds=(0.0, math.pi / 2), method="bounded",
+        options={"xatol": 1e-10},
+    )  # fmt: skip
+    return float(res.x)
 
 
 def lateral_forces(

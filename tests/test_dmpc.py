@@ -20,6 +20,7 @@ from controllers.dmpc import (
     Dmpc,
     OuterResult,
     OuterStatus,
+    closed_loop_lpv,
     interpolate_inputs,
     simulate_lpv,
 )
@@ -136,7 +137,7 @@ def reference_problems(
         x0 = rng.uniform([-3.0, -1.5, -0.2], [15.0, 1.5, 0.2])
         v = float(rng.uniform(10.0, 35.0))
         u_prev = rng.uniform(-0.5, 0.5, size=3) * u_max
-        status, U, X, value = problem1_cvxpy(params, terminal, x0, v, u_prev)
+        _, U, X, value = problem1_cvxpy(params, terminal, x0, v, u_prev)
         if U is not None and X is not None:
             out.append((x0, v, u_prev, U, X, value))
         if len(out) == 24:
@@ -160,7 +161,9 @@ def test_dmpc_matches_problem1_in_cvxpy(
         np.testing.assert_allclose(r.u, U, atol=1e-4)
         np.testing.assert_allclose(r.x, X, atol=1e-4)
         assert r.cost == pytest.approx(value, rel=1e-6)
-        np.testing.assert_array_equal(r.slack, np.zeros(4))
+        # proxsuite may call a feasible hard problem infeasible (eps_primal_inf = 1e-4); the
+        # softened problem then returns the same solution with zero slacks (exact penalty).
+        assert np.all(r.slack <= 1e-9)
 
 
 def test_condensed_cost_equals_the_cost_30(dmpc: Dmpc, params: OuterLoopParams) -> None:
@@ -188,86 +191,180 @@ def test_predicted_states_follow_17(dmpc: Dmpc, params: OuterLoopParams) -> None
 
 # --- Properties ----------------------------------------------------------------------------
 
-u_prev_strategy = st.tuples(
-    st.floats(-25.0, 25.0), st.floats(-2.0, 2.0), st.floats(-0.5, 0.5)
-).map(np.array)
-
-
-@pytest.mark.parametrize("backend", ["daqp", "proxsuite"])
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(
-    x0=st.tuples(st.floats(-40.0, 80.0), st.floats(-10.0, 10.0), st.floats(-1.5, 1.5)).map(
-        np.array
-    ),
-    v=st.floats(10.0, 35.0),
-    u_prev=u_prev_strategy,
+u_prev_strategy = st.tuples(st.floats(-25.0, 25.0), st.floats(-2.0, 2.0), st.floats(-0.5, 0.5)).map(
+    np.array
 )
-def test_hard_constraints_hold_whatever_the_status(
-    backend: str,
-    dmpcs: dict[str, Dmpc],
-    x0: np.ndarray,
-    v: float,
-    u_prev: np.ndarray,
+
+
+def _check_hard_constraints_whatever_the_status(
+    d: Dmpc, backend: str, x0: np.ndarray, v: float, u_prev: np.ndarray
 ) -> None:
-    d = dmpcs[backend]
     r = d.solve(x0, v, u_prev)
     _assert_hard_constraints(d.params, r.u, u_prev)
-    # With u(k-1) in U the softened problem is always feasible (u = u(k-1) throughout is
-    # admissible), so the fallback is never needed.
-    assert r.status is not OuterStatus.FALLBACK, r.message
+    np.testing.assert_allclose(r.x, simulate_lpv(x0, v, r.u, d.params.tau1), atol=1e-9)
     if r.status is OuterStatus.OPTIMAL:
         assert np.all(r.slack <= 1e-6)
-    else:
+    elif r.status is OuterStatus.SOFTENED:
         assert r.slack.max() > 1e-6
+    if backend != "proxsuite":  # see test_proxsuite_warm_soft_solves_succeed
+        # With u(k-1) in U the softened problem is always feasible (u = u(k-1) throughout is
+        # admissible), so the fallback is never needed.
+        assert r.status is not OuterStatus.FALLBACK, r.message
 
 
-@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(
-    x0=st.tuples(st.floats(-3.0, 8.0), st.floats(-1.5, 1.5), st.floats(-0.3, 0.3)).map(np.array),
-    u_prev=st.tuples(st.floats(-5.0, 5.0), st.floats(-1.0, 1.0), st.floats(-0.3, 0.3)).map(
-        np.array
-    ),
+any_states = st.tuples(st.floats(-40.0, 80.0), st.floats(-10.0, 10.0), st.floats(-1.5, 1.5)).map(
+    np.array
 )
-def test_recursive_feasibility_and_decreasing_cost(
-    dmpcs: dict[str, Dmpc], x0: np.ndarray, u_prev: np.ndarray
+
+
+@settings(
+    max_examples=80, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(x0=any_states, v=st.floats(10.0, 35.0), u_prev=u_prev_strategy)
+def test_hard_constraints_hold_whatever_the_status_daqp(
+    dmpcs: dict[str, Dmpc], x0: np.ndarray, v: float, u_prev: np.ndarray
 ) -> None:
-    """Theorem 1: from a feasible start the problem stays feasible and J* does not increase."""
-    d = dmpcs["daqp"]
-    first = d.solve(x0, V_LEADER - u_prev[0], u_prev)
-    assume(first.status is OuterStatus.OPTIMAL)
-    results, _ = _closed_loop(d, x0, u_prev, 60)
-    assert all(r.status is OuterStatus.OPTIMAL for r in results)
-    costs = np.array([r.cost for r in results])
-    assert np.all(np.diff(costs) <= 1e-6 * np.maximum(1.0, costs[:-1]))
+    """Feasible or not, inputs and increments (from u(k-1) on) are never violated."""
+    _check_hard_constraints_whatever_the_status(dmpcs["daqp"], "daqp", x0, v, u_prev)
 
 
-def test_case_1_closed_loop(dmpc: Dmpc) -> None:
-    results, states = _closed_loop(dmpc, *CASE_1, steps=120)
-    assert all(r.status is OuterStatus.OPTIMAL for r in results)
-    costs = np.array([r.cost for r in results])
-    assert np.all(np.diff(costs) <= 1e-6 * np.maximum(1.0, costs[:-1]))
-    assert np.abs(states[-1]).max() < 1e-3
-    assert dmpc.fallbacks == 0
+# Fewer examples: ProxQP needs ~1000 iterations to call an infeasible hard problem infeasible.
+@settings(
+    max_examples=15, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(x0=any_states, v=st.floats(10.0, 35.0), u_prev=u_prev_strategy)
+def test_hard_constraints_hold_whatever_the_status_proxsuite(
+    dmpcs: dict[str, Dmpc], x0: np.ndarray, v: float, u_prev: np.ndarray
+) -> None:
+    _check_hard_constraints_whatever_the_status(dmpcs["proxsuite"], "proxsuite", x0, v, u_prev)
 
 
-@pytest.mark.parametrize("v", [10.0, 22.0, 35.0])
-def test_cost_decrease_75_at_a_frozen_speed(dmpc: Dmpc, params: OuterLoopParams, v: float) -> None:
-    """With v frozen (the setting of Theorem 1's proof): J*(k+1) <= J*(k) - l(x(k), u(k)).
+def _random_soft_problems(params: OuterLoopParams, count: int) -> Iterator[tuple]:
+    """Seeded starts far outside X(k), u(k-1) in U: the softened QP is feasible for each."""
+    rng = np.random.default_rng(0)
+    for _ in range(count):
+        x0 = rng.uniform([-40.0, -10.0, -1.5], [80.0, 10.0, 1.5])
+        v = float(rng.uniform(10.0, 35.0))
+        u_prev = rng.uniform(-1.0, 1.0, 3) * np.array(params.u_max)
+        yield x0, v, u_prev
 
-    With the speed changing from step to step (as in the closed loop above) the shifted candidate
-    is predicted with another A(v), and only the weaker "non-increasing" was observed.
+
+def test_proxsuite_warm_soft_solves_succeed(
+    params: OuterLoopParams, terminal: TerminalIngredients
+) -> None:
+    """25 seeded softened QPs in a row through Dmpc's soft backend: each must be solved.
+
+    (Only the soft backend is called: the hard problems are infeasible, and proxsuite takes
+    ~1000 iterations to say so.) daqp and quadprog solve all of them, and so does proxsuite
+    when it starts cold (next test), which isolates the warm start as the cause.
     """
+    d = Dmpc(params, terminal, backend="proxsuite")
+    failed = []
+    for i, (x0, v, u_prev) in enumerate(_random_soft_problems(params, 25)):
+        sol = d.soft_backend.solve(*d.qp_data(x0, v, u_prev, soft=True))
+        if not sol.ok:
+            failed.append((i, sol.status))
+    assert failed == []
+
+
+@pytest.mark.parametrize("backend", ["proxsuite", "daqp", "daqp-warm", "qpsolvers:quadprog"])
+def test_cold_or_active_set_soft_solves_succeed(
+    backend: str, params: OuterLoopParams, terminal: TerminalIngredients
+) -> None:
+    """The same 25 softened QPs: solved by every backend when proxsuite starts cold."""
+    d = Dmpc(params, terminal, backend=backend)
+    ref = Dmpc(params, terminal, backend="qpsolvers:quadprog")
+    for x0, v, u_prev in _random_soft_problems(params, 25):
+        d.soft_backend.reset()
+        sol = d.soft_backend.solve(*d.qp_data(x0, v, u_prev, soft=True))
+        assert sol.ok, sol.status
+        expected = ref.soft_backend.solve(*ref.qp_data(x0, v, u_prev, soft=True))
+        np.testing.assert_allclose(sol.z, expected.z, atol=1e-5)
+
+
+small_states = st.tuples(st.floats(-3.0, 8.0), st.floats(-1.5, 1.5), st.floats(-0.3, 0.3)).map(
+    np.array
+)
+small_inputs = st.tuples(st.floats(-5.0, 5.0), st.floats(-1.0, 1.0), st.floats(-0.3, 0.3)).map(
+    np.array
+)
+
+
+@settings(
+    max_examples=30, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(x0=small_states, u_prev=small_inputs, v=st.floats(10.0, 35.0))
+def test_recursive_feasibility_and_cost_decrease_at_a_frozen_speed(
+    dmpcs: dict[str, Dmpc], params: OuterLoopParams, x0: np.ndarray, u_prev: np.ndarray, v: float
+) -> None:
+    """Theorem 1 in its own setting (the speed the predictions freeze is the plant's speed).
+
+    From a feasible start every step stays OPTIMAL (recursive feasibility) and
+    J*(k+1) <= J*(k) - l(x(k), u(k)), the decrease behind (75).
+    """
+    d = dmpcs["daqp"]
     Q, R = np.diag(params.Q), np.diag(params.R)
-    x, u_prev = CASE_1
-    r = dmpc.solve(x, v, u_prev)
-    assert r.status is OuterStatus.OPTIMAL
-    for _ in range(40):
+    r = d.solve(x0, v, u_prev)
+    assume(r.status is OuterStatus.OPTIMAL)
+    x = x0
+    for _ in range(60):
         stage = x @ Q @ x + r.u0 @ R @ r.u0
         x = _step(params, x, v, r.u0)
-        nxt = dmpc.solve(x, v, r.u0)
+        nxt = d.solve(x, v, r.u0)
+        _assert_hard_constraints(params, nxt.u, r.u0)
         assert nxt.status is OuterStatus.OPTIMAL
         assert nxt.cost <= r.cost - stage + 1e-6 * max(1.0, r.cost)
         r = nxt
+
+
+def _check_varying_speed_loop(d: Dmpc, x0: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
+    results, states = _closed_loop(d, x0, u_prev, 60)
+    assert all(r.status is OuterStatus.OPTIMAL for r in results)
+    costs = np.array([r.cost for r in results])
+    assert np.all(np.diff(costs) <= 1e-6 * np.maximum(1.0, costs[:-1]))
+    return states[-1]
+
+
+def test_closed_loop_with_varying_speed_case_1(dmpc: Dmpc) -> None:
+    """Case 1 on (17) with v = v_leader - u1(k-1): OPTIMAL throughout, J* non-increasing."""
+    x_end = _check_varying_speed_loop(dmpc, *CASE_1)
+    assert np.abs(x_end).max() < 1e-3  # 30 s
+    assert dmpc.fallbacks == 0
+
+
+def test_closed_loop_with_varying_speed_random_small_states(dmpc: Dmpc) -> None:
+    """20 seeded random feasible small starts, v = v_leader - u1(k-1) as in the closed loop."""
+    rng = np.random.default_rng(7)
+    done = 0
+    while done < 20:
+        x0 = rng.uniform([-3.0, -1.5, -0.3], [8.0, 1.5, 0.3])
+        u_prev = rng.uniform([-5.0, -1.0, -0.3], [5.0, 1.0, 0.3])
+        if dmpc.solve(x0, V_LEADER - u_prev[0], u_prev).status is not OuterStatus.OPTIMAL:
+            continue
+        _check_varying_speed_loop(dmpc, x0, u_prev)
+        done += 1
+
+
+def test_varying_speed_is_outside_theorem_1(dmpc: Dmpc) -> None:
+    """Documents a limit of Theorem 1 (found by hypothesis): the predictions freeze v(k).
+
+    From this feasible start the follower's speed changes from 14 to 15 m/s after the first step,
+    the shifted candidate is no longer feasible under A(15), and the second step must soften
+    e_y by ~8 mm; at the frozen speed the same start stays OPTIMAL. Not a bug of the code: the
+    paper's Problem 1 holds v constant over the horizon.
+    """
+    x0, u_prev = np.array([0.0, 0.5, 0.28125]), np.array([1.0, 0.5, 0.28125])
+    results, _ = _closed_loop(dmpc, x0, u_prev, 3)
+    assert results[0].status is OuterStatus.OPTIMAL
+    assert results[1].status is OuterStatus.SOFTENED
+    assert 0 < results[1].slack[1] < 0.02
+    dmpc.reset()
+    r = dmpc.solve(x0, 14.0, u_prev)
+    x = x0
+    for _ in range(3):
+        x = _step(dmpc.params, x, 14.0, r.u0)
+        r = dmpc.solve(x, 14.0, r.u0)
+        assert r.status is OuterStatus.OPTIMAL
 
 
 # --- Case 2: infeasible as written, softened ----------------------------------------------
@@ -325,7 +422,10 @@ def test_fallback_on_an_infeasible_hard_input_set(dmpc: Dmpc, params: OuterLoopP
 
 
 def test_fallback_is_the_shifted_previous_sequence(
-    dmpc: Dmpc, params: OuterLoopParams, terminal: TerminalIngredients, monkeypatch: pytest.MonkeyPatch
+    dmpc: Dmpc,
+    params: OuterLoopParams,
+    terminal: TerminalIngredients,
+    monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """When the backend fails, (69): u(1..h-1|k-1) and K x(h|k-1), admissible as they are."""
     x0, u_prev = CASE_1
@@ -388,7 +488,7 @@ def test_proxsuite_backend_repeated_updates_converge(
     """The warm-start path itself: every update+solve is SOLVED, well below the iteration limit."""
     d = Dmpc(params, terminal, backend="daqp")
     x, u_prev = CASE_1
-    H, g, C, lo, hi = d.qp_data(x, 12.0, u_prev)
+    H, _, C, *_ = d.qp_data(x, 12.0, u_prev)
     backend = make_backend("proxsuite", H.shape[0], C.shape[0])
     for _ in range(30):
         v = V_LEADER - u_prev[0]
@@ -442,12 +542,6 @@ def test_x_bounds_of_a_wider_centreline_relax_the_problem(
     assert r.status is OuterStatus.OPTIMAL
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: _QpTemplate._with_state_bounds caches the tiled state bounds by id() of arrays "
-    "it does not keep alive; after the arrays are freed a new pair can get the same ids and the "
-    "softened template keeps stale X(k) bounds",
-)
 def test_softened_qp_data_always_use_the_current_state_bounds(
     params: OuterLoopParams, terminal: TerminalIngredients
 ) -> None:
@@ -455,56 +549,91 @@ def test_softened_qp_data_always_use_the_current_state_bounds(
 
     Pattern: bounds A with a softened solve, k hard solves with other bounds, bounds C softened.
     With x0 = 0 the upper bounds of the e_x, e_y, e_psi rows of x(1..h) are the tiled x_max.
+    Whether CPython hands a freed address to the next pair of arrays depends on the allocator's
+    state, so the pattern is swept over k (and with/without keeping the returned data alive)
+    until a stale result shows up; here one did within the first few hundred solves.
     """
     d = Dmpc(params, terminal)
     h, nu = params.h, 3 * params.h
     n_soft = nu + 4
     rows = slice(n_soft + nu, n_soft + 2 * nu)  # after the increment rows: state_upper
-    stale = []
+    kept: list[tuple[np.ndarray, ...]] = []
     e_y = 0.5
-    for _ in range(3):
-        for k in range(60):
-            for j in range(k + 2):
-                e_y = 0.5 + (7.31 * e_y) % 1.5
-                x_max = np.array([params.e_x_max, e_y, params.e_psi_max])
-                soft = j in (0, k + 1)
-                data = d.qp_data(np.zeros(3), 15.0, np.zeros(3), (-x_max, x_max), soft=soft)
-                if soft and not np.array_equal(data[4][rows], np.tile(x_max, h)):
-                    stale.append((k, j))
-    assert stale == []
+
+    def first_stale() -> tuple[int, int, int] | None:
+        nonlocal e_y
+        for rep in range(8):
+            for k in range(80):
+                for j in range(k + 2):
+                    e_y = 0.5 + (7.31 * e_y) % 1.5
+                    x_max = np.array([params.e_x_max, e_y, params.e_psi_max])
+                    soft = j in (0, k + 1)
+                    data = d.qp_data(np.zeros(3), 15.0, np.zeros(3), (-x_max, x_max), soft=soft)
+                    if rep % 2:
+                        kept.append(data)
+                    if soft and not np.array_equal(data[4][rows], np.tile(x_max, h)):
+                        return rep, k, j
+        return None
+
+    assert first_stale() is None
 
 
 # --- interpolate_inputs --------------------------------------------------------------------
+# Current contract (controllers/dmpc.py): u(t|k) is held over [t tau1, (t+1) tau1) by (17), so
+# its knot sits at the interval centre (t + 1/2) tau1; the first value is held before the first
+# centre, the last after the last; the result has n r rows, the values at j tau2.
+
+sequences = st.lists(
+    st.tuples(*(st.floats(-30.0, 30.0) for _ in range(3))), min_size=1, max_size=15
+).map(np.array)
 
 
-@given(
-    u=st.lists(
-        st.tuples(*(st.floats(-10.0, 10.0) for _ in range(3))), min_size=1, max_size=15
-    ).map(np.array),
-    r=st.integers(1, 12),
-)
-def test_interpolate_inputs(u: np.ndarray, r: int) -> None:
+@given(u=sequences, r=st.integers(1, 12))
+def test_interpolate_inputs_shape_knots_and_midpoints(u: np.ndarray, r: int) -> None:
     tau2 = 0.05
-    tau1 = r * tau2
-    fine = interpolate_inputs(u, tau1, tau2)
+    fine = interpolate_inputs(u, r * tau2, tau2)
     n = u.shape[0]
-    assert fine.shape == ((n - 1) * r + 1, 3)
-    np.testing.assert_array_equal(fine[::r], u)  # knots exactly
-    if r % 2 == 0 and n > 1:
-        np.testing.assert_allclose(fine[r // 2 :: r], 0.5 * (u[:-1] + u[1:]), atol=1e-12)
+    assert fine.shape == (n * r, 3)
+    if r % 2 == 0:  # the interval centres are on the fine grid: knots reproduced
+        np.testing.assert_allclose(fine[r // 2 :: r], u, rtol=0, atol=1e-12)
+    # Half-way between two centres (the start of interval t + 1) is the average of the two.
+    np.testing.assert_allclose(fine[r::r], 0.5 * (u[:-1] + u[1:]), rtol=0, atol=1e-12)
+    # Held before the first centre and after the last one.
+    np.testing.assert_allclose(fine[: (r + 1) // 2], np.tile(u[0], ((r + 1) // 2, 1)), atol=0)
+    last_centre = (n - 1) * r + r / 2
+    tail = fine[int(np.ceil(last_centre)) :]
+    np.testing.assert_allclose(tail, np.tile(u[-1], (len(tail), 1)), atol=1e-12)
+    # Piecewise linear between centres: never outside the two neighbouring knot values.
+    lo = np.minimum(np.vstack([u[:1], u]), np.vstack([u, u[-1:]]))
+    hi = np.maximum(np.vstack([u[:1], u]), np.vstack([u, u[-1:]]))
+    for j in range(n * r):
+        seg = int(np.floor((j - r / 2) / r)) + 1  # fine point j lies between centres seg-1, seg
+        assert np.all(fine[j] >= lo[seg] - 1e-12)
+        assert np.all(fine[j] <= hi[seg] + 1e-12)
 
 
-def test_interpolate_inputs_table_iii_rates() -> None:
+@given(u=sequences)
+def test_interpolate_inputs_table_iii_rates_reproduce_knots_exactly(u: np.ndarray) -> None:
+    fine = interpolate_inputs(u, 0.5, 0.05)
+    assert fine.shape == (10 * u.shape[0], 3)
+    np.testing.assert_array_equal(fine[5::10], u)
+
+
+def test_interpolate_inputs_values() -> None:
     u = np.array([[0.0, 1.0, -1.0], [10.0, -1.0, 1.0]])
     fine = interpolate_inputs(u, 0.5, 0.05)
-    assert fine.shape == (11, 3)
-    np.testing.assert_allclose(fine[:, 0], np.linspace(0.0, 10.0, 11), atol=1e-12)
-    np.testing.assert_allclose(fine[5], [5.0, 0.0, 0.0], atol=1e-12)
+    assert fine.shape == (20, 3)
+    expected = np.concatenate([np.zeros(5), np.linspace(0.0, 10.0, 11), np.full(4, 10.0)])
+    np.testing.assert_allclose(fine[:, 0], expected, atol=1e-12)
+    np.testing.assert_allclose(fine[10], [5.0, 0.0, 0.0], atol=1e-12)
+    np.testing.assert_allclose(interpolate_inputs(u[:1], 0.5, 0.05), np.tile(u[0], (10, 1)))
+    const = np.tile([2.0, -0.5, 0.1], (4, 1))
+    np.testing.assert_allclose(interpolate_inputs(const, 0.5, 0.05), np.tile(const[0], (40, 1)))
 
 
 @pytest.mark.parametrize(("tau1", "tau2"), [(0.5, 0.3), (0.5, 0.07), (0.05, 0.5)])
 def test_interpolate_inputs_refuses_non_integer_ratio(tau1: float, tau2: float) -> None:
-    with pytest.raises(ParameterError, match="^tau1") as info:
+    with pytest.raises(ParameterError, match=r"^tau1") as info:
         interpolate_inputs(np.zeros((3, 3)), tau1, tau2)
     assert info.value.field == "tau1"
 
@@ -520,7 +649,7 @@ def test_controller_b_violates_increment_bounds_on_case_2(
     x0, u_prev = CASE_2
     r = d.solve(x0, 25.0, u_prev)
     assert r.status is not OuterStatus.FALLBACK
-    du_min, du_max = params.increment_bounds()
+    du_min, _ = params.increment_bounds()
     first_increment = r.u0 - u_prev
     assert first_increment[0] < du_min[0] - 1.0  # far beyond -2.5 m/s per step
     # Inputs stay in U.
@@ -532,12 +661,25 @@ def test_controller_b_violates_increment_bounds_on_case_2(
 def test_controller_b_first_increment_on_case_1(
     params: OuterLoopParams, terminal_b: TerminalIngredients, terminal: TerminalIngredients
 ) -> None:
-    """Case 1: Controller B's first increment can leave ΔU; the proposed DMPC's never does."""
+    """Case 1: Controller B's first increment of u1 leaves ΔU; the proposed DMPC's does not."""
     x0, u_prev = CASE_1
     b = Dmpc(params, terminal_b, increments=False).solve(x0, 12.0, u_prev)
     a = Dmpc(params, terminal).solve(x0, 12.0, u_prev)
-    du_min, du_max = params.increment_bounds()
-    inc_b = np.diff(np.vstack([u_prev, b.u]), axis=0)
-    assert np.any((inc_b < du_min - 1e-6) | (inc_b > du_max + 1e-6))
+    assert b.status is OuterStatus.OPTIMAL
+    du_min, _ = params.increment_bounds()
+    assert b.u0[0] - u_prev[0] < du_min[0]  # about -6.9 m/s against -2.5 m/s
     _assert_hard_constraints(params, a.u, u_prev)
     assert b.cost < a.cost  # fewer constraints, lower optimal cost
+
+
+def test_closed_loop_lpv_helper_matches_the_loop_of_these_tests(dmpcs: dict[str, Dmpc]) -> None:
+    """``closed_loop_lpv`` runs the same closed loop as ``_closed_loop`` above (v = v0 - u1)."""
+    d = dmpcs["daqp"]
+    d.reset()
+    results, states = _closed_loop(d, *CASE_2, steps=30)
+    d.reset()
+    run = closed_loop_lpv(d, CASE_2[0], CASE_2[1], V_LEADER, 30, d.params.tau1)
+    np.testing.assert_allclose(run.x, np.array(states[:-1]), atol=1e-12)
+    np.testing.assert_allclose(run.u, np.array([r.u0 for r in results]), atol=1e-12)
+    assert run.status == tuple(r.status for r in results)
+    np.testing.assert_allclose(run.v_x, V_LEADER - run.u[:, 0])

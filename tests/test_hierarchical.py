@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
+from controllers.coordinator import CoordinatorParams
 from controllers.dmpc import OuterStatus, interpolate_inputs
 from controllers.kinematics import Spacing, SpacingPolicy
 from controllers.nmpc import InnerLoopParams, InnerStatus
@@ -28,52 +29,62 @@ def test_profile_is_bounded_in_acceleration():
 )
 def run(request):
     cfg = PlatoonConfig(
-        n_followers=3, vehicle=request.param, leader=PROFILE, initial_offset=(2.0, 0.3, 0.0)
+        n_followers=3,
+        controller=CoordinatorParams(vehicle=request.param),
+        leader=PROFILE,
+        initial_offset=(2.0, 0.3, 0.0),
     )
     return cfg, simulate_platoon(cfg, 80.0)
 
 
+def errors(r):
+    return np.stack([r.error[v] for v in sorted(r.error)], axis=1)  # (n, N, 3)
+
+
 def test_spacing_errors_below_half_a_metre_after_settling(run):
     cfg, r = run
+    e = errors(r)
     settled = (r.t > 20.0) & (r.t < 40.0) | (r.t > 60.0)
-    assert np.abs(r.error[settled, :, 0]).max() < 0.5
-    assert np.abs(r.error[r.t > 60.0, :, 0]).max() < 1e-2
-    assert np.abs(r.error[r.t > 20.0, :, 1]).max() < cfg.outer.e_y_s  # lateral, (20)
-    np.testing.assert_allclose(r.state[-1, :, 3], 18.0, atol=1e-3)  # consensus in speed
+    assert np.abs(e[settled, :, 0]).max() < 0.5
+    assert np.abs(e[r.t > 60.0, :, 0]).max() < 1e-2
+    assert np.abs(e[r.t > 20.0, :, 1]).max() < cfg.controller.outer.e_y_s  # lateral, (20)
+    for x in r.state.values():
+        assert x[-1, 3] == pytest.approx(18.0, abs=1e-3)  # consensus in speed
 
 
 def test_increment_bounds_never_violated(run):
     cfg, r = run
-    assert r.increment_excess(cfg.outer) <= 1e-7
-    assert all(s is OuterStatus.OPTIMAL for row in r.outer_status for s in row)
-    assert all(s is InnerStatus.OPTIMAL for row in r.inner_status for s in row)
+    assert r.increment_excess(cfg.controller.outer) <= 1e-7
+    assert all(s is OuterStatus.OPTIMAL for row in r.outer_status.values() for s in row)
+    assert all(s is InnerStatus.OPTIMAL for row in r.inner_status.values() for s in row)
 
 
 def test_no_collision_and_order_kept(run):
     _, r = run
-    x = r.state[:, :, 0]
+    x = np.stack([r.state[f"V{i}"][:, 0] for i in range(4)], axis=1)
     assert np.all(np.diff(x, axis=1) < -10.0)  # (19), with room to spare
 
 
 def test_constant_time_headway():
+    spacing = Spacing(SpacingPolicy.CONSTANT_TIME_HEADWAY, 10.0, 0.8)
     cfg = PlatoonConfig(
-        n_followers=2,
-        leader=PROFILE,
-        spacing=Spacing(SpacingPolicy.CONSTANT_TIME_HEADWAY, 10.0, 0.8),
+        n_followers=2, leader=PROFILE, controller=CoordinatorParams(spacing=spacing)
     )
     r = simulate_platoon(cfg, 80.0)
-    assert np.abs(r.error[r.t > 60.0, :, 0]).max() < 0.05
-    assert r.increment_excess(cfg.outer) <= 1e-7
+    assert np.abs(errors(r)[r.t > 60.0, :, 0]).max() < 0.05
+    assert r.increment_excess(cfg.controller.outer) <= 1e-7
 
 
 def test_table_iii_gamma_x_loses_the_heading():
     """Why the default Gamma_x differs from Table III (README): with (3e5, 5e7, 1.5e6) the inner
     loop tracks v_y and gives up the yaw rate, and the pair of loops loses the lateral motion."""
     inner = dataclasses.replace(InnerLoopParams(), Gamma_x=(3.0e5, 5.0e7, 1.5e6))
-    cfg = PlatoonConfig(n_followers=1, inner=inner, initial_offset=(0.0, 0.3, 0.0))
+    cfg = PlatoonConfig(
+        n_followers=1, controller=CoordinatorParams(inner=inner), initial_offset=(0.0, 0.3, 0.0)
+    )
     try:
         r = simulate_platoon(cfg, 20.0)
-        lost = np.abs(r.error[:, 0, 1]).max() > 1.0
+        lost = np.abs(r.error["V1"][:, 1]).max() > 1.0
     except ValueError:  # the truck spun round (v_x <= 0)
         lost = True
     assert lost

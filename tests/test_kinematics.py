@@ -65,7 +65,7 @@ def test_state_bounds_per_centreline_and_their_intersection() -> None:
     lo, hi = p.state_bounds(None)
     np.testing.assert_array_equal(lo, [-5.0, -2.0, -0.5])
     np.testing.assert_array_equal(hi, [20.1, 2.0, 0.5])
-    with pytest.raises(ParameterError, match="^centreline") as info:
+    with pytest.raises(ParameterError, match=r"^centreline") as info:
         p.state_bounds(3)
     assert info.value.field == "centreline"
 
@@ -113,12 +113,12 @@ def test_invalid_parameters_raise_naming_the_field(changes: dict[str, Any], fiel
 
 
 def test_spacing_validation() -> None:
-    with pytest.raises(ParameterError, match="^d0") as info:
+    with pytest.raises(ParameterError, match=r"^d0") as info:
         Spacing(d0=0.0)
     assert info.value.field == "d0"
-    with pytest.raises(ParameterError, match="^time_headway"):
+    with pytest.raises(ParameterError, match=r"^time_headway"):
         Spacing(time_headway=-0.1)
-    with pytest.raises(ParameterError, match="^policy"):
+    with pytest.raises(ParameterError, match=r"^policy"):
         Spacing(policy="constant-spacing")  # type: ignore[arg-type]
 
 

@@ -97,10 +97,10 @@ def test_infeasible_qp_reports_not_ok(name: str) -> None:
 
 
 def test_unknown_backend_is_refused() -> None:
-    with pytest.raises(ParameterError, match="^backend") as info:
+    with pytest.raises(ParameterError, match=r"^backend") as info:
         make_backend("nope", N, M)
     assert info.value.field == "backend"
-    with pytest.raises(ParameterError, match="^backend"):
+    with pytest.raises(ParameterError, match=r"^backend"):
         make_backend("qpsolvers:nope", N, M)
 
 
@@ -117,12 +117,6 @@ def test_daqp_warm_solves_lower_bound_active_problems() -> None:
         np.testing.assert_allclose(sol.z, [-0.5, -0.5], atol=1e-12)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG: DaqpBackend marks every constraint with lam != 0 as ACTIVE (sense=1), i.e. "
-    "active at its UPPER bound; DAQP needs ACTIVE|LOWER (3) for lam < 0, so a warm start from "
-    "lower-bound-active constraints starts from the wrong working set",
-)
 def test_daqp_warm_start_from_the_same_problem_needs_fewer_iterations() -> None:
     """Warm-started from its own optimal active set, DAQP must not need more iterations than cold.
 

@@ -124,10 +124,7 @@ def test_controller_b_omega_is_larger(
     """Without A3 the terminal set cannot be smaller (here P, K are the same LMI solution)."""
     np.testing.assert_allclose(terminal.K, terminal_b.K)
     for r in range(len(terminal.omega.b)):
-        assert (
-            terminal_b.omega.support(terminal.omega.A[r])
-            >= terminal.omega.b[r] - TOL
-        )
+        assert terminal_b.omega.support(terminal.omega.A[r]) >= terminal.omega.b[r] - TOL
 
 
 def test_polytope_helpers(terminal: TerminalIngredients) -> None:
@@ -213,7 +210,9 @@ def test_cache_key_depends_on_what_the_ingredients_depend_on(params: OuterLoopPa
 
 
 def test_json_round_trip(terminal: TerminalIngredients) -> None:
-    _assert_same(terminal, TerminalIngredients.from_json(json.loads(json.dumps(terminal.to_json()))))
+    _assert_same(
+        terminal, TerminalIngredients.from_json(json.loads(json.dumps(terminal.to_json())))
+    )
 
 
 # --- The paper's printed P, K (Section V) ----------------------------------------------------

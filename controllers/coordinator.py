@@ -1,0 +1,256 @@
+"""Algorithm 1 for a whole platoon, in road coordinates: decide, then run each truck's loops.
+
+:class:`PlatoonController` is what a platoon's trucks run together at each inner step
+(Algorithm 1, steps 2-7): it builds the decision layer's observation from the trucks' states in
+road (Frenet) coordinates, steps the FSM (``controllers.decision``), turns each truck's
+assignment into its error state (14), (11)-(13) and state set X_i(k), and steps its
+:class:`~controllers.hierarchical.TruckController`. The world around it (the plant-only simulator
+of ``controllers.platoon`` or the SUMO co-simulation) supplies the states and applies the
+commands. It knows no simulator.
+
+Road coordinates: ``s`` along the road's reference line, ``d`` to the left of it, ``psi`` the
+heading relative to the road's tangent; lane ``j`` has its centreline at ``d = lane_offsets[j]``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from controllers import decision as fsm
+from controllers.dmpc import Dmpc
+from controllers.hierarchical import TruckCommand, TruckController, TruckMeasurement
+from controllers.kinematics import OuterLoopParams, Spacing
+from controllers.nmpc import InnerLoopParams, Nmpc
+from controllers.qp import DEFAULT_BACKEND
+from controllers.terminal import gamma_h, terminal_ingredients
+from controllers.vehicle import VehicleParams
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, slots=True)
+class RoadState:
+    """A vehicle in road coordinates (centre of gravity)."""
+
+    s: float  # along the reference line [m]
+    d: float  # lateral offset, left positive [m]
+    psi: float  # heading relative to the road's tangent [rad]
+    v_x: float  # longitudinal speed [m/s]
+    v_y: float = 0.0  # lateral speed [m/s]
+    gamma: float = 0.0  # yaw rate [rad/s]
+    curvature: float = 0.0  # 1/R of the road at s [1/m] (left turn positive)
+    length: float = 12.0  # [m]
+
+
+@dataclass(frozen=True)
+class CoordinatorParams:
+    """Parameters shared by the trucks of one platoon."""
+
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    outer: OuterLoopParams = field(default_factory=OuterLoopParams)
+    inner: InnerLoopParams = field(default_factory=InnerLoopParams)
+    spacing: Spacing = field(default_factory=Spacing)
+    safety: fsm.SafetyParams = field(default_factory=fsm.SafetyParams)
+    backend: str = DEFAULT_BACKEND
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """What one step of the platoon controller produced."""
+
+    decision: fsm.Decision
+    commands: dict[str, TruckCommand]  # by truck id
+    errors: dict[str, FloatArray]  # error state x_i(k) each truck's outer loop saw
+
+
+def _wrap(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def nearest_lane(d: float, lane_offsets: Sequence[float]) -> int:
+    """Index of the lane whose centreline is nearest to the lateral offset ``d``."""
+    return int(np.argmin([abs(d - o) for o in lane_offsets]))
+
+
+class PlatoonController:
+    """The decision layer and the two loops of every controlled truck of one platoon.
+
+    Parameters
+    ----------
+    params
+        Shared parameters.
+    leader
+        Id of the human-driven leader V_0.
+    members
+        Controlled members, front to back.
+    candidates
+        ``(truck, behind)`` for controlled trucks outside the platoon that may cut in.
+    """
+
+    def __init__(
+        self,
+        params: CoordinatorParams,
+        leader: str,
+        members: Sequence[str],
+        candidates: Sequence[tuple[str, str]] = (),
+    ) -> None:
+        self.params = params
+        self.leader = leader
+        self.state = fsm.initial_state(tuple(members), tuple(candidates))
+        veh, outer, inner = params.vehicle, params.outer, params.inner
+        self._terminal = terminal_ingredients(outer, (veh.v_x_min, veh.v_x_max))
+        self._gamma_h = gamma_h(inner, veh)
+        self.trucks: dict[str, TruckController] = {}
+        for vid in [*members, *(c for c, _ in candidates)]:
+            self.add_truck(vid)
+        self._last: dict[str, fsm.Assignment] = {}
+
+    def add_truck(self, vid: str) -> None:
+        """Create the controllers of truck ``vid``."""
+        p = self.params
+        self.trucks[vid] = TruckController(
+            Dmpc(p.outer, self._terminal, backend=p.backend),
+            Nmpc(p.vehicle, p.inner, self._gamma_h),
+            p.outer.tau1,
+            p.inner.tau2,
+        )
+
+    def remove_truck(self, vid: str) -> None:
+        """Forget truck ``vid`` (it left the simulation): the platoon closes up behind it."""
+        self.trucks.pop(vid, None)
+        st = self.state
+        members = tuple(m for m in st.members if m != vid)
+        outsiders = tuple(o for o in st.outsiders if o[0] != vid)
+        active = st.active if st.active is None or st.active.vehicle != vid else None
+        phase = st.phase if active is not None else fsm.Phase.VEHICLE_FOLLOWING
+        self.state = replace(st, members=members, outsiders=outsiders, active=active, phase=phase)
+
+    # ------------------------------------------------------------------------------------------
+    def error_state(
+        self,
+        vid: str,
+        a: fsm.Assignment,
+        states: Mapping[str, RoadState],
+        lane_offsets: Sequence[float],
+    ) -> FloatArray:
+        """``[e_x, e_y, e_psi]`` of truck ``vid`` under assignment ``a`` (14), (11), (12b)."""
+        me, pred = states[vid], states[a.predecessor]
+        d_des = self.params.spacing.desired_distance(me.v_x, a.positions_apart)
+        return np.array(
+            [
+                pred.s - me.s - d_des,  # (14), centres of gravity
+                lane_offsets[a.lane] - me.d,  # e_y = centreline - vehicle (DESIGN.md §6)
+                _wrap(0.0 - me.psi),  # psi relative to the road: psi_des = 0
+            ]
+        )
+
+    def step(
+        self,
+        t: float,
+        states: Mapping[str, RoadState],
+        lane_offsets: Sequence[float],
+        platoon_lane: int,
+        *,
+        target_leader: fsm.Neighbour | None = None,
+        target_follower: fsm.Neighbour | None = None,
+        intruders: Mapping[str, tuple[str, RoadState]] | None = None,
+        requests: Sequence[fsm.Request] = (),
+    ) -> StepOutput:
+        """One inner step of Algorithm 1 for every controlled truck.
+
+        Parameters
+        ----------
+        t
+            Time [s].
+        states
+            Road states of the leader, every controlled truck and every intruder, by id.
+        lane_offsets
+            Lateral offset of each lane's centreline [m].
+        platoon_lane
+            Lane index of the platoon.
+        target_leader, target_follower
+            Nearest vehicles ahead and behind the current lane changer in its target lane.
+        intruders
+            ``member -> (intruder id, its road state)`` for foreign vehicles between a member
+            and its platoon predecessor in the platoon's lane.
+        requests
+            New manoeuvre requests.
+        """
+        intruders = intruders or {}
+        all_states = dict(states)
+        for iid, ist in intruders.values():
+            all_states[iid] = ist
+        lanes = {vid: nearest_lane(all_states[vid].d, lane_offsets) for vid in self.trucks}
+        if not self._last:  # first step: the assignments of the initial FSM state
+            bare = fsm.Observation(
+                t=t,
+                leader=self.leader,
+                platoon_lane=platoon_lane,
+                vehicles=tuple(
+                    fsm.VehicleObs(vid, all_states[vid].s, all_states[vid].v_x, lanes[vid])
+                    for vid in self.trucks
+                ),
+            )
+            self._last = fsm.assignments(self.state, bare)
+        observed = []
+        for vid in self.trucks:
+            me = all_states[vid]
+            e = np.zeros(3)
+            if vid in self._last and self._last[vid].predecessor in all_states:
+                e = self.error_state(vid, self._last[vid], all_states, lane_offsets)
+            observed.append(
+                fsm.VehicleObs(
+                    id=vid, s=me.s, v=me.v_x, lane=lanes[vid], e_x=float(e[0]), e_y=float(e[1]),
+                    length=me.length,
+                )
+            )  # fmt: skip
+        obs = fsm.Observation(
+            t=t,
+            leader=self.leader,
+            platoon_lane=platoon_lane,
+            vehicles=tuple(observed),
+            target_leader=target_leader,
+            target_follower=target_follower,
+            intruders=tuple(
+                (m, fsm.Neighbour(iid, _gap(all_states[m], ist), ist.v_x))
+                for m, (iid, ist) in intruders.items()
+            ),
+            requests=tuple(requests),
+        )
+        p = self.params
+        self.state, decision = fsm.step(
+            self.state, obs, p.safety, e_x_s=p.outer.e_x_s, e_y_s=p.outer.e_y_s
+        )
+        commands, errors = {}, {}
+        for vid, a in decision.assignments.items():
+            if vid not in self.trucks or a.predecessor not in all_states:
+                continue
+            me = all_states[vid]
+            x = self.error_state(vid, a, all_states, lane_offsets)
+            x_min, x_max = p.outer.state_bounds(min(a.centreline_set, p.outer.n_centrelines - 1))
+            if a.positions_apart > 1:  # gap-generation: e_x starts at -(i - j - 1) d0 (step 4)
+                x_min = x_min.copy()
+                x_min[0] -= (a.positions_apart - 1) * p.spacing.d0
+            errors[vid] = x
+            commands[vid] = self.trucks[vid].step(
+                TruckMeasurement(
+                    x=(float(x[0]), float(x[1]), float(x[2])),
+                    xhat=(me.v_x, me.v_y, me.gamma),
+                    v_x_pred=all_states[a.predecessor].v_x,
+                    gamma_des=me.v_x * me.curvature,  # (13b)
+                    x_min=(float(x_min[0]), float(x_min[1]), float(x_min[2])),
+                    x_max=(float(x_max[0]), float(x_max[1]), float(x_max[2])),
+                )
+            )
+        self._last = dict(decision.assignments)
+        return StepOutput(decision=decision, commands=commands, errors=errors)
+
+
+def _gap(rear: RoadState, front: RoadState) -> float:
+    """Bumper-to-bumper gap between two vehicles in road coordinates [m]."""
+    return max(0.0, front.s - rear.s - 0.5 * (front.length + rear.length))

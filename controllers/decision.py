@@ -1,0 +1,541 @@
+"""Decision layer: the finite-state machine of Section III (Fig. 4), as a pure function.
+
+``step(state, observation) -> (state, decision)``: no side effects, no SUMO, plain numbers in and
+out (STYLE.md #10). The co-simulation (or the plant-only simulator) builds the
+:class:`Observation` each inner step and applies the :class:`Decision`.
+
+Phases (Fig. 4) and what they decide (the communication matrix A of (1) as each member's desired
+predecessor, the desired centreline, and the state set X_i(k) of Algorithm 1, step 4):
+
+* **vehicle-following**: every member follows the one ahead, ``a_{i,i-1} = 1``, all in the
+  platoon's lane. A cut-in candidate (a controlled truck in an adjacent lane) already tracks its
+  future slot: it follows the member it will cut in behind, in its own lane.
+* **gap-generation** (cut-in of V_c between V_{c-1} and V_{c+1}): V_{c+1} follows V_{c-1} at twice
+  the spacing, ``a_{c+1,c-1} = 1``; V_c keeps its lane and follows V_{c-1}. Switches to
+  lane-changing when (20) holds for V_c and V_{c+1} **and** the target lane is safe (below).
+  For a cut-out the matrix stays; the phase is only entered (and waited in) while the target
+  lane is not safe.
+* **lane-changing**: cut-in: ``a_{i,i-1} = 1`` for all (V_{c+1} follows V_c), V_c's centreline is
+  the platoon's. Cut-out: the matrix stays, V_c's centreline is the target lane; once V_c has
+  left the platoon's lane, V_{c+1} follows V_{c-1}. Back to vehicle-following when V_c is in its
+  target lane and (20) holds for V_c and for the member behind it.
+
+Beyond the paper:
+
+* **Safe lane changes in traffic.** Lane-changing also requires that the gap to the target
+  lane's nearest leader ahead of the lane changer and to its nearest follower behind are at least
+  a safe distance (``SafetyParams.safe_distance``: the braking-distance difference, a time gap
+  and a margin); otherwise the phase stays in gap-generation with the reason in the decision.
+* **Intruders.** A foreign vehicle between V_{i-1} and V_i in the platoon's lane becomes V_i's
+  predecessor until it leaves, with an event on each switch.
+* **One manoeuvre at a time** (Remark 2): requests queue; a request naming a non-member, or one
+  that conflicts with the manoeuvre in progress or a queued one, is rejected with a reason.
+
+The state bounds: ``centreline_set`` of a member is the index d of (23)-(24) into the per-centreline
+e_y bounds of Table III ({±2, ±4, ±6} m): 0 while on its lane's centreline, 1 while changing by
+one lane (its e_y starts at a lane width from the target), 2 for two lanes.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, replace
+
+from controllers import _checks
+from controllers.errors import ParameterError
+
+
+class Phase(enum.Enum):
+    """The three phases of Fig. 4."""
+
+    VEHICLE_FOLLOWING = "vehicle-following"
+    GAP_GENERATION = "gap-generation"
+    LANE_CHANGING = "lane-changing"
+
+
+class Kind(enum.Enum):
+    """Manoeuvre kinds."""
+
+    CUT_IN = "cut-in"
+    CUT_OUT = "cut-out"
+
+
+@dataclass(frozen=True, slots=True)
+class Request:
+    """A manoeuvre request (from the scenario's triggers, via the co-simulation).
+
+    ``behind`` is the member after which V_c cuts in (cut-in only); ``target_lane`` the lane a
+    cut-out vehicle leaves to (cut-out only; for a cut-in it is the platoon's lane).
+    """
+
+    kind: Kind
+    vehicle: str
+    behind: str | None = None
+    target_lane: int | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleObs:
+    """One controlled truck as the decision layer sees it (plain numbers)."""
+
+    id: str
+    s: float  # position along the road (centre of gravity) [m]
+    v: float  # longitudinal speed [m/s]
+    lane: int  # index of the lane whose centreline is nearest
+    e_x: float = 0.0  # spacing error (14) to its current desired predecessor [m]
+    e_y: float = 0.0  # lateral error to its current desired centreline [m]
+    length: float = 12.0  # vehicle length [m]
+
+
+@dataclass(frozen=True, slots=True)
+class Neighbour:
+    """A vehicle in a lane next to a truck: the nearest leader or follower there."""
+
+    id: str
+    gap: float  # bumper-to-bumper distance to the truck [m] (>= 0)
+    v: float  # its speed [m/s]
+
+
+@dataclass(frozen=True, slots=True)
+class Observation:
+    """Everything the decision layer needs at one instant."""
+
+    t: float  # [s]
+    leader: str  # the platoon's leader V_0 (human-driven)
+    platoon_lane: int  # lane index of the platoon
+    vehicles: tuple[VehicleObs, ...]  # every controlled truck (members and candidates)
+    # target-lane traffic of the lane changer: nearest leader ahead and follower behind
+    target_leader: Neighbour | None = None
+    target_follower: Neighbour | None = None
+    # foreign vehicles in the platoon's lane, keyed by the member right behind them
+    intruders: tuple[tuple[str, Neighbour], ...] = ()
+    requests: tuple[Request, ...] = ()  # new requests at this instant
+
+    def vehicle(self, vid: str) -> VehicleObs | None:
+        """The observation of truck ``vid``, if present."""
+        for v in self.vehicles:
+            if v.id == vid:
+                return v
+        return None
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyParams:
+    """Gating of lane changes in traffic (beyond the paper)."""
+
+    deceleration: float = 3.0  # braking deceleration assumed for both vehicles [m/s^2]
+    time_gap: float = 1.0  # time gap kept on top of the braking distances [s]
+    margin: float = 5.0  # standstill margin [m]
+
+    def __post_init__(self) -> None:
+        _checks.positive("deceleration", self.deceleration)
+        _checks.nonnegative("time_gap", self.time_gap)
+        _checks.nonnegative("margin", self.margin)
+
+    def safe_distance(self, v_rear: float, v_front: float) -> float:
+        """Gap [m] the rear vehicle needs behind the front one: braking distances, time gap, margin.
+
+        ``max(0, (v_rear^2 - v_front^2) / (2 b)) + T v_rear + margin``.
+        """
+        braking = max(0.0, (v_rear**2 - v_front**2) / (2.0 * self.deceleration))
+        return braking + self.time_gap * v_rear + self.margin
+
+
+@dataclass(frozen=True, slots=True)
+class Assignment:
+    """What the decision layer asks of one truck."""
+
+    predecessor: str  # desired predecessor (a member, the leader, or an intruder)
+    positions_apart: int  # i - j of (9)/(10) for the spacing to the predecessor
+    lane: int  # desired centreline (lane index)
+    centreline_set: int  # index d of the e_y bounds of (23)-(24)
+    member: bool  # part of the platoon (False: a candidate or a truck that has cut out)
+
+
+@dataclass(frozen=True, slots=True)
+class Event:
+    """A phase switch or a predecessor switch, for ``events.csv``."""
+
+    t: float
+    vehicle: str
+    from_phase: str
+    to_phase: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The decision layer's output at one instant."""
+
+    phase: Phase
+    assignments: dict[str, Assignment]  # by truck id
+    reason: str  # why the phase is what it is (e.g. what gap-generation waits for)
+    events: tuple[Event, ...] = ()
+    rejected: tuple[tuple[Request, str], ...] = ()  # requests refused at this instant, why
+
+    def predecessor_of(self, vid: str) -> str:
+        """The desired predecessor of ``vid`` (row of the communication matrix (1))."""
+        return self.assignments[vid].predecessor
+
+
+@dataclass(frozen=True)
+class FsmState:
+    """The decision layer's memory between instants."""
+
+    members: tuple[str, ...]  # platoon members V_1..V_N, front to back (V_0 excluded)
+    phase: Phase = Phase.VEHICLE_FOLLOWING
+    active: Request | None = None
+    queue: tuple[Request, ...] = ()
+    left: bool = False  # cut-out: V_c has left the platoon's lane
+    # trucks outside the platoon: (id, the vehicle it follows, its lane or None = its own lane);
+    # cut-in candidates track their slot, a truck that cut out keeps following its old predecessor
+    outsiders: tuple[tuple[str, str, int | None], ...] = ()
+    intruder_of: tuple[tuple[str, str], ...] = ()  # member -> intruder id it currently follows
+
+
+def initial_state(
+    members: tuple[str, ...], candidates: tuple[tuple[str, str], ...] = ()
+) -> FsmState:
+    """The FSM at k = 0: vehicle-following (Section III.A.1).
+
+    Parameters
+    ----------
+    members
+        Controlled platoon members, front to back (the leader V_0 is not one).
+    candidates
+        ``(truck, behind)``: controlled trucks outside the platoon that will cut in behind the
+        given member (or the leader); they track that slot in their own lane.
+    """
+    if len(set(members)) != len(members):
+        raise ParameterError("members", f"a member is listed twice: {members!r}")
+    return FsmState(
+        members=tuple(members), outsiders=tuple((c, behind, None) for c, behind in candidates)
+    )
+
+
+def step(
+    state: FsmState,
+    obs: Observation,
+    params: SafetyParams | None = None,
+    *,
+    e_x_s: float = 0.5,
+    e_y_s: float = 0.05,
+) -> tuple[FsmState, Decision]:
+    """One transition of the FSM (Fig. 4) from ``state`` given ``obs``.
+
+    Parameters
+    ----------
+    state
+        The FSM's memory.
+    obs
+        The instant's observation (errors relative to the previous decision's assignments).
+    params
+        Lane-change gating parameters.
+    e_x_s, e_y_s
+        Tolerances of the switching set (20) [m].
+
+    Returns
+    -------
+    tuple
+        The new state and the decision.
+    """
+    params = params or SafetyParams()
+    events: list[Event] = []
+    rejected: list[tuple[Request, str]] = []
+    queue = list(state.queue)
+    for req in obs.requests:
+        why = _refusal(state, queue, req, obs)
+        if why:
+            rejected.append((req, why))
+        else:
+            queue.append(req)
+    st = replace(state, queue=tuple(queue))
+
+    def in_c(vid: str) -> bool:  # (20)
+        v = obs.vehicle(vid)
+        return v is not None and abs(v.e_x) <= e_x_s and abs(v.e_y) <= e_y_s
+
+    reason = ""
+    if st.phase is Phase.VEHICLE_FOLLOWING and st.active is None and st.queue:
+        req, rest = st.queue[0], st.queue[1:]
+        st = replace(st, active=req, queue=rest, left=False)
+        if req.kind is Kind.CUT_IN:
+            st, events = _switch(
+                st,
+                Phase.GAP_GENERATION,
+                obs.t,
+                req.vehicle,
+                f"cut-in of {req.vehicle} behind {req.behind} requested",
+                events,
+            )
+        else:
+            safe, why = _target_safe(obs, req.vehicle, params)
+            if safe:
+                st, events = _switch(
+                    st,
+                    Phase.LANE_CHANGING,
+                    obs.t,
+                    req.vehicle,
+                    f"cut-out of {req.vehicle} requested; target lane safe",
+                    events,
+                )
+            else:
+                st, events = _switch(
+                    st,
+                    Phase.GAP_GENERATION,
+                    obs.t,
+                    req.vehicle,
+                    f"cut-out of {req.vehicle} requested; {why}",
+                    events,
+                )
+    elif st.phase is Phase.GAP_GENERATION and st.active is not None:
+        req = st.active
+        if req.kind is Kind.CUT_IN:
+            behind_c = _member_after(st.members, req.behind)
+            waiting = [v for v in (req.vehicle, behind_c) if v is not None and not in_c(v)]
+            safe, why = _target_safe(obs, req.vehicle, params)
+            if waiting:
+                reason = f"waiting for (20): {', '.join(waiting)}"
+            elif not safe:
+                reason = why
+            else:
+                st, events = _switch(
+                    st,
+                    Phase.LANE_CHANGING,
+                    obs.t,
+                    req.vehicle,
+                    "gap generated, (20) holds, target lane safe",
+                    events,
+                )
+        else:
+            safe, why = _target_safe(obs, req.vehicle, params)
+            if safe:
+                st, events = _switch(
+                    st, Phase.LANE_CHANGING, obs.t, req.vehicle, "target lane safe", events
+                )
+            else:
+                reason = why
+    elif st.phase is Phase.LANE_CHANGING and st.active is not None:
+        req = st.active
+        veh = obs.vehicle(req.vehicle)
+        if req.kind is Kind.CUT_IN:
+            if veh is not None and veh.lane == obs.platoon_lane and in_c(req.vehicle):
+                members = _insert_after(st.members, req.behind, req.vehicle)
+                outsiders = tuple(o for o in st.outsiders if o[0] != req.vehicle)  # now a member
+                st = replace(st, members=members, outsiders=outsiders)
+                nxt = _member_after(members, req.vehicle)
+                if nxt is None or in_c(nxt):
+                    st, events = _switch(
+                        st,
+                        Phase.VEHICLE_FOLLOWING,
+                        obs.t,
+                        req.vehicle,
+                        f"{req.vehicle} in the platoon's lane, (20) holds",
+                        events,
+                    )
+                    st = replace(st, active=None)
+                else:
+                    reason = f"waiting for (20): {nxt}"
+            else:
+                reason = f"{req.vehicle} changing lanes"
+        else:
+            target = req.target_lane if req.target_lane is not None else obs.platoon_lane
+            if not st.left and veh is not None and veh.lane == target:
+                pred = _member_before(st.members, req.vehicle, obs.leader)
+                st = replace(
+                    st,
+                    left=True,
+                    members=tuple(m for m in st.members if m != req.vehicle),
+                    outsiders=(*st.outsiders, (req.vehicle, pred, target)),
+                )
+                events.append(
+                    Event(
+                        obs.t,
+                        req.vehicle,
+                        st.phase.value,
+                        st.phase.value,
+                        f"{req.vehicle} has left the platoon's lane",
+                    )
+                )
+            if st.left:
+                pred = next(o[1] for o in st.outsiders if o[0] == req.vehicle)
+                after = _member_after(st.members, pred)
+                done = in_c(req.vehicle) and (after is None or in_c(after))
+                if done:
+                    st, events = _switch(
+                        st,
+                        Phase.VEHICLE_FOLLOWING,
+                        obs.t,
+                        req.vehicle,
+                        f"{req.vehicle} in its target lane, (20) holds",
+                        events,
+                    )
+                    st = replace(st, active=None, left=False)
+                else:
+                    reason = "waiting for (20)"
+            else:
+                reason = f"{req.vehicle} changing lanes"
+    # intruders: switch predecessors, with events
+    intruders = dict(obs.intruders)
+    old = dict(st.intruder_of)
+    new: dict[str, str] = {}
+    for member in st.members:
+        if member in intruders:
+            new[member] = intruders[member].id
+            if old.get(member) != intruders[member].id:
+                events.append(
+                    Event(
+                        obs.t,
+                        member,
+                        st.phase.value,
+                        st.phase.value,
+                        f"intruder {intruders[member].id} ahead: following it",
+                    )
+                )
+        elif member in old:
+            events.append(
+                Event(
+                    obs.t,
+                    member,
+                    st.phase.value,
+                    st.phase.value,
+                    f"intruder {old[member]} left: following the platoon again",
+                )
+            )
+    st = replace(st, intruder_of=tuple(sorted(new.items())))
+    if not reason:
+        reason = _describe(st)
+    return st, Decision(
+        phase=st.phase,
+        assignments=assignments(st, obs),
+        reason=reason,
+        events=tuple(events),
+        rejected=tuple(rejected),
+    )
+
+
+def assignments(st: FsmState, obs: Observation) -> dict[str, Assignment]:
+    """The communication matrix and centrelines of ``st`` (Section III.A)."""
+    lane = obs.platoon_lane
+    chain = [obs.leader, *st.members]
+    out = {vid: Assignment(chain[i], 1, lane, 0, True) for i, vid in enumerate(st.members)}
+    for vid, pred, own in st.outsiders:
+        v = obs.vehicle(vid)
+        out[vid] = Assignment(
+            pred, 1, own if own is not None else (v.lane if v else lane), 0, False
+        )
+    req = st.active
+    if req is not None and req.kind is Kind.CUT_IN and req.vehicle not in st.members:
+        nxt = _member_after(st.members, req.behind)
+        c = out[req.vehicle]
+        if st.phase is Phase.GAP_GENERATION and nxt is not None:  # a_{c+1,c-1} = 1, 2 d0
+            out[nxt] = replace(out[nxt], predecessor=c.predecessor, positions_apart=2)
+        elif st.phase is Phase.LANE_CHANGING:  # a_{i,i-1} = 1: V_c moves to the platoon's lane
+            out[req.vehicle] = replace(c, lane=lane, centreline_set=abs(c.lane - lane))
+            if nxt is not None:
+                out[nxt] = replace(out[nxt], predecessor=req.vehicle, positions_apart=1)
+    if req is not None and req.kind is Kind.CUT_OUT and st.phase is Phase.LANE_CHANGING:
+        if not st.left and req.target_lane is not None:  # matrix unchanged, new centreline
+            out[req.vehicle] = replace(
+                out[req.vehicle], lane=req.target_lane, centreline_set=abs(req.target_lane - lane)
+            )
+    for member, intruder in st.intruder_of:
+        if member in out:
+            out[member] = replace(out[member], predecessor=intruder, positions_apart=1)
+    return out
+
+
+# -- helpers ---------------------------------------------------------------------------------
+def _switch(
+    st: FsmState, to: Phase, t: float, vehicle: str, reason: str, events: list[Event]
+) -> tuple[FsmState, list[Event]]:
+    events = [*events, Event(t, vehicle, st.phase.value, to.value, reason)]
+    return replace(st, phase=to), events
+
+
+def _member_after(members: tuple[str, ...], vid: str | None) -> str | None:
+    if vid is None:
+        return None
+    if vid not in members:
+        return members[0] if members else None  # behind the leader: the first member
+    i = members.index(vid)
+    return members[i + 1] if i + 1 < len(members) else None
+
+
+def _member_before(members: tuple[str, ...], vid: str, leader: str) -> str:
+    i = members.index(vid)
+    return members[i - 1] if i > 0 else leader
+
+
+def _insert_after(members: tuple[str, ...], behind: str | None, vid: str) -> tuple[str, ...]:
+    rest = [m for m in members if m != vid]
+    if behind is None or behind not in rest:
+        return (vid, *rest)  # behind the leader
+    i = rest.index(behind)
+    return (*rest[: i + 1], vid, *rest[i + 1 :])
+
+
+def _refusal(st: FsmState, queue: list[Request], req: Request, obs: Observation) -> str:
+    """Why ``req`` is refused ('' if accepted)."""
+    busy = [r.vehicle for r in ([st.active] if st.active else []) + queue]
+    candidates = {o[0] for o in st.outsiders if o[2] is None}
+    if req.vehicle in busy:
+        return f"{req.vehicle} already has a manoeuvre in progress or queued"
+    if req.kind is Kind.CUT_IN:
+        if req.vehicle in st.members:
+            return f"{req.vehicle} is already a member of the platoon"
+        if req.vehicle not in candidates:
+            return f"{req.vehicle} is not a controlled truck that can cut in"
+        if req.behind is None or (req.behind not in st.members and req.behind != obs.leader):
+            return f"cut-in behind {req.behind!r}: not a member of the platoon"
+        if req.behind in busy:
+            return f"cut-in behind {req.behind}, which has a manoeuvre of its own"
+    else:
+        if req.vehicle not in st.members:
+            return f"{req.vehicle} is not a member of the platoon"
+        if req.target_lane is None or req.target_lane == obs.platoon_lane:
+            return f"cut-out of {req.vehicle}: target lane must differ from the platoon's"
+    return ""
+
+
+def _target_safe(obs: Observation, vid: str, params: SafetyParams) -> tuple[bool, str]:
+    """Whether the target lane's gaps ahead of and behind ``vid`` are safe (and why not)."""
+    v = obs.vehicle(vid)
+    if v is None:
+        return False, f"{vid} not observed"
+    problems = []
+    lead, follow = obs.target_leader, obs.target_follower
+    if lead is not None:
+        need = params.safe_distance(v.v, lead.v)
+        if lead.gap < need:
+            problems.append(f"gap {lead.gap:.1f} m to {lead.id} ahead < {need:.1f} m")
+    if follow is not None:
+        need = params.safe_distance(follow.v, v.v)
+        if follow.gap < need:
+            problems.append(f"gap {follow.gap:.1f} m to {follow.id} behind < {need:.1f} m")
+    if problems:
+        return False, "target lane not safe: " + "; ".join(problems)
+    return True, ""
+
+
+def _describe(st: FsmState) -> str:
+    if st.active is None:
+        return "vehicle-following"
+    return f"{st.phase.value}: {st.active.kind.value} of {st.active.vehicle}"
+
+
+__all__ = [
+    "Assignment",
+    "Decision",
+    "Event",
+    "FsmState",
+    "Kind",
+    "Neighbour",
+    "Observation",
+    "Phase",
+    "Request",
+    "SafetyParams",
+    "VehicleObs",
+    "initial_state",
+    "step",
+]
