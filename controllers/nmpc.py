@@ -214,7 +214,9 @@ class Nmpc:
             return dynamics(x, u, veh)
 
         x = x0
-        xs, r, slips = [x0], [], []
+        xs: list[Any] = [x0]
+        r: list[Any] = []
+        slips: list[Any] = []
         for t in range(h):
             u = ca.vertcat(Us[2 * t] * self._scale[0], Us[2 * t + 1])
             slips.extend(slip_angles(x[0], x[1], x[2], u[1], veh))  # (5)
