@@ -233,9 +233,9 @@ class PlatoonController:
             me = all_states[vid]
             x = self.error_state(vid, a, all_states, lane_offsets)
             x_min, x_max = p.outer.state_bounds(min(a.centreline_set, p.outer.n_centrelines - 1))
-            if a.positions_apart > 1:  # gap-generation: e_x starts at -(i - j - 1) d0 (step 4)
+            if a.positions_apart > 1:  # gap-generation: e_x starts a gap short (step 4)
                 x_min = x_min.copy()
-                x_min[0] -= (a.positions_apart - 1) * p.spacing.d0
+                x_min[0] -= p.spacing.desired_distance(me.v_x, a.positions_apart - 1)
             errors[vid] = x
             commands[vid] = self.trucks[vid].step(
                 TruckMeasurement(

@@ -126,11 +126,15 @@ class SafetyParams:
     deceleration: float = 3.0  # braking deceleration assumed for both vehicles [m/s^2]
     time_gap: float = 1.0  # time gap kept on top of the braking distances [s]
     margin: float = 5.0  # standstill margin [m]
+    # a cut-out vehicle has left the platoon's lane once it is within this distance of its
+    # target centreline (|e_y|): only then does the member behind it close up [m]
+    leave_tolerance: float = 0.5
 
     def __post_init__(self) -> None:
         _checks.positive("deceleration", self.deceleration)
         _checks.nonnegative("time_gap", self.time_gap)
         _checks.nonnegative("margin", self.margin)
+        _checks.positive("leave_tolerance", self.leave_tolerance)
 
     def safe_distance(self, v_rear: float, v_front: float) -> float:
         """Gap [m] the rear vehicle needs behind the front one: braking distances, time gap, margin.
@@ -340,7 +344,12 @@ def step(
                 reason = f"{req.vehicle} changing lanes"
         else:
             target = req.target_lane if req.target_lane is not None else obs.platoon_lane
-            if not st.left and veh is not None and veh.lane == target:
+            if (
+                not st.left
+                and veh is not None
+                and veh.lane == target
+                and abs(veh.e_y) <= params.leave_tolerance
+            ):
                 pred = _member_before(st.members, req.vehicle, obs.leader)
                 st = replace(
                     st,

@@ -4,9 +4,12 @@ Equations (9)-(18), (20) and (22)-(27) of the paper.
 
 Sign conventions (DESIGN.md §6, stated once here and tested):
 
-* ``e_x = p_x,j - p_x,i - d_des`` with ``d_des`` from (9) or (10). The paper's (14) multiplies
-  ``d_des`` by ``(i - j)`` again although (9)-(10) already contain it; ``d_des`` is used once.
-  ``e_x > 0``: the follower is too far behind.
+* ``e_x = p_x,j - p_x,i - (i - j) d_des`` (14) with the per-gap distance ``d_des = d0`` (9) or
+  ``d_des = T_h v_x,i + d0`` (10). (9)-(10) print the factor ``(i - j)`` inside ``d_des`` and
+  (14) applies it again; it is applied once, to the whole per-gap distance as in (14): then a
+  follower that keeps two gaps to the vehicle two places ahead during gap-generation leaves
+  exactly the room the cut-in vehicle needs under either policy (with ``T_h v + 2 d0`` it would
+  be short by ``T_h v``). ``e_x > 0``: the follower is too far behind.
 * ``e_y = p_y(l_d) - p_y``: centreline minus vehicle, the convention of (12a), (13a) and of the
   initial values of Case 1 (Section V.A). (11) prints the opposite sign, which contradicts (12a).
   ``e_y > 0``: the centreline is to the vehicle's left.
@@ -74,12 +77,12 @@ class Spacing:
         Returns
         -------
         float
-            ``(i - j) d0`` by (9), or ``T_h v_x + (i - j) d0`` by (10).
+            ``(i - j) d0`` by (9), or ``(i - j) (T_h v_x + d0)`` by (10) and (14).
         """
-        d = positions_apart * self.d0
+        per_gap = self.d0
         if self.policy is SpacingPolicy.CONSTANT_TIME_HEADWAY:
-            d += self.time_headway * v_x
-        return d
+            per_gap += self.time_headway * v_x
+        return positions_apart * per_gap
 
 
 @dataclass(frozen=True, slots=True)

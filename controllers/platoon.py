@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from controllers import _checks
 from controllers import decision as fsm
-from controllers.coordinator import CoordinatorParams, PlatoonController, RoadState
+from controllers.coordinator import CoordinatorParams, PlatoonController, RoadState, nearest_lane
 from controllers.dmpc import OuterStatus
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams, kinematic_input
@@ -73,6 +73,26 @@ class TruckStart:
     dv: float = 0.0  # speed offset from the leader's [m/s]
 
 
+@dataclass(frozen=True, slots=True)
+class ForeignVehicle:
+    """A background vehicle at constant speed, which may switch lanes at given times."""
+
+    id: str
+    lane: int
+    s0: float  # initial position of its centre along the road [m]
+    v: float  # speed [m/s]
+    moves: tuple[tuple[float, int], ...] = ()  # (time [s], new lane): an instant lane switch
+    length: float = 4.5  # [m]
+
+    def lane_at(self, t: float) -> int:
+        """Its lane at time ``t``."""
+        lane = self.lane
+        for tm, new in self.moves:
+            if t >= tm:
+                lane = new
+        return lane
+
+
 @dataclass(frozen=True)
 class PlatoonConfig:
     """Everything the plant-only platoon simulation needs."""
@@ -84,6 +104,7 @@ class PlatoonConfig:
     # cut-in candidates: (start, the member or leader it will cut in behind)
     candidates: tuple[tuple[TruckStart, str], ...] = ()
     requests: tuple[tuple[float, fsm.Request], ...] = ()  # (time [s], request)
+    foreign: tuple[ForeignVehicle, ...] = ()  # background traffic
     n_lanes: int = 3
     lane_width: float = 3.75  # [m]
     plant_substeps: int = 4  # RK4 sub-steps of the plant per tau2 (stiff for m = 1800 kg)
@@ -128,6 +149,7 @@ class PlatoonRun:
     inner_status: dict[str, list[InnerStatus]]
     outer_solve_s: dict[str, FloatArray]
     inner_solve_s: dict[str, FloatArray]
+    foreign: dict[str, FloatArray]  # (n, 2): [s, d] of each background vehicle
 
     def increment_excess(self, params: OuterLoopParams) -> float:
         """Largest excess of an applied outer increment over its bounds (27) (<= 0 is fine)."""
@@ -177,6 +199,7 @@ def simulate_platoon(config: PlatoonConfig, duration: float) -> PlatoonRun:
         for k in ("state", "inputs", "error", "pred", "lane", "outer_u", "outer_status",
                   "inner_status", "outer_solve", "inner_solve")
     }  # fmt: skip
+    rec["foreign"] = {}
     phases: list[str] = []
     events: list[fsm.Event] = []
     rejected: list[tuple[float, fsm.Request, str]] = []
@@ -188,7 +211,17 @@ def simulate_platoon(config: PlatoonConfig, duration: float) -> PlatoonRun:
         due = [r for (tr, r) in pending if tr <= t + 1e-9]
         pending = [(tr, r) for (tr, r) in pending if tr > t + 1e-9]
         road = {vid: _road(s) for vid, s in state.items()}
-        out = ctrl.step(t, road, lane_offsets, 0, requests=due)
+        others = {
+            f.id: RoadState(f.s0 + f.v * t, lane_offsets[f.lane_at(t)], 0.0, f.v, length=f.length)
+            for f in config.foreign
+        }
+        lead, follow = _target_neighbours(ctrl, road, others, lane_offsets, due)
+        out = ctrl.step(
+            t, road, lane_offsets, 0, target_leader=lead, target_follower=follow,
+            intruders=_intruders(ctrl, road, others, lane_offsets, 0), requests=due,
+        )  # fmt: skip
+        for fid, f in others.items():
+            rec["foreign"].setdefault(fid, []).append((f.s, f.d))
         events.extend(out.decision.events)
         rejected.extend((t, r, why) for r, why in out.decision.rejected)
         phases.append(out.decision.phase.value)
@@ -237,6 +270,7 @@ def simulate_platoon(config: PlatoonConfig, duration: float) -> PlatoonRun:
         inner_status={v: x for v, x in rec["inner_status"].items() if v != "V0"},
         outer_solve_s={v: np.array(x) for v, x in rec["outer_solve"].items() if v != "V0"},
         inner_solve_s={v: np.array(x) for v, x in rec["inner_solve"].items() if v != "V0"},
+        foreign={v: np.array(x) for v, x in rec["foreign"].items()},
     )
 
 
@@ -259,3 +293,69 @@ def _road(state: FloatArray) -> RoadState:
         s=float(state[0]), d=float(state[1]), psi=float(state[2]), v_x=float(state[3]),
         v_y=float(state[4]), gamma=float(state[5]),
     )  # fmt: skip
+
+
+def _target_neighbours(
+    ctrl: PlatoonController,
+    road: dict[str, RoadState],
+    others: dict[str, RoadState],
+    lane_offsets: Sequence[float],
+    due: Sequence[fsm.Request] = (),
+) -> tuple[fsm.Neighbour | None, fsm.Neighbour | None]:
+    """Nearest vehicles ahead of and behind the lane changer in its target lane.
+
+    The lane changer is that of the active manoeuvre, else of the next one to start (queued or
+    arriving now). Only background vehicles count: the platoon's own gap is the FSM's (20).
+    """
+    upcoming = [*([ctrl.state.active] if ctrl.state.active else []), *ctrl.state.queue, *due]
+    req = upcoming[0] if upcoming else None
+    if req is None or req.vehicle not in road:
+        return None, None
+    target = 0 if req.kind is fsm.Kind.CUT_IN else (req.target_lane or 0)
+    me = road[req.vehicle]
+    everyone = {**road, **others}
+    ahead = [
+        (v.s, vid)
+        for vid, v in everyone.items()
+        if vid != req.vehicle and nearest_lane(v.d, lane_offsets) == target and v.s > me.s
+    ]
+    behind = [
+        (v.s, vid)
+        for vid, v in everyone.items()
+        if vid != req.vehicle and nearest_lane(v.d, lane_offsets) == target and v.s <= me.s
+    ]
+    lead = follow = None
+    if ahead:
+        vid = min(ahead)[1]
+        if vid in others:
+            o = others[vid]
+            lead = fsm.Neighbour(vid, max(0.0, o.s - me.s - 0.5 * (o.length + me.length)), o.v_x)
+    if behind:
+        vid = max(behind)[1]
+        if vid in others:
+            o = others[vid]
+            follow = fsm.Neighbour(vid, max(0.0, me.s - o.s - 0.5 * (o.length + me.length)), o.v_x)
+    return lead, follow
+
+
+def _intruders(
+    ctrl: PlatoonController,
+    road: dict[str, RoadState],
+    others: dict[str, RoadState],
+    lane_offsets: Sequence[float],
+    platoon_lane: int,
+) -> dict[str, tuple[str, RoadState]]:
+    """Background vehicles between a member and its platoon predecessor in the platoon's lane."""
+    found: dict[str, tuple[str, RoadState]] = {}
+    chain = [ctrl.leader, *ctrl.state.members]
+    for ahead, member in zip(chain, chain[1:], strict=False):
+        lo, hi = road[member].s, road[ahead].s
+        inside = [
+            (o.s, oid)
+            for oid, o in others.items()
+            if nearest_lane(o.d, lane_offsets) == platoon_lane and lo < o.s < hi
+        ]
+        if inside:
+            oid = min(inside)[1]
+            found[member] = (oid, others[oid])
+    return found

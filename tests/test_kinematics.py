@@ -231,7 +231,8 @@ def test_spacing_policies_9_and_10() -> None:
     assert cs.desired_distance(25.0, positions_apart=2) == 40.0  # (9): (i - j) d0
     cth = Spacing(SpacingPolicy.CONSTANT_TIME_HEADWAY, d0=20.0, time_headway=0.8)
     assert cth.desired_distance(25.0) == pytest.approx(0.8 * 25.0 + 20.0)  # (10)
-    assert cth.desired_distance(25.0, positions_apart=2) == pytest.approx(20.0 + 40.0)
+    # (14) applies (i - j) to the whole per-gap distance (kinematics module docstring)
+    assert cth.desired_distance(25.0, positions_apart=2) == pytest.approx(2 * (20.0 + 20.0))
     assert cth.desired_distance(0.0) == 20.0
 
 

@@ -1,0 +1,143 @@
+"""The paper's four manoeuvre experiments on the plant alone (no SUMO), plus traffic cases.
+
+Cut-in and cut-out, each at a constant leader speed of 20 m/s with d0 = 20 m (Figs. 10, 12) and
+with a time-varying leader speed under constant time headway, d0 = 10 m, T_h = 0.8 s
+(Figs. 11, 13). Shortened: the requests come at 10-12 s instead of 120-150 s.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers import decision as fsm
+from controllers.coordinator import CoordinatorParams
+from controllers.kinematics import Spacing, SpacingPolicy
+from controllers.nmpc import InnerLoopParams
+from controllers.platoon import (
+    ForeignVehicle,
+    PlatoonConfig,
+    SpeedProfile,
+    TruckStart,
+    simulate_platoon,
+)
+from controllers.vehicle import VehicleParams
+
+CONSTANT = SpeedProfile()  # 20 m/s
+VARYING = SpeedProfile(t=(0, 5, 10, 25, 31, 45, 50), v=(20, 20, 23, 23, 18, 18, 20))
+CS = Spacing()  # d0 = 20 m
+CTH = Spacing(SpacingPolicy.CONSTANT_TIME_HEADWAY, 10.0, 0.8)
+
+CUT_IN = dict(
+    members=(TruckStart("V1"), TruckStart("V3")),
+    candidates=((TruckStart("V2", lane=1, ds=-6.0), "V1"),),
+)
+CUT_OUT = dict(members=(TruckStart("V1"), TruckStart("V2"), TruckStart("V3")))
+EXPERIMENTS = {
+    "cut-in, constant speed (Fig. 10)": (CUT_IN, CS, CONSTANT, fsm.Request(fsm.Kind.CUT_IN, "V2", behind="V1")),
+    "cut-in, varying speed (Fig. 11)": (CUT_IN, CTH, VARYING, fsm.Request(fsm.Kind.CUT_IN, "V2", behind="V1")),
+    "cut-out, constant speed (Fig. 12)": (CUT_OUT, CS, CONSTANT, fsm.Request(fsm.Kind.CUT_OUT, "V2", target_lane=1)),
+    "cut-out, varying speed (Fig. 13)": (CUT_OUT, CTH, VARYING, fsm.Request(fsm.Kind.CUT_OUT, "V2", target_lane=1)),
+}  # fmt: skip
+PHASES = {
+    fsm.Kind.CUT_IN: ["vehicle-following", "gap-generation", "lane-changing", "vehicle-following"],
+    fsm.Kind.CUT_OUT: ["vehicle-following", "lane-changing", "vehicle-following"],
+}
+TRUCKS = {
+    "1.8t": CoordinatorParams(),
+    # the 18 t truck needs the Gauss-Newton iterations to convergence in the inner loop (README)
+    "18t": CoordinatorParams(vehicle=VehicleParams.heavy_truck(), inner=InnerLoopParams(max_iterations=3)),
+}  # fmt: skip
+
+
+def run(name, truck="1.8t", **changes):
+    layout, spacing, leader, request = EXPERIMENTS[name]
+    params = TRUCKS[truck]
+    params = CoordinatorParams(vehicle=params.vehicle, inner=params.inner, spacing=spacing)
+    cfg = PlatoonConfig(
+        controller=params, leader=leader, requests=((10.0, request),), **{**layout, **changes}
+    )
+    return cfg, request, simulate_platoon(cfg, 60.0)
+
+
+@pytest.mark.parametrize("truck", ["1.8t", "18t"])
+@pytest.mark.parametrize("name", list(EXPERIMENTS))
+def test_experiment(name, truck):
+    cfg, request, r = run(name, truck)
+    outer = cfg.controller.outer
+    assert r.phase_sequence() == PHASES[request.kind]
+    assert r.rejected == []
+    done = next(e.t for e in r.events if e.to_phase == "vehicle-following")
+    assert done < 35.0
+    for vid, e in r.error.items():  # at the end (the leader's speed is constant from 50 s)
+        late = r.t > 55.0
+        assert np.abs(e[late, 0]).max() < outer.e_x_s, vid
+        assert np.abs(e[late, 1]).max() < outer.e_y_s, vid
+    assert r.increment_excess(outer) <= 1e-7  # bumpless: across every phase switch too
+    # the new platoon: order and lanes
+    final_pred = {v: p[-1] for v, p in r.predecessor.items()}
+    if request.kind is fsm.Kind.CUT_IN:
+        assert final_pred == {"V1": "V0", "V2": "V1", "V3": "V2"}
+        assert abs(r.state["V2"][-1, 1]) < outer.e_y_s  # in the platoon's lane
+    else:
+        assert final_pred["V3"] == "V1"
+        assert abs(r.state["V2"][-1, 1] - cfg.lane_width) < outer.e_y_s  # in the target lane
+    # no two trucks closer than a truck length plus the standstill margin in one lane
+    ids = ["V0", *r.error]
+    for a in ids:
+        for b in ids:
+            if a < b:
+                xa, xb = r.state[a], r.state[b]
+                same_lane = np.abs(xa[:, 1] - xb[:, 1]) < 2.5
+                if same_lane.any():
+                    assert np.abs(xa[same_lane, 0] - xb[same_lane, 0]).min() > 12.0 + 2.0, (a, b)
+
+
+def test_gap_generation_doubles_the_spacing():
+    cfg, _, r = run("cut-in, constant speed (Fig. 10)")
+    gg = np.array([p == "gap-generation" for p in r.phase])
+    assert set(np.array(r.predecessor["V3"])[gg]) == {"V1"}
+    late_gg = gg & (r.t > next(e.t for e in r.events if e.to_phase == "lane-changing") - 0.5)
+    gap = r.state["V1"][late_gg, 0] - r.state["V3"][late_gg, 0]
+    np.testing.assert_allclose(
+        gap, 2 * cfg.controller.spacing.d0, atol=2 * cfg.controller.outer.e_x_s
+    )
+
+
+def test_a_car_in_the_target_lane_delays_the_lane_change():
+    free = run("cut-out, constant speed (Fig. 12)")[2]
+    cfg, _, r = run(
+        "cut-out, constant speed (Fig. 12)", foreign=(ForeignVehicle("car1", 1, -60.0, 24.0),)
+    )
+    first = r.events[0]
+    assert (
+        first.to_phase == "gap-generation" and "car1" in first.reason and "not safe" in first.reason
+    )
+    lc = next(e.t for e in r.events if e.to_phase == "lane-changing")
+    lc_free = next(e.t for e in free.events if e.to_phase == "lane-changing")
+    assert lc > lc_free + 1.0
+    # when the change starts the car is at least the safe distance ahead
+    k = int(round(lc / cfg.controller.inner.tau2))
+    car_s = r.foreign["car1"][k, 0]
+    gap = car_s - r.state["V2"][k, 0] - 0.5 * (4.5 + 12.0)
+    assert gap >= cfg.controller.safety.safe_distance(r.state["V2"][k, 3], 24.0) - 0.5
+    assert r.increment_excess(cfg.controller.outer) <= 1e-7
+
+
+def test_an_intruder_becomes_the_predecessor_until_it_leaves():
+    cfg = PlatoonConfig(
+        members=(TruckStart("V1"), TruckStart("V2")),
+        foreign=(ForeignVehicle("car2", 1, -30.0, 20.0, moves=((10.0, 0), (20.0, 1))),),
+    )
+    r = simulate_platoon(cfg, 35.0)
+    pred = np.array(r.predecessor["V2"])
+    assert set(pred[(r.t >= 10.0) & (r.t < 20.0)]) == {"car2"}
+    assert set(pred[(r.t < 10.0) | (r.t >= 20.0)]) == {"V1"}
+    reasons = [e.reason for e in r.events if e.vehicle == "V2"]
+    assert reasons == [
+        "intruder car2 ahead: following it",
+        "intruder car2 left: following the platoon again",
+    ]
+    during = (r.t >= 10.0) & (r.t < 20.0)
+    assert (r.foreign["car2"][during, 0] - r.state["V2"][during, 0]).min() > 0.5 * (4.5 + 12.0)
+    assert r.increment_excess(cfg.controller.outer) <= 1e-7
