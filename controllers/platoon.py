@@ -14,6 +14,7 @@ nothing of SUMO.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -348,7 +349,7 @@ def _intruders(
     """Background vehicles between a member and its platoon predecessor in the platoon's lane."""
     found: dict[str, tuple[str, RoadState]] = {}
     chain = [ctrl.leader, *ctrl.state.members]
-    for ahead, member in zip(chain, chain[1:], strict=False):
+    for ahead, member in itertools.pairwise(chain):
         lo, hi = road[member].s, road[ahead].s
         inside = [
             (o.s, oid)

@@ -34,11 +34,31 @@ CUT_IN = dict(
 )
 CUT_OUT = dict(members=(TruckStart("V1"), TruckStart("V2"), TruckStart("V3")))
 EXPERIMENTS = {
-    "cut-in, constant speed (Fig. 10)": (CUT_IN, CS, CONSTANT, fsm.Request(fsm.Kind.CUT_IN, "V2", behind="V1")),
-    "cut-in, varying speed (Fig. 11)": (CUT_IN, CTH, VARYING, fsm.Request(fsm.Kind.CUT_IN, "V2", behind="V1")),
-    "cut-out, constant speed (Fig. 12)": (CUT_OUT, CS, CONSTANT, fsm.Request(fsm.Kind.CUT_OUT, "V2", target_lane=1)),
-    "cut-out, varying speed (Fig. 13)": (CUT_OUT, CTH, VARYING, fsm.Request(fsm.Kind.CUT_OUT, "V2", target_lane=1)),
-}  # fmt: skip
+    "cut-in, constant speed (Fig. 10)": (
+        CUT_IN,
+        CS,
+        CONSTANT,
+        fsm.Request(fsm.Kind.CUT_IN, "V2", behind="V1"),
+    ),
+    "cut-in, varying speed (Fig. 11)": (
+        CUT_IN,
+        CTH,
+        VARYING,
+        fsm.Request(fsm.Kind.CUT_IN, "V2", behind="V1"),
+    ),
+    "cut-out, constant speed (Fig. 12)": (
+        CUT_OUT,
+        CS,
+        CONSTANT,
+        fsm.Request(fsm.Kind.CUT_OUT, "V2", target_lane=1),
+    ),
+    "cut-out, varying speed (Fig. 13)": (
+        CUT_OUT,
+        CTH,
+        VARYING,
+        fsm.Request(fsm.Kind.CUT_OUT, "V2", target_lane=1),
+    ),
+}
 PHASES = {
     fsm.Kind.CUT_IN: ["vehicle-following", "gap-generation", "lane-changing", "vehicle-following"],
     fsm.Kind.CUT_OUT: ["vehicle-following", "lane-changing", "vehicle-following"],
@@ -46,8 +66,10 @@ PHASES = {
 TRUCKS = {
     "1.8t": CoordinatorParams(),
     # the 18 t truck needs the Gauss-Newton iterations to convergence in the inner loop (README)
-    "18t": CoordinatorParams(vehicle=VehicleParams.heavy_truck(), inner=InnerLoopParams(max_iterations=3)),
-}  # fmt: skip
+    "18t": CoordinatorParams(
+        vehicle=VehicleParams.heavy_truck(), inner=InnerLoopParams(max_iterations=3)
+    ),
+}
 
 
 def run(name, truck="1.8t", **changes):
@@ -117,7 +139,7 @@ def test_a_car_in_the_target_lane_delays_the_lane_change():
     lc_free = next(e.t for e in free.events if e.to_phase == "lane-changing")
     assert lc > lc_free + 1.0
     # when the change starts the car is at least the safe distance ahead
-    k = int(round(lc / cfg.controller.inner.tau2))
+    k = round(lc / cfg.controller.inner.tau2)
     car_s = r.foreign["car1"][k, 0]
     gap = car_s - r.state["V2"][k, 0] - 0.5 * (4.5 + 12.0)
     assert gap >= cfg.controller.safety.safe_distance(r.state["V2"][k, 3], 24.0) - 0.5
