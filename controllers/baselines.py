@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,8 +75,10 @@ class PidController:
         v_x: float,
         u_prev: FloatArray,
         x_bounds: tuple[FloatArray, FloatArray] | None = None,
+        *,
+        neighbours: Sequence[FloatArray] = (),
     ) -> OuterResult:
-        """One PID step; ``u_prev`` and ``x_bounds`` are ignored (the PID knows no constraints)."""
+        """One PID step; it ignores ``u_prev``, ``x_bounds`` and ``neighbours``."""
         t0 = time.perf_counter()
         g, tau1 = self.gains, self.params.tau1
         x = np.asarray(x0, dtype=float)

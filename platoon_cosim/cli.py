@@ -103,6 +103,15 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_bench(args: argparse.Namespace) -> int:
+    """``platoon-cosim bench``: short versions of both loops' speed benchmarks."""
+    from platoon_cosim.bench import bench_summary, format_summary
+
+    doc = bench_summary(quick=not args.full)
+    print(json.dumps(doc) if args.json else format_summary(doc))
+    return 0
+
+
 def _backend(name: str) -> str:
     from controllers.qp import backend_names
 
@@ -144,6 +153,15 @@ def build_parser() -> argparse.ArgumentParser:
     )
     outer.add_argument("--quiet", action="store_true", help="print nothing on success")
     outer.set_defaults(func=cmd_reproduce)
+
+    bench = sub.add_parser(
+        "bench", help="time the DMPC and NMPC solvers on this machine (short runs, < 1 min)"
+    )
+    bench.add_argument("--json", action="store_true", help="print one JSON object")
+    length = bench.add_mutually_exclusive_group()
+    length.add_argument("--quick", action="store_true", help="short runs (the default)")
+    length.add_argument("--full", action="store_true", help="the full benchmarks (slower)")
+    bench.set_defaults(func=cmd_bench)
     return parser
 
 
