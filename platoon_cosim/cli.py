@@ -24,7 +24,7 @@ PROG = "platoon-cosim"
 def _offline_document(config: Any, *, use_cache: bool) -> dict[str, Any]:
     import numpy as np
 
-    from controllers.terminal import cache_key, terminal_ingredients
+    from controllers.terminal import cache_key, gamma_h, terminal_ingredients
 
     p = config.outer_loop
     term = terminal_ingredients(p, config.v_range, use_cache=use_cache)
@@ -47,6 +47,7 @@ def _offline_document(config: Any, *, use_cache: bool) -> dict[str, Any]:
         "u_max": u_max.tolist(),
         "du_min": du_min.tolist(),
         "du_max": du_max.tolist(),
+        "gamma_h": gamma_h(config.inner_loop, config.vehicle, use_cache=use_cache).tolist(),
         "omega_iterations": term.iterations,
         "cache_key": cache_key(p, config.v_range, True),
     }
@@ -70,6 +71,7 @@ def cmd_offline(args: argparse.Namespace) -> int:
         )
         print("P =\n", np.array(doc["P"]))
         print("K =\n", np.array(doc["K"]))
+        print("Gamma_h (inner loop, discrete Lemma 2) =\n", np.array(doc["gamma_h"]))
         b = doc["omega"]["b"]
         print(
             f"Omega = {{x : A x <= b}} with {len(b)} rows "
@@ -132,7 +134,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"{PROG} {__version__}")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
-    params_help = "TOML file with [vehicle] and/or [outer_loop] overrides (README, Parameters)"
+    params_help = (
+        "TOML file with [vehicle], [outer_loop], [inner_loop] overrides (README, Parameters)"
+    )
     off = sub.add_parser("offline", help="compute the terminal ingredients P, K, Omega (cached)")
     off.add_argument("--json", action="store_true", help="print one JSON object")
     off.add_argument("--params", type=Path, metavar="FILE", help=params_help)

@@ -2,9 +2,10 @@
 
 Every key must be a field of the dataclass (unknown keys are errors, never ignored), every value
 is checked by the dataclass' own ``__post_init__``, and each error names the file and the
-dotted key. A parameters file has the tables ``[vehicle]`` (``controllers.vehicle.VehicleParams``)
-and ``[outer_loop]`` (``controllers.kinematics.OuterLoopParams``), each optional; the keys are
-the field names, with the paper's defaults (see README, "Parameters").
+dotted key. A parameters file has the tables ``[vehicle]`` (``controllers.vehicle.VehicleParams``),
+``[outer_loop]`` (``controllers.kinematics.OuterLoopParams``) and ``[inner_loop]``
+(``controllers.nmpc.InnerLoopParams``), each optional; the keys are the field names, with the
+paper's defaults (see README, "Parameters").
 """
 
 from __future__ import annotations
@@ -18,10 +19,14 @@ from typing import Any, TypeVar
 
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams
+from controllers.nmpc import InnerLoopParams
 from controllers.vehicle import VehicleParams
 from platoon_cosim.errors import ScenarioError
 
 T = TypeVar("T")
+
+#: The parameter tables of a parameters file (and of ``platoon.toml``).
+TABLES = ("vehicle", "outer_loop", "inner_loop")
 
 
 @dataclass(frozen=True)
@@ -30,6 +35,7 @@ class ControllerConfig:
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     outer_loop: OuterLoopParams = field(default_factory=OuterLoopParams)
+    inner_loop: InnerLoopParams = field(default_factory=InnerLoopParams)
 
     @property
     def v_range(self) -> tuple[float, float]:
@@ -86,7 +92,7 @@ def from_table(cls: type[T], table: Any, path: Path, section: str) -> T:
 def load_controller_config(
     path: Path | None, data: Mapping[str, Any] | None = None
 ) -> ControllerConfig:
-    """Load ``[vehicle]`` and ``[outer_loop]`` from a parameters file (defaults if ``None``).
+    """Load ``[vehicle]``, ``[outer_loop]``, ``[inner_loop]`` from a file (defaults if ``None``).
 
     Parameters
     ----------
@@ -100,11 +106,12 @@ def load_controller_config(
         return ControllerConfig()
     if data is None:
         data = read_toml(path)
-        unknown = sorted(set(data) - {"vehicle", "outer_loop"})
+        unknown = sorted(set(data) - set(TABLES))
         if unknown:
             raise ScenarioError(
-                path, unknown[0], "unknown table; expected [vehicle] and/or [outer_loop]"
+                path, unknown[0], f"unknown table; expected some of {', '.join(TABLES)}"
             )
     vehicle = from_table(VehicleParams, data.get("vehicle", {}), path, "vehicle")
     outer = from_table(OuterLoopParams, data.get("outer_loop", {}), path, "outer_loop")
-    return ControllerConfig(vehicle=vehicle, outer_loop=outer)
+    inner = from_table(InnerLoopParams, data.get("inner_loop", {}), path, "inner_loop")
+    return ControllerConfig(vehicle=vehicle, outer_loop=outer, inner_loop=inner)

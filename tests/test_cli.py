@@ -27,6 +27,8 @@ def test_offline_json_contract(capsys):
     assert doc["x_min"] == [-5.0, -2.0, -0.5] and doc["x_max"] == [20.1, 2.0, 0.5]
     assert np.array(doc["P"]).shape == (3, 3) and np.array(doc["K"]).shape == (3, 3)
     assert doc["tau1"] == 0.5 and doc["h"] == 14 and doc["v_min"] == 10.0
+    G = np.array(doc["gamma_h"])
+    assert G.shape == (3, 3) and np.all(np.linalg.eigvalsh(G) > 0)
 
 
 def test_offline_human(capsys):
@@ -60,6 +62,7 @@ def test_console_script_runs_without_traceback(tmp_path):
         ("[outer_loop]\nu_min = [1, -2, -0.5]\n", r"outer_loop\.u_min\[0\]:.*contain 0"),
         ("[outer_loop]\nbogus = 1\n", r"outer_loop\.bogus: unknown key"),
         ("[outer]\nh = 3\n", r"outer: unknown table"),
+        ("[inner_loop]\nsolver = 'newton'\n", r"inner_loop\.solver: expected one of"),
         ("[outer_loop\n", r"is not valid TOML"),
         ("[outer_loop]\ne_x_s = 30.0\n", r"outer_loop\.e_x_s: \(25\)"),
     ],
