@@ -129,6 +129,55 @@ class DaqpBackend:
         )
 
 
+class DaqpModelBackend:
+    """DAQP through its workspace ``daqp.Model``, updated in place (``daqp-model``).
+
+    Kept for comparison: with the new ``H`` and ``A`` that Problem 4 has every step, the update
+    refactorises the whole problem and the benchmark measures it slower than a one-shot solve.
+    """
+
+    name = "daqp-model"
+
+    def __init__(self, n: int, m: int, *, primal_tol: float = 1e-9) -> None:
+        import daqp
+
+        self._daqp = daqp
+        self._settings = {"primal_tol": primal_tol, "iter_limit": 2000}
+        self._sense = np.zeros(n + m, dtype=np.int32)
+        self._model: Any = None
+
+    def reset(self) -> None:  # noqa: D102 - Protocol
+        self._model = None
+
+    def solve(  # noqa: D102 - Protocol
+        self,
+        H: FloatArray,
+        g: FloatArray,
+        C: FloatArray,
+        lower: FloatArray,
+        upper: FloatArray,
+    ) -> QpSolution:
+        t0 = time.perf_counter()
+        if self._model is None:
+            self._model = self._daqp.Model()
+            self._model.settings = self._settings
+            self._model.setup(H, g, C, upper, lower, self._sense)
+        else:
+            self._model.update(H=H, f=g, A=C, bupper=upper, blower=lower)
+        z, _fval, exitflag, info = self._model.solve()
+        elapsed = time.perf_counter() - t0
+        ok = exitflag >= 1 and bool(np.isfinite(z).all())
+        if not ok:
+            self._model = None
+        return QpSolution(
+            z=np.asarray(z, dtype=float),
+            ok=ok,
+            status=f"daqp exitflag {exitflag}",
+            iterations=int(info.get("iterations", 0)),
+            solve_time_s=elapsed,
+        )
+
+
 class ProxsuiteBackend:
     """ProxQP (proxsuite) dense solver with box constraints, warm-started."""
 
@@ -261,6 +310,7 @@ def backend_names() -> list[str]:
     return [
         "daqp",
         "daqp-warm",
+        "daqp-model",
         "proxsuite",
         *(f"qpsolvers:{s}" for s in sorted(qpsolvers.available_solvers)),
     ]
@@ -288,9 +338,11 @@ def make_backend(name: str, n: int, m: int, *, feasible: bool = False) -> QpBack
         return DaqpBackend(n, m)
     if name == "daqp-warm":
         return DaqpBackend(n, m, warm_start=True)
+    if name == "daqp-model":
+        return DaqpModelBackend(n, m)
     if name.startswith("qpsolvers:"):
         return QpsolversBackend(n, m, name.split(":", 1)[1])
     raise ParameterError(
         "backend",
-        f"expected 'daqp', 'daqp-warm', 'proxsuite' or 'qpsolvers:<solver>', got {name!r}",
+        f"expected one of {', '.join(backend_names())}, got {name!r}",
     )

@@ -80,7 +80,7 @@ FloatArray = NDArray[np.float64]
 #: The reference every backend is compared with: ``qpsolvers.solve_qp(..., solver="quadprog")``.
 DMPC_BASELINE = "qpsolvers:quadprog"
 #: Backends benchmarked by default (the baseline last).
-DMPC_BACKENDS = ("daqp", "daqp-warm", "proxsuite", DMPC_BASELINE)
+DMPC_BACKENDS = ("daqp", "daqp-warm", "daqp-model", "proxsuite", DMPC_BASELINE)
 #: LPV scheduling interval (18): v_x^min, v_x^max [m/s] (Table III).
 V_RANGE = (10.0, 35.0)
 #: Targets (DESIGN.md §7): p99 per solve [s], median speed-up over the baseline [-], and the
