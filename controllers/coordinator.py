@@ -14,6 +14,7 @@ heading relative to the road's tangent; lane ``j`` has its centreline at ``d = l
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -254,3 +255,45 @@ class PlatoonController:
 def _gap(rear: RoadState, front: RoadState) -> float:
     """Bumper-to-bumper gap between two vehicles in road coordinates [m]."""
     return max(0.0, front.s - rear.s - 0.5 * (front.length + rear.length))
+
+
+def find_intruders(
+    chain: Sequence[str],
+    states: Mapping[str, RoadState],
+    others: Mapping[str, RoadState],
+    lane_offsets: Sequence[float],
+    platoon_lane: int,
+) -> dict[str, tuple[str, RoadState]]:
+    """Background vehicles between consecutive platoon vehicles in the platoon's lane.
+
+    Parameters
+    ----------
+    chain
+        The leader and the members, front to back.
+    states
+        Road states of the platoon's vehicles.
+    others
+        Road states of the background vehicles.
+    lane_offsets, platoon_lane
+        The lanes' centrelines and the platoon's lane.
+
+    Returns
+    -------
+    dict
+        ``member -> (id, state)`` of the nearest background vehicle ahead of that member and
+        behind the vehicle ahead of it in the chain.
+    """
+    found: dict[str, tuple[str, RoadState]] = {}
+    for ahead, member in itertools.pairwise(chain):
+        if ahead not in states or member not in states:
+            continue
+        lo, hi = states[member].s, states[ahead].s
+        inside = [
+            (o.s, oid)
+            for oid, o in others.items()
+            if nearest_lane(o.d, lane_offsets) == platoon_lane and lo < o.s < hi
+        ]
+        if inside:
+            oid = min(inside)[1]
+            found[member] = (oid, others[oid])
+    return found

@@ -14,7 +14,6 @@ nothing of SUMO.
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -23,7 +22,13 @@ from numpy.typing import NDArray
 
 from controllers import _checks
 from controllers import decision as fsm
-from controllers.coordinator import CoordinatorParams, PlatoonController, RoadState, nearest_lane
+from controllers.coordinator import (
+    CoordinatorParams,
+    PlatoonController,
+    RoadState,
+    find_intruders,
+    nearest_lane,
+)
 from controllers.dmpc import OuterStatus
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams, kinematic_input
@@ -219,7 +224,9 @@ def simulate_platoon(config: PlatoonConfig, duration: float) -> PlatoonRun:
         lead, follow = _target_neighbours(ctrl, road, others, lane_offsets, due)
         out = ctrl.step(
             t, road, lane_offsets, 0, target_leader=lead, target_follower=follow,
-            intruders=_intruders(ctrl, road, others, lane_offsets, 0), requests=due,
+            intruders=find_intruders([ctrl.leader, *ctrl.state.members], road, others,
+                                     lane_offsets, 0),
+            requests=due,
         )  # fmt: skip
         for fid, f in others.items():
             rec["foreign"].setdefault(fid, []).append((f.s, f.d))
@@ -337,26 +344,3 @@ def _target_neighbours(
             o = others[vid]
             follow = fsm.Neighbour(vid, max(0.0, me.s - o.s - 0.5 * (o.length + me.length)), o.v_x)
     return lead, follow
-
-
-def _intruders(
-    ctrl: PlatoonController,
-    road: dict[str, RoadState],
-    others: dict[str, RoadState],
-    lane_offsets: Sequence[float],
-    platoon_lane: int,
-) -> dict[str, tuple[str, RoadState]]:
-    """Background vehicles between a member and its platoon predecessor in the platoon's lane."""
-    found: dict[str, tuple[str, RoadState]] = {}
-    chain = [ctrl.leader, *ctrl.state.members]
-    for ahead, member in itertools.pairwise(chain):
-        lo, hi = road[member].s, road[ahead].s
-        inside = [
-            (o.s, oid)
-            for oid, o in others.items()
-            if nearest_lane(o.d, lane_offsets) == platoon_lane and lo < o.s < hi
-        ]
-        if inside:
-            oid = min(inside)[1]
-            found[member] = (oid, others[oid])
-    return found

@@ -87,3 +87,73 @@ def outer_loop_figure(
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+#: Phase shading of Figs. 10-13.
+PHASE_COLOURS = {
+    "vehicle-following": "#ffffff",
+    "gap-generation": "#fde7c8",
+    "lane-changing": "#d6e9f8",
+}
+
+
+def _phase_spans(ts: pd.DataFrame) -> list[tuple[float, float, str]]:
+    """(start, end, phase) spans from the time series' phase column."""
+    per_t = ts.groupby("t", sort=True)["phase"].first()
+    spans: list[tuple[float, float, str]] = []
+    for t, ph in per_t.items():
+        if spans and spans[-1][2] == ph:
+            spans[-1] = (spans[-1][0], float(t), ph)
+        else:
+            spans.append((float(t), float(t), str(ph)))
+    return spans
+
+
+def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
+    """Figs. 9-14 in the paper's style.
+
+    ``run.png``: speeds, positions, lateral positions and spacing errors with the phases shaded;
+    ``timing.png``: the computation time per step.
+    """
+    plt = _pyplot()
+    paths = []
+    fig, axes = plt.subplots(4, 1, figsize=(11, 12), sharex=True)
+    spans = _phase_spans(ts) if not ts.empty else []
+    for ax in axes:
+        for start, end, ph in spans:
+            if ph != "vehicle-following":
+                ax.axvspan(start, end, color=PHASE_COLOURS.get(ph, "#eeeeee"), zorder=0)
+    for vid, g in ts.groupby("vehicle", sort=True):
+        t = g["t"].to_numpy()
+        axes[0].plot(t, g["v_x"], label=str(vid))
+        axes[1].plot(t, g["x"], label=str(vid))
+        axes[2].plot(t, g["y"], label=str(vid))
+        axes[3].plot(t, g["e_x"], label=str(vid))
+    for ax, label in zip(axes, ["$v_x$ [m/s]", "x [m]", "y [m]", "$e_x$ [m]"], strict=True):
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="best", fontsize=8, ncol=4)
+    axes[-1].set_xlabel("t [s]")
+    handles = [plt.Rectangle((0, 0), 1, 1, color=c, ec="0.5") for p, c in PHASE_COLOURS.items()]
+    axes[0].figure.legend(handles, list(PHASE_COLOURS), loc="upper right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    paths.append(folder / "run.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    fig, ax = plt.subplots(figsize=(11, 4))
+    outer = ts.dropna(subset=["outer_solve_s"])
+    ax.plot(ts["t"], ts["inner_solve_s"] * 1e3, "k.", ms=2, label=r"inner loop ($\tau_2$)")
+    ax.plot(outer["t"], outer["outer_solve_s"] * 1e3, "o", color="tab:red", ms=3, mfc="none",
+            label=r"outer loop ($\tau_1$)")  # fmt: skip
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("computation time [ms]")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    ax.set_title("Computation time per step (cf. Fig. 14)")
+    fig.tight_layout()
+    paths.append(folder / "timing.png")
+    fig.savefig(paths[-1], dpi=100)
+    plt.close(fig)
+    return paths
