@@ -29,6 +29,7 @@ from controllers.kinematics import OuterLoopParams, Spacing
 from controllers.nmpc import InnerLoopParams, Nmpc
 from controllers.qp import DEFAULT_BACKEND
 from controllers.terminal import gamma_h, terminal_ingredients
+from controllers.topology import TopologyParams, neighbour_trajectories, neighbours
 from controllers.vehicle import VehicleParams
 
 FloatArray = NDArray[np.float64]
@@ -57,7 +58,11 @@ class CoordinatorParams:
     inner: InnerLoopParams = field(default_factory=InnerLoopParams)
     spacing: Spacing = field(default_factory=Spacing)
     safety: fsm.SafetyParams = field(default_factory=fsm.SafetyParams)
+    topology: TopologyParams = field(default_factory=TopologyParams)
     backend: str = DEFAULT_BACKEND
+
+    def __post_init__(self) -> None:
+        self.topology.check(self.outer.Q)  # Remark 6: Q_i >= sum of F_i
 
 
 @dataclass(frozen=True)
@@ -114,8 +119,15 @@ class PlatoonController:
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
         p = self.params
+        top = p.topology
         self.trucks[vid] = TruckController(
-            Dmpc(p.outer, self._terminal, backend=p.backend),
+            Dmpc(
+                p.outer,
+                self._terminal,
+                backend=p.backend,
+                neighbour_weight=top.F if top.n_neighbours else None,
+                n_neighbours=top.n_neighbours,
+            ),
             Nmpc(p.vehicle, p.inner, self._gamma_h),
             p.outer.tau1,
             p.inner.tau2,
@@ -228,6 +240,14 @@ class PlatoonController:
             self.state, obs, p.safety, e_x_s=p.outer.e_x_s, e_y_s=p.outer.e_y_s
         )
         commands, errors = {}, {}
+        # (38): the neighbours' assumed trajectories, all from the previous outer instant
+        top, h = p.topology, p.outer.h
+        assumed = (
+            {vid: tr.assumed_trajectory() for vid, tr in self.trucks.items()}
+            if top.n_neighbours
+            else {}
+        )
+        steady = decision.phase is fsm.Phase.VEHICLE_FOLLOWING
         for vid, a in decision.assignments.items():
             if vid not in self.trucks or a.predecessor not in all_states:
                 continue
@@ -238,6 +258,12 @@ class PlatoonController:
                 x_min = x_min.copy()
                 x_min[0] -= p.spacing.desired_distance(me.v_x, a.positions_apart - 1)
             errors[vid] = x
+            # neighbours only while the platoon is steady: during a manoeuvre the members'
+            # error states refer to different predecessors and centrelines
+            nbrs: tuple[FloatArray, ...] = ()
+            if top.n_neighbours and steady and a.member:
+                ids = neighbours(top.topology, self.state.members, self.leader, vid, a.predecessor)
+                nbrs = neighbour_trajectories(ids, assumed, self.leader, h)
             commands[vid] = self.trucks[vid].step(
                 TruckMeasurement(
                     x=(float(x[0]), float(x[1]), float(x[2])),
@@ -246,6 +272,7 @@ class PlatoonController:
                     gamma_des=me.v_x * me.curvature,  # (13b)
                     x_min=(float(x_min[0]), float(x_min[1]), float(x_min[2])),
                     x_max=(float(x_max[0]), float(x_max[1]), float(x_max[2])),
+                    neighbours=nbrs,
                 )
             )
         self._last = dict(decision.assignments)

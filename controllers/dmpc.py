@@ -25,22 +25,46 @@ the first rows of (59), which is what makes phase switches bumpless.
 The condensed matrices depend on ``v_x`` only through ``A(v) = I + v A1`` with ``A1`` nilpotent,
 so ``S_x`` and ``S_u`` (60)-(61) are affine in ``v`` and the QP data is a polynomial of degree 2;
 the coefficients are computed once here and evaluated per step (DESIGN.md §7).
+
+Neighbour cost (38) of Remark 6 (other topologies, ``controllers.topology``). With
+``n = n_neighbours > 0`` and the diagonal weight ``F``, the objective gains
+
+    sum_{j=1}^{n} sum_{t=1}^{h} ||x(t|k) - x_j(t|k)||_F^2                              (38)
+
+where ``x_j(1..h|k)`` are the neighbours' *assumed* trajectories (their predictions of the previous
+outer instant, shifted: :func:`shifted_prediction`). (38) sums the stage cost over ``t = 0..h-1``;
+the ``t = 0`` term is a constant (``x(0|k) = x(k)`` is fixed, (29a)) and is left out; ``t = h`` is
+*included*: the assumed trajectories have a row for ``t = h`` (the terminal law's step), and
+leaving it out would let the terminal state, the one the terminal law takes over from, drift away
+from the neighbours at no cost. It amounts to the terminal weight ``P + n F`` plus a linear term.
+Condensed, with ``X = S_x x0 + S_u U`` (60)-(61), ``Fbar = I_h (x) F`` and
+``Xs = sum_j X_j`` (stacked ``x_j(1..h|k)``), in the ``1/2 U'HU + g'U`` convention:
+
+    H += 2 n S_u(v)' Fbar S_u(v)            (into H0, H1, H2: Qbar -> Qbar + n Fbar)
+    g += 2 n S_u(v)' Fbar S_x(v) x0          (into G0, G1, G2: the same substitution)
+    g += -2 S_u(v)' Fbar Xs = (W0 + v W1) Xs,  W0 = -2 S_u0' Fbar, W1 = -2 S_u1' Fbar
+
+i.e. ``g += -2 S_u' Fbar (Xs - n S_x x0)``; the last line is one extra matrix-vector product per
+step, and nothing at all is added when ``n = 0``.
 """
 
 from __future__ import annotations
 
 import enum
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams, lpv_coefficients
 from controllers.qp import DEFAULT_BACKEND, INF, QpBackend, make_backend
 from controllers.terminal import TerminalIngredients
+from controllers.topology import check_weights
 
 FloatArray = NDArray[np.float64]
 
@@ -85,8 +109,14 @@ class OuterController(Protocol):
         v_x: float,
         u_prev: FloatArray,
         x_bounds: tuple[FloatArray, FloatArray] | None = None,
+        *,
+        neighbours: Sequence[FloatArray] = (),
     ) -> OuterResult:
-        """One outer step from the error state ``x0`` at speed ``v_x`` after input ``u_prev``."""
+        """One outer step from the error state ``x0`` at speed ``v_x`` after input ``u_prev``.
+
+        ``neighbours``: assumed trajectories ``x_j(1..h|k)``, each ``(h, 3)``, for the neighbour
+        cost (38); controllers without one (the baselines) accept and ignore them.
+        """
         ...
 
     def reset(self) -> None:
@@ -138,12 +168,68 @@ def simulate_lpv(x0: FloatArray, v: float, u_seq: FloatArray, tau1: float) -> Fl
     return np.array(xs)
 
 
+def shifted_prediction(
+    x_pred: FloatArray,
+    v: float,
+    tau1: float,
+    K: FloatArray | None = None,
+    h: int | None = None,
+) -> FloatArray:
+    """A prediction of outer instant ``k-1`` shifted to instant ``k``: an *assumed* trajectory.
+
+    From ``x(0..n|k-1)`` it gives ``x(1..h|k) := [x(2|k-1), .., x(n|k-1), x_next]`` with
+    ``x_next = (A(v) + B K) x(n|k-1)``, the terminal law (34) applied once on the LPV model (17) at
+    the speed ``v`` the prediction was made with, or ``x_next = x(n|k-1)`` (the last state
+    repeated) without ``K``. This is the feasible candidate of the shift argument (69) and what a
+    DMPC neighbour assumes of this truck at the next outer instant (Remark 6, (38)).
+
+    Parameters
+    ----------
+    x_pred
+        Predicted states ``x(0..n|k-1)``, shape ``(n + 1, 3)``, ``n >= 1``.
+    v
+        Speed of that prediction [m/s] (the LPV parameter of (29c) at ``k-1``).
+    tau1
+        Outer sampling period [s].
+    K
+        Terminal gain (``TerminalIngredients.K``), or ``None`` to repeat the last state.
+    h
+        Number of rows wanted (default ``n``); a shorter prediction (a baseline's one step) is
+        padded with its last row repeated, a longer one is cut.
+
+    Returns
+    -------
+    ndarray
+        Shape ``(h, 3)``: row ``t - 1`` is the assumed ``x(t|k)``, ``t = 1..h``.
+    """
+    x_pred = np.asarray(x_pred, dtype=float)
+    if x_pred.ndim != 2 or x_pred.shape[0] < 2 or x_pred.shape[1] != 3:
+        raise ParameterError(
+            "x_pred",
+            f"expected predicted states x(0..n) of shape (n + 1, 3), n >= 1, got {x_pred.shape}",
+        )
+    n = x_pred.shape[0] - 1
+    rows = n if h is None else h
+    last = x_pred[-1]
+    if K is not None:
+        A0, A1, B = lpv_coefficients(tau1)
+        nxt = (A0 + v * A1 + B @ K) @ last
+    else:
+        nxt = last
+    out = np.vstack([x_pred[2:], nxt[None, :]])
+    if out.shape[0] < rows:
+        out = np.vstack([out, np.tile(out[-1], (rows - out.shape[0], 1))])
+    return out[:rows]
+
+
 class _QpTemplate:
     """Problem 4 with its v-dependence in coefficient form, for one formulation (hard/soft).
 
     ``H = H0 + v H1 + v^2 H2``, ``g = (G0 + v G1 + v^2 G2) x0 + g_c``, ``C = C0 + v C1``,
     ``lo/hi = lo_c/hi_c + (M0 + v M1) x0`` plus the state bounds and ``u(k-1)`` on their rows.
-    The coefficients are stacked so that each evaluation is one matrix-vector product.
+    The coefficients are stacked so that each evaluation is one matrix-vector product. A linear
+    term ``lin`` (the neighbours' part of (38), computed by :class:`Dmpc`) is added to the first
+    entries of ``g``.
     """
 
     def __init__(
@@ -192,7 +278,13 @@ class _QpTemplate:
             self._bounds_of = (x_min_t, x_max_t)
 
     def data(
-        self, x0: FloatArray, v: float, u_prev: FloatArray, x_min_t: FloatArray, x_max_t: FloatArray
+        self,
+        x0: FloatArray,
+        v: float,
+        u_prev: FloatArray,
+        x_min_t: FloatArray,
+        x_max_t: FloatArray,
+        lin: FloatArray | None = None,
     ) -> tuple[FloatArray, ...]:
         """Evaluate the QP at speed ``v``; ``x_min_t``, ``x_max_t`` are the tiled state bounds."""
         self._with_state_bounds(x_min_t, x_max_t)
@@ -201,6 +293,8 @@ class _QpTemplate:
         H = self._H.dot(w).reshape(self.n, self.n)
         C = self._C.dot(w[:2]).reshape(self.m, self.n)
         g = self._G.dot(xw) + self._g_c
+        if lin is not None:
+            g[: lin.shape[0]] += lin
         shift = self._M.dot(xw[:6])
         lower = self._lo_b.copy()
         upper = self._hi_b.copy()
@@ -230,6 +324,14 @@ class Dmpc:
         QP backend name (``controllers.qp.make_backend``).
     increments
         Impose the increment constraints (29f), (29g). ``False`` is Controller B.
+    neighbour_weight
+        Diag of ``F_i`` in (38) [1/m^2, 1/m^2, 1/rad^2] (units of ``Q``); needed when
+        ``n_neighbours > 0``, ignored when it is 0.
+    n_neighbours
+        ``|Π_i|`` of Remark 6, fixed for the controller's life (it enters the Hessian): 0 for
+        predecessor-following (the paper's problem, unchanged), 1 for PLF, 2 for TPF
+        (``controllers.topology.Topology.n_neighbours``). Checked with
+        :func:`controllers.topology.check_weights`: ``Q >= n_neighbours * F`` componentwise.
     """
 
     def __init__(
@@ -239,16 +341,42 @@ class Dmpc:
         *,
         backend: str = DEFAULT_BACKEND,
         increments: bool = True,
+        neighbour_weight: tuple[float, float, float] | None = None,
+        n_neighbours: int = 0,
     ) -> None:
+        if isinstance(n_neighbours, bool) or not isinstance(n_neighbours, int) or n_neighbours < 0:
+            raise ParameterError(
+                "n_neighbours", f"expected a whole number >= 0, got {n_neighbours!r}"
+            )
+        if neighbour_weight is None and n_neighbours > 0:
+            raise ParameterError(
+                "neighbour_weight",
+                f"n_neighbours = {n_neighbours} needs the neighbour weight F of (38) "
+                "(three numbers, units of Q)",
+            )
+        if neighbour_weight is not None:
+            check_weights(params.Q, neighbour_weight, n_neighbours)
         self.params = params
         self.terminal = terminal
         self.increments = increments
         self.name = "dmpc" if increments else "dmpc-no-increment"
         self.fallbacks = 0
         self.softened = 0
+        self.n_neighbours = n_neighbours
+        self.neighbour_weight: FloatArray | None = (
+            None if neighbour_weight is None else np.array(neighbour_weight, dtype=float)
+        )
         h = params.h
         self._nu = 3 * h
         self._lpv = CondensedLpv(params.tau1, h)
+        self._f_diag = np.zeros(3 * h)  # Fbar's diagonal (t = 1..h); used only if n > 0
+        self._W = np.zeros((3 * h, 6 * h))  # [W0, W1] of the neighbours' linear term
+        self._nb_buf = np.zeros(6 * h)  # [Xs, v Xs], reused each step
+        if n_neighbours > 0 and self.neighbour_weight is not None:
+            self._f_diag = np.tile(self.neighbour_weight, h)
+            lpv = self._lpv
+            W = np.hstack([-2.0 * lpv.Su0.T * self._f_diag, -2.0 * lpv.Su1.T * self._f_diag])
+            self._W = np.ascontiguousarray(W)
         self._hard = self._template(soft=False)
         self._soft = self._template(soft=True)
         self.backend: QpBackend = make_backend(backend, self._nu, self._hard.m)
@@ -262,6 +390,7 @@ class Dmpc:
         self._q_diag = np.tile(np.asarray(params.Q, dtype=float), h)
         self._r_diag = np.tile(np.asarray(params.R, dtype=float), h)
         self._prev: OuterResult | None = None
+        self._prev_v = 0.0  # the speed of the previous solve's prediction [m/s]
 
     def _template(self, *, soft: bool) -> _QpTemplate:
         """Assemble the coefficient form of Problem 4 (54)-(68), hard or softened."""
@@ -272,6 +401,8 @@ class Dmpc:
         Q, R = np.diag(p.Q), np.diag(p.R)
         Qbar = np.kron(np.eye(h), Q)
         Qbar[nu - 3 :, nu - 3 :] = P  # (62): diag{Q, ..., Q, P}
+        if self.n_neighbours > 0:  # (38), t = 1..h: the quadratic and x0 parts of the neighbours
+            Qbar = Qbar + self.n_neighbours * np.diag(self._f_diag)
         Rbar = np.kron(np.eye(h), R)  # (63)
         Su0, Su1, Sx0, Sx1 = lpv.Su0, lpv.Su1, lpv.Sx0, lpv.Sx1
         # Cost (54)-(57) as 1/2 z^T H z + g^T z (factor 2 of the 1/2 convention).
@@ -417,6 +548,7 @@ class Dmpc:
         x_bounds: tuple[FloatArray, FloatArray] | None = None,
         *,
         soft: bool = False,
+        neighbours: Sequence[FloatArray] = (),
     ) -> tuple[FloatArray, ...]:
         """The QP ``(H, g, C, lower, upper)`` of Problem 4 at this step (see ``controllers.qp``).
 
@@ -433,7 +565,24 @@ class Dmpc:
             step 4); default: the first centreline's set.
         soft
             The softened formulation (variables ``[U, s]``) instead of the hard one (``U``).
+        neighbours
+            Assumed trajectories of the neighbours for (38), as in :meth:`solve` (missing ones
+            are filled in the same way).
         """
+        lin = None
+        if self.n_neighbours or len(neighbours):
+            _, lin = self._prepare(neighbours, float(v_x))
+        return self._data(x0, v_x, u_prev, x_bounds, soft, lin)
+
+    def _data(
+        self,
+        x0: FloatArray,
+        v_x: float,
+        u_prev: FloatArray,
+        x_bounds: tuple[FloatArray, FloatArray] | None,
+        soft: bool,
+        lin: FloatArray | None,
+    ) -> tuple[FloatArray, ...]:
         x_min_t, x_max_t = self._tiled_bounds(x_bounds)
         template = self._soft if soft else self._hard
         return template.data(
@@ -442,7 +591,94 @@ class Dmpc:
             np.asarray(u_prev, dtype=float),
             x_min_t,
             x_max_t,
+            lin,
         )
+
+    def assumed_trajectory(self) -> FloatArray | None:
+        """The truck's own assumed trajectory for the next outer instant, ``(h, 3)``.
+
+        The last solve's prediction shifted with the terminal law: :func:`shifted_prediction`
+        of ``x(0..h|k-1)`` at the speed it was made with. ``None`` before the first solve (and
+        after :meth:`reset`).
+        """
+        if self._prev is None:
+            return None
+        return shifted_prediction(
+            self._prev.x, self._prev_v, self.params.tau1, self.terminal.K, self.params.h
+        )
+
+    def neighbour_set(self, neighbours: Sequence[FloatArray] = ()) -> tuple[FloatArray, ...]:
+        """The ``n_neighbours`` trajectories that enter (38): checked, and completed if short.
+
+        Each given item must be an array of shape ``(h, 3)`` of finite numbers: the assumed
+        ``x_j(1..h|k)`` (row ``t - 1`` is ``t``). When fewer than ``n_neighbours`` are given (at
+        the first outer instant none is known yet; a neighbour that sends none), each missing one
+        is replaced by **this truck's own assumed trajectory** (its previous prediction shifted,
+        :meth:`assumed_trajectory`), or by **zero** when there is none yet (the first solve, or
+        after :meth:`reset`). The own trajectory makes the missing term
+        ``||x(t|k) - x(t+1|k-1)||_F^2``, a consistency penalty that pulls towards no particular
+        state; zero, the leader's trajectory, makes it ``||x(t|k)||_F^2``, an extra state
+        weight, which Remark 6's condition keeps harmless.
+
+        Raises
+        ------
+        ParameterError
+            Field ``"neighbours"``: more items than ``n_neighbours``, a wrong shape, or a value
+            that is not finite.
+        """
+        trajs = self._completed(neighbours)
+        for j, a in enumerate(trajs[: len(neighbours)]):
+            if not np.all(np.isfinite(a)):
+                raise ParameterError(f"neighbours[{j}]", "expected finite numbers")
+        return trajs
+
+    def _completed(self, neighbours: Sequence[FloatArray]) -> tuple[FloatArray, ...]:
+        """:meth:`neighbour_set` without the finiteness check (done on their sum, once)."""
+        h, n = self.params.h, self.n_neighbours
+        if isinstance(neighbours, np.ndarray) and neighbours.ndim != 3:
+            raise ParameterError(
+                "neighbours",
+                f"expected a sequence of (h, 3) = ({h}, 3) arrays, got one array of shape "
+                f"{neighbours.shape} (wrap a single trajectory in a tuple)",
+            )
+        if len(neighbours) > n:
+            raise ParameterError(
+                "neighbours",
+                f"this controller has n_neighbours = {n}, got {len(neighbours)} trajectories",
+            )
+        out: list[FloatArray] = []
+        for j, traj in enumerate(neighbours):
+            a = np.asarray(traj, dtype=float)
+            if a.shape != (h, 3):
+                raise ParameterError(
+                    f"neighbours[{j}]",
+                    f"expected the assumed states x_j(1..h|k) of shape (h, 3) = ({h}, 3), got "
+                    f"{a.shape}",
+                )
+            out.append(a)
+        if len(out) < n:
+            own = self.assumed_trajectory()
+            filler = np.zeros((h, 3)) if own is None else own
+            out.extend(filler for _ in range(n - len(out)))
+        return tuple(out)
+
+    def _prepare(
+        self, neighbours: Sequence[FloatArray], v: float
+    ) -> tuple[tuple[FloatArray, ...], FloatArray | None]:
+        """The completed trajectories and the linear term of g, checked; one call per step."""
+        trajs = self._completed(neighbours)
+        if not trajs:
+            return trajs, None
+        buf, nu = self._nb_buf, self._nu
+        head = buf[:nu]  # Xs, then v Xs behind it: one product with [W0, W1]
+        np.copyto(head, trajs[0].ravel())
+        for traj in trajs[1:]:
+            head += traj.ravel()
+        if not math.isfinite(float(head.dot(head))):  # NaN and inf propagate (one BLAS call)
+            self.neighbour_set(neighbours)  # names the culprit
+            raise ParameterError("neighbours", "expected finite numbers")
+        np.multiply(head, v, out=buf[nu:])
+        return trajs, self._W.dot(buf)
 
     def solve(
         self,
@@ -450,27 +686,46 @@ class Dmpc:
         v_x: float,
         u_prev: FloatArray,
         x_bounds: tuple[FloatArray, FloatArray] | None = None,
+        *,
+        neighbours: Sequence[FloatArray] = (),
     ) -> OuterResult:
-        """Solve Problem 1 at one outer step; never raises on infeasibility.
+        """Solve Problem 1 at one outer step, with (38) if ``n_neighbours > 0``; never raises.
 
-        Parameters are those of :meth:`qp_data`.
+        Infeasibility is handled (softened, or the fallback (69)), not raised; only a malformed
+        ``neighbours`` argument raises :class:`~controllers.errors.ParameterError`.
+
+        Parameters
+        ----------
+        x0, v_x, u_prev, x_bounds
+            As in :meth:`qp_data`.
+        neighbours
+            With ``n_neighbours > 0``: the neighbours' assumed trajectories ``x_j(1..h|k)``, each
+            ``(h, 3)`` (the leader's is zero), for the cost (38) summed over ``t = 1..h`` (see
+            the module docstring); missing ones are completed by :meth:`neighbour_set`. Must be
+            empty when ``n_neighbours = 0`` (the paper's predecessor-following problem, whose
+            QP and cost are then exactly those without this feature).
 
         Returns
         -------
         OuterResult
             Status ``OPTIMAL`` (hard problem solved), ``SOFTENED`` (slack used, reported in
-            ``slack``) or ``FALLBACK`` (the backend failed; the shifted sequence (69)).
+            ``slack``) or ``FALLBACK`` (the backend failed; the shifted sequence (69)). ``cost``
+            includes the neighbour term over ``t = 1..h`` with the trajectories actually used.
         """
         t0 = time.perf_counter()
         u_prev = np.asarray(u_prev, dtype=float)
         x0 = np.asarray(x0, dtype=float)
         h, nu = self.params.h, self._nu
-        sol = self.backend.solve(*self.qp_data(x0, v_x, u_prev, x_bounds))
+        trajs: tuple[FloatArray, ...] = ()
+        lin = None
+        if self.n_neighbours or len(neighbours):
+            trajs, lin = self._prepare(neighbours, float(v_x))
+        sol = self.backend.solve(*self._data(x0, v_x, u_prev, x_bounds, False, lin))
         iterations = sol.iterations
         slack = np.zeros(4)
         status, message = OuterStatus.OPTIMAL, ""
         if not sol.ok:
-            sol = self.soft_backend.solve(*self.qp_data(x0, v_x, u_prev, x_bounds, soft=True))
+            sol = self.soft_backend.solve(*self._data(x0, v_x, u_prev, x_bounds, True, lin))
             iterations += sol.iterations
             if sol.ok:
                 slack = np.maximum(sol.z[nu:], 0.0)
@@ -493,7 +748,7 @@ class Dmpc:
             solve_time_s=time.perf_counter() - t0,
             iterations=iterations,
             slack=slack,
-            cost=self.cost(xs, u_seq),
+            cost=self._cost(xs, u_seq, trajs),
             message=message,
         )
         if status is OuterStatus.FALLBACK:
@@ -501,18 +756,60 @@ class Dmpc:
         elif status is OuterStatus.SOFTENED:
             self.softened += 1
         self._prev = result
+        self._prev_v = float(v_x)
         return result
 
-    def cost(self, xs: FloatArray, u_seq: FloatArray) -> float:
-        """Objective (30) of a predicted trajectory ``xs`` (h+1, 3) under ``u_seq`` (h, 3)."""
+    def cost(
+        self, xs: FloatArray, u_seq: FloatArray, neighbours: Sequence[FloatArray] = ()
+    ) -> float:
+        """Objective (30) of a predicted trajectory ``xs`` (h+1, 3) under ``u_seq`` (h, 3).
+
+        With ``neighbours`` (each ``(h, 3)``: ``x_j(1..h|k)``), the neighbour term of (38)
+        ``sum_j sum_{t=1}^{h} ||x(t) - x_j(t)||_F^2`` is added, exactly the trajectories given
+        (no completion; the ``t = 0`` term, a constant of the problem, is not included). Needs
+        ``neighbour_weight`` when ``neighbours`` is not empty.
+        """
+        if len(neighbours):
+            if self.neighbour_weight is None:
+                raise ParameterError(
+                    "neighbours", "this controller has no neighbour weight F of (38)"
+                )
+            h = self.params.h
+            checked = []
+            for j, traj in enumerate(neighbours):
+                a = np.asarray(traj, dtype=float)
+                if a.shape != (h, 3) or xs.shape != (h + 1, 3):
+                    raise ParameterError(
+                        f"neighbours[{j}]",
+                        f"expected shape (h, 3) = ({h}, 3) with xs of shape ({h + 1}, 3), got "
+                        f"{a.shape} and {xs.shape}",
+                    )
+                checked.append(a)
+            return self._cost(xs, u_seq, tuple(checked), np.tile(self.neighbour_weight, h))
+        return self._cost(xs, u_seq, ())
+
+    def _cost(
+        self,
+        xs: FloatArray,
+        u_seq: FloatArray,
+        trajs: tuple[FloatArray, ...],
+        f_diag: FloatArray | None = None,
+    ) -> float:
         x_stage = xs[:-1].ravel()
         u_flat = u_seq.ravel()
         x_h = xs[-1]
-        return float(
+        value = float(
             (x_stage * x_stage) @ self._q_diag
             + (u_flat * u_flat) @ self._r_diag
             + x_h @ self.terminal.P @ x_h
         )
+        if trajs:
+            f = self._f_diag if f_diag is None else f_diag
+            x_free = xs[1:].ravel()
+            for traj in trajs:
+                d = x_free - traj.ravel()
+                value += float((d * d) @ f)
+        return value
 
     def _shifted_previous(self, u_prev: FloatArray) -> FloatArray:
         """Candidate (69): previous sequence shifted, ``K x(h|k-1)`` appended, made admissible."""
@@ -538,6 +835,7 @@ class Dmpc:
         self.backend.reset()
         self.soft_backend.reset()
         self._prev = None
+        self._prev_v = 0.0
 
 
 def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArray:
@@ -565,8 +863,6 @@ def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArra
     ratio = tau1 / tau2
     r = round(ratio)
     if r < 1 or abs(ratio - r) > 1e-9:
-        from controllers.errors import ParameterError
-
         raise ParameterError("tau1", f"tau1/tau2 must be a whole number, got {tau1}/{tau2}")
     u_seq = np.asarray(u_seq, dtype=float)
     n = u_seq.shape[0]

@@ -13,16 +13,30 @@ changing speed, and the outer loop's input is a speed *difference* (16).
 
 The previous outer input ``u(k-1)`` (29b) is kept across everything (a new predecessor, a new
 centreline, a phase switch), so the increment bounds hold across switches (bumpless transfer).
+
+Other topologies (Remark 6, (38), ``controllers.topology``): at an outer instant ``k`` a truck
+uses its neighbours' *assumed* trajectories ``x_j(1..h|k)``, passed in
+:attr:`TruckMeasurement.neighbours`. Timing convention: these come from the neighbours' solves
+at the **previous** outer instant ``k-1``, shifted by one step
+(:meth:`TruckController.assumed_trajectory`); all trucks solve at the same instant, so none
+waits for another. Whoever steps the trucks (the coordinator) must therefore collect every
+truck's ``assumed_trajectory()`` *before* it steps any truck at ``k``, not in between.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from controllers.dmpc import OuterController, OuterResult, interpolate_inputs
+from controllers.dmpc import (
+    Dmpc,
+    OuterController,
+    OuterResult,
+    interpolate_inputs,
+    shifted_prediction,
+)
 from controllers.errors import ParameterError
 from controllers.kinematics import kinematic_input
 from controllers.nmpc import InnerResult, Nmpc
@@ -41,6 +55,10 @@ class TruckMeasurement:
     # state set X_i(k) of the outer loop (Algorithm 1, step 4); None = the default centreline
     x_min: tuple[float, float, float] | None = None
     x_max: tuple[float, float, float] | None = None
+    # assumed trajectories x_j(1..h|k) of the neighbours Π_i of (38), each (h, 3), from their
+    # previous outer solve (the leader's: zeros); () under predecessor-following. Read only at
+    # outer instants. Not compared nor hashed (arrays).
+    neighbours: tuple[NDArray[np.float64], ...] = field(default=(), compare=False)
 
 
 @dataclass(frozen=True)
@@ -78,6 +96,8 @@ class TruckController:
         self._u_fine: FloatArray | None = None  # u*(t|k) on the inner grid
         self._offset = 0  # inner steps since the last outer solve
         self.u_prev: FloatArray | None = None  # u(k-1) of (29b)
+        self._last_outer: OuterResult | None = None  # the last outer solve's result
+        self._last_v = 0.0  # the speed its prediction was made with [m/s]
 
     def reset(self) -> None:
         """Forget everything, including ``u(k-1)`` (a new truck, not a phase switch)."""
@@ -87,6 +107,8 @@ class TruckController:
         self._u_fine = None
         self._offset = 0
         self.u_prev = None
+        self._last_outer = None
+        self._last_v = 0.0
 
     def step(self, m: TruckMeasurement) -> TruckCommand:
         """One inner step; runs the outer loop first when ``t`` is an outer instant."""
@@ -99,8 +121,14 @@ class TruckController:
             bounds = None
             if m.x_min is not None and m.x_max is not None:
                 bounds = (np.asarray(m.x_min, dtype=float), np.asarray(m.x_max, dtype=float))
-            outer_result = self.outer.solve(x, v_x, self.u_prev, bounds)
+            if m.neighbours:
+                outer_result = self.outer.solve(
+                    x, v_x, self.u_prev, bounds, neighbours=m.neighbours
+                )
+            else:  # the paper's predecessor-following call, unchanged
+                outer_result = self.outer.solve(x, v_x, self.u_prev, bounds)
             self.u_prev = outer_result.u0.copy()
+            self._last_outer, self._last_v = outer_result, v_x
             self._u_fine = interpolate_inputs(outer_result.u, self.tau1, self.tau2)
             self._offset = 0
         zeta = self.reference(m.v_x_pred, m.gamma_des)
@@ -113,6 +141,39 @@ class TruckController:
             zeta=zeta,
             inner=inner_result,
             outer=outer_result,
+        )
+
+    def assumed_trajectory(self) -> FloatArray | None:
+        """The trajectory this truck's neighbours assume of it at the next outer instant.
+
+        The last outer prediction ``x(0..n|k-1)`` shifted by one step,
+        ``[x(2|k-1), .., x(h|k-1), x_next]``, shape ``(h, 3)``: row ``t - 1`` is the assumed
+        ``x(t|k)``. If the outer controller is a :class:`~controllers.dmpc.Dmpc`,
+        ``x_next = (A(v) + B K) x(h|k-1)``, the terminal law (34) applied once on the LPV model
+        (17) at the speed ``v`` of that prediction; otherwise (a baseline, whose prediction is
+        one step) the last predicted state is repeated up to ``h`` rows, ``h`` being the outer
+        parameters' horizon when the controller has them. See
+        :func:`controllers.dmpc.shifted_prediction`.
+
+        It refers to the outer instant of the *last* solve: read it before this truck's next
+        outer solve (the coordinator collects all trucks' before stepping any), and hand it to
+        the neighbours for that solve.
+
+        Returns
+        -------
+        ndarray or None
+            ``None`` before the first outer solve (and after :meth:`reset`).
+        """
+        r = self._last_outer
+        if r is None:
+            return None
+        if isinstance(self.outer, Dmpc):
+            d = self.outer
+            return shifted_prediction(r.x, self._last_v, d.params.tau1, d.terminal.K, d.params.h)
+        params = getattr(self.outer, "params", None)
+        h = getattr(params, "h", None)
+        return shifted_prediction(
+            r.x, self._last_v, self.tau1, None, h if isinstance(h, int) else None
         )
 
     def reference(self, v_x_pred: float, gamma_des: float) -> FloatArray:

@@ -50,6 +50,7 @@ from controllers import decision as fsm
 from controllers.errors import ParameterError
 from controllers.kinematics import Spacing, SpacingPolicy
 from controllers.platoon import SpeedProfile
+from controllers.topology import Topology, TopologyParams
 from platoon_cosim.config import (
     TABLES,
     ControllerConfig,
@@ -59,7 +60,7 @@ from platoon_cosim.config import (
 )
 from platoon_cosim.errors import ScenarioError
 
-TOPOLOGIES = ("predecessor-following", "predecessor-leader-following", "two-predecessor-following")
+TOPOLOGIES = tuple(t.value for t in Topology)
 PLATOON_TOML = "platoon.toml"
 
 
@@ -117,7 +118,7 @@ class Scenario:
     end: float | None  # SUMO's end time [s], if the config sets one
     leader: str
     members: tuple[str, ...]
-    topology: str
+    topology: TopologyParams
     lane: int
     spacing: Spacing
     leader_profile: SpeedProfile | None
@@ -239,7 +240,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
         )  # fmt: skip
 
     platoon = _table(data, "platoon", toml_path, required=True)
-    _keys(platoon, {"leader", "members", "topology", "lane"}, toml_path, "platoon")
+    _keys(platoon, {"leader", "members", "topology", "lane", "F"}, toml_path, "platoon")
     leader = _string(platoon, "leader", toml_path, "platoon", required=True)
     members = platoon.get("members")
     if not isinstance(members, list) or not members or not all(isinstance(m, str) for m in members):
@@ -257,6 +258,14 @@ def load_scenario(sumocfg: Path) -> Scenario:
             "platoon.topology",
             f"expected one of {', '.join(TOPOLOGIES)}, got {topology!r}",
         )
+    topo_table: dict[str, Any] = {"topology": Topology(topology)}
+    if "F" in platoon:
+        topo_table["F"] = platoon["F"]
+    topo = from_table(TopologyParams, topo_table, toml_path, "platoon")
+    try:
+        topo.check(controller.outer_loop.Q)
+    except ParameterError as e:
+        raise ScenarioError(toml_path, "platoon.F", e.message) from e
     lane = platoon.get("lane", 0)
     if isinstance(lane, bool) or not isinstance(lane, int) or lane < 0:
         raise ScenarioError(toml_path, "platoon.lane", f"expected a lane index >= 0, got {lane!r}")
@@ -302,7 +311,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
     truck = from_table(TruckGeometry, _table(data, "truck", toml_path), toml_path, "truck")
     return Scenario(
         sumocfg=sumocfg, net_file=net_file, route_files=route_files, step_length=step_length,
-        end=end, leader=leader, members=tuple(members), topology=topology, lane=lane,
+        end=end, leader=leader, members=tuple(members), topology=topo, lane=lane,
         spacing=spacing, leader_profile=profile, manoeuvres=manoeuvres, controller=controller,
         safety=safety, truck=truck, vehicle_ids=frozenset(ids),
     )  # fmt: skip

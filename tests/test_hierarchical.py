@@ -12,6 +12,7 @@ from controllers.dmpc import OuterStatus, interpolate_inputs
 from controllers.kinematics import Spacing, SpacingPolicy
 from controllers.nmpc import InnerLoopParams, InnerStatus
 from controllers.platoon import PlatoonConfig, SpeedProfile, simulate_platoon
+from controllers.topology import Topology, TopologyParams
 from controllers.vehicle import VehicleParams
 
 #: The leader of the issue: 20 -> 25 -> 18 m/s, 1 m/s^2 at most.
@@ -96,3 +97,28 @@ def test_start_interpolation_would_shift_the_input():
     fine = interpolate_inputs(u, 0.5, 0.05)
     means = fine.reshape(3, 10, 3).mean(axis=1)
     assert np.abs(means[0] - u[0]).max() < 0.35 * np.abs(u[1] - u[0]).max()
+
+
+@pytest.mark.parametrize("topology", list(Topology), ids=[t.value for t in Topology])
+def test_topologies_on_the_plant(topology):
+    """PF, PLF and TPF with the neighbour cost (38): all settle, no increment violated."""
+    cfg = PlatoonConfig(
+        n_followers=3,
+        leader=PROFILE,
+        initial_offset=(3.0, 0.3, 0.0),
+        controller=CoordinatorParams(topology=TopologyParams(topology)),
+    )
+    r = simulate_platoon(cfg, 80.0)
+    e = errors(r)
+    assert np.abs(e[r.t > 60.0, :, 0]).max() < 1e-2
+    assert np.abs(e[r.t > 20.0, :, 1]).max() < cfg.controller.outer.e_y_s
+    assert r.increment_excess(cfg.controller.outer) <= 1e-7
+
+
+def test_remark_6_weights_are_checked():
+    from controllers.errors import ParameterError
+
+    with pytest.raises(ParameterError, match=r"^F"):
+        CoordinatorParams(
+            topology=TopologyParams(Topology.TWO_PREDECESSOR_FOLLOWING, F=(1.0, 1.0, 1.0))
+        )

@@ -52,7 +52,7 @@ def _reference(H: np.ndarray, g: np.ndarray, C: np.ndarray, lower: np.ndarray, u
 
 def test_backend_names_include_the_native_ones() -> None:
     names = backend_names()
-    assert names[:3] == ["daqp", "daqp-warm", "proxsuite"]
+    assert names[:4] == ["daqp", "daqp-warm", "daqp-model", "proxsuite"]
     assert "qpsolvers:quadprog" in names
 
 
