@@ -212,6 +212,13 @@ def initial_state(
     """
     if len(set(members)) != len(members):
         raise ParameterError("members", f"a member is listed twice: {members!r}")
+    seen: set[str] = set()
+    for truck, _behind in candidates:
+        if truck in members or truck in seen:
+            raise ParameterError(
+                "candidates", f"{truck!r} is a member or listed twice as a candidate"
+            )
+        seen.add(truck)
     return FsmState(
         members=tuple(members), outsiders=tuple((c, behind, None) for c, behind in candidates)
     )
@@ -264,6 +271,14 @@ def step(
         req, rest = st.queue[0], st.queue[1:]
         st = replace(st, active=req, queue=rest, left=False)
         if req.kind is Kind.CUT_IN:
+            # the candidate tracks the slot it was asked for (behind req.behind)
+            st = replace(
+                st,
+                outsiders=tuple(
+                    (o[0], req.behind or obs.leader, o[2]) if o[0] == req.vehicle else o
+                    for o in st.outsiders
+                ),
+            )
             st, events = _switch(
                 st,
                 Phase.GAP_GENERATION,
@@ -292,13 +307,19 @@ def step(
                     f"cut-out of {req.vehicle} requested; {why}",
                     events,
                 )
+                reason = why
     elif st.phase is Phase.GAP_GENERATION and st.active is not None:
         req = st.active
         if req.kind is Kind.CUT_IN:
             behind_c = _member_after(st.members, req.behind)
             waiting = [v for v in (req.vehicle, behind_c) if v is not None and not in_c(v)]
             safe, why = _target_safe(obs, req.vehicle, params)
-            if waiting:
+            in_gap = dict(obs.intruders).get(behind_c) if behind_c is not None else None
+            followed = dict(st.intruder_of)
+            if in_gap is not None or (behind_c is not None and behind_c in followed):
+                # the gap holds a foreign vehicle (or just did: behind_c's errors are stale)
+                reason = f"intruder {in_gap.id if in_gap else followed[behind_c]} in the gap"
+            elif waiting:
                 reason = f"waiting for (20): {', '.join(waiting)}"
             elif not safe:
                 reason = why
@@ -344,12 +365,13 @@ def step(
                 reason = f"{req.vehicle} changing lanes"
         else:
             target = req.target_lane if req.target_lane is not None else obs.platoon_lane
-            if (
+            just_left = (
                 not st.left
                 and veh is not None
                 and veh.lane == target
                 and abs(veh.e_y) <= params.leave_tolerance
-            ):
+            )
+            if just_left:
                 pred = _member_before(st.members, req.vehicle, obs.leader)
                 st = replace(
                     st,
@@ -366,7 +388,9 @@ def step(
                         f"{req.vehicle} has left the platoon's lane",
                     )
                 )
-            if st.left:
+            if just_left:  # the follower's errors still refer to V_c: judge (20) next step
+                reason = "waiting for (20)"
+            elif st.left:
                 pred = next(o[1] for o in st.outsiders if o[0] == req.vehicle)
                 after = _member_after(st.members, pred)
                 done = in_c(req.vehicle) and (after is None or in_c(after))

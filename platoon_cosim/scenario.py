@@ -142,11 +142,12 @@ class Scenario:
     @property
     def candidates(self) -> tuple[tuple[str, str], ...]:
         """``(truck, behind)`` of the cut-in candidates."""
-        return tuple(
-            (m.request.vehicle, m.request.behind or self.leader)
-            for m in self.manoeuvres
+        slots = {
+            m.request.vehicle: m.request.behind or self.leader
+            for m in reversed(self.manoeuvres)
             if m.request.kind is fsm.Kind.CUT_IN
-        )
+        }  # the first cut-in of each candidate gives its initial slot
+        return tuple(slots.items())
 
 
 # -- the SUMO configuration ------------------------------------------------------------------
