@@ -114,6 +114,57 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The bundled scenarios (a folder each) and the default one.
+SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "sumo_scenarios"
+DEFAULT_SCENARIO = "cut_in_constant_speed"
+
+
+def bundled_scenarios() -> list[Path]:
+    """The bundled scenario folders (those with a ``platoon.toml``)."""
+    if not SCENARIOS_DIR.is_dir():
+        return []
+    return sorted(p for p in SCENARIOS_DIR.iterdir() if (p / "platoon.toml").exists())
+
+
+def cmd_scenarios(args: argparse.Namespace) -> int:
+    """``platoon-cosim scenarios``: one line per bundled scenario."""
+    from platoon_cosim.scenario import load_scenario
+
+    for folder in bundled_scenarios():
+        s = load_scenario(folder)
+        kinds = ", ".join(f"{m.request.kind.value} of {m.request.vehicle} at {m.trigger.time:g} s"
+                          for m in s.manoeuvres) or "vehicle-following"  # fmt: skip
+        default = "  (default)" if folder.name == DEFAULT_SCENARIO else ""
+        print(f"{folder.name:24s} {len(s.members)} trucks behind {s.leader}, {kinds}; "
+              f"{s.sumocfg.relative_to(SCENARIOS_DIR.parent)}{default}")  # fmt: skip
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """``platoon-cosim run``: co-simulate a scenario in SUMO and write its outputs."""
+    import sys as _sys
+
+    from platoon_cosim.outputs import check_output_dir
+    from platoon_cosim.run import run_scenario
+    from platoon_cosim.scenario import load_scenario
+
+    target = args.scenario or SCENARIOS_DIR / DEFAULT_SCENARIO
+    scenario = load_scenario(Path(target))
+    out = args.out or Path("out") / scenario.name
+    check_output_dir(out, force=args.force)
+    show = not args.quiet and _sys.stderr.isatty()
+    summary = run_scenario(scenario, out, end=args.end, seed=args.seed, gui=args.gui,
+                           csv=args.csv, force=args.force, progress=show)  # fmt: skip
+    if not args.quiet:
+        print(f"{scenario.name}: {summary['sim_time_s']:.1f} s simulated in "
+              f"{summary['wall_time_s']:.1f} s ({summary['real_time_factor']:.1f}x real time); "
+              f"phases {' -> '.join(summary['phases'])}; collisions: platoon "
+              f"{summary['collisions_platoon']}, total {summary['collisions_total']}; "
+              f"increment violations {summary['increment_violations']}; "
+              f"outputs in {out}")  # fmt: skip
+    return 0
+
+
 def _backend(name: str) -> str:
     from controllers.qp import backend_names
 
@@ -157,6 +208,20 @@ def build_parser() -> argparse.ArgumentParser:
     )
     outer.add_argument("--quiet", action="store_true", help="print nothing on success")
     outer.set_defaults(func=cmd_reproduce)
+
+    run = sub.add_parser("run", help="co-simulate a scenario in SUMO (default: the cut-in)")
+    run.add_argument("scenario", nargs="?", type=Path, metavar="SCENARIO.sumocfg",
+                     help=f"a .sumocfg (or its folder); default: {DEFAULT_SCENARIO}")  # fmt: skip
+    run.add_argument("--out", type=Path, metavar="DIR", help="output folder (default out/NAME)")
+    run.add_argument("--end", type=float, metavar="T", help="end time [s]")
+    run.add_argument("--seed", type=int, metavar="S", help="SUMO's random seed")
+    run.add_argument("--gui", action="store_true", help="watch it in sumo-gui (traci)")
+    run.add_argument("--csv", action="store_true", help="also write timeseries.csv")
+    run.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
+    run.add_argument("--force", action="store_true", help="replace an existing output folder")
+    run.set_defaults(func=cmd_run)
+    scen = sub.add_parser("scenarios", help="list the bundled scenarios")
+    scen.set_defaults(func=cmd_scenarios)
 
     bench = sub.add_parser(
         "bench", help="time the DMPC and NMPC solvers on this machine (short runs, < 1 min)"
