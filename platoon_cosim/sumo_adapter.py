@@ -1,0 +1,824 @@
+"""The one module that talks to SUMO: start and close it, read each step, take over and push.
+
+Headless runs use **libsumo** (SUMO inside this process); ``gui=True`` runs the wheel's
+``sumo-gui`` through **traci** (a socket). Both expose the same API, so :class:`SumoAdapter` holds
+one object ``self._api`` (the ``libsumo`` module or a ``traci`` connection) and has one code path.
+Nothing here decides anything: the step loop reads a :class:`SumoStep`, decides, and writes back
+with :meth:`SumoAdapter.push_pose` / :meth:`SumoAdapter.set_speed`.
+
+Conventions
+-----------
+SUMO's vehicle position is the **middle of the front bumper**, its angle is in **degrees, 0 =
+north, clockwise**. The plant's pose is the **centre of gravity** with a heading ``psi`` in
+radians from the +x axis, counter-clockwise. :func:`cog_to_sumo` and :func:`sumo_to_cog` convert.
+
+What SUMO does with a pushed vehicle (measured with SUMO 1.28, see ``tests/test_sumo_adapter.py``)
+-----------------------------------------------------------------------------------------------
+* ``moveToXY(..., keepRoute=2)`` places the front bumper exactly at the given x, y (to machine
+  precision) and reports exactly the given angle at the next step. The angle is only drawn and
+  written (fcd): lane occupancy, leaders and collisions use the lane, the lateral offset of the
+  front bumper and the vehicle's width, as if the vehicle were parallel to its lane.
+* With keepRoute=2 any x, y is accepted (even far off the road: there is no error beyond
+  ``matchThreshold``). While the vehicle's body overlaps a lane it is mapped onto the nearest lane
+  (``lane_id``, ``lateral_offset`` valid). Once it is fully off the road its ``lane_id`` is ``""``
+  (:attr:`SumoVehicle.on_road` is False): other drivers no longer see it. A pushed vehicle never
+  *arrives*: pushed past the end of its route it stays in the simulation, off the road, until it is
+  released (SUMO then drives it off) or removed (:meth:`SumoAdapter.remove`).
+* Speed: after ``moveToXY`` SUMO reports the distance moved along the lane divided by the step
+  length, unless ``setSpeed`` was called, in which case it reports exactly the set speed (also in
+  the fcd output). ``setPreviousSpeed`` is *not* needed; used alone it is harmful (SUMO then
+  reports the distance-based speed and logs "emergency braking"). SUMO's reported acceleration is
+  the difference of consecutive set speeds over the step. If the plant decelerates harder than the
+  vType's ``emergencyDecel``, SUMO logs an "emergency braking" warning (harmless): give the
+  controlled trucks' vType the plant's bounds.
+* SUMO's lateral speed of a pushed vehicle is 0 (it does not difference the pushed positions).
+* ``setSpeed`` with a negative value *releases* the speed; :meth:`SumoAdapter.push_pose` therefore
+  clamps the plant's speed at 0.
+* With the sublane model (``--lateral-resolution``) a vehicle whose body overlaps two lanes is on
+  both: its *lane* is the one under the front bumper's centre, the other is its *shadow lane*, and
+  drivers in either lane see it (they follow it, or pass it with a lateral clearance; a car that
+  fits beside it may still squeeze past, as in reality). Without the sublane model SUMO keeps the
+  truck on one lane only, and drivers on the other drive through its body, no collision reported.
+* But SUMO recomputes the shadow lane of a ``moveToXY``-driven vehicle **only when a move puts it
+  on another lane**. A truck pushed sideways inside its lane is therefore invisible to the lane
+  it enters until its front bumper's centre crosses the line (half-way through a lane change),
+  and afterwards it leaves a phantom on the lane it left (followers there keep braking for it).
+  With ``sync_shadow_lanes`` (default) the adapter corrects this before each step: when a
+  controlled truck's body starts or stops overlapping a neighbour lane, it is filed on that lane
+  for an instant (``moveTo`` plus ``setLateralLanePosition`` with its true lateral position, so it
+  does not move) and the pending push files it back, which makes SUMO recompute the shadow lane.
+  The correction lags by one step and costs two TraCI calls per lane-boundary event.
+* :attr:`SumoStep.time` is the time SUMO labels the state with in its outputs (fcd, collisions):
+  ``simulation.getTime()`` after the step is already the *next* step's time, one step length more.
+* SUMO counts a collision when a gap falls below ``collisionMinGapFactor * minGap`` of the
+  follower, i.e. by default when a vehicle is *closer than its minGap* (2.5 m) to the one ahead,
+  not only on contact. The adapter passes ``--collision.mingap-factor 0`` (unless the scenario
+  sets it) so that a collision means physical overlap.
+* ``simulation.getCollisions()`` returns a collision in every step for as long as the two
+  vehicles overlap, with the data of the first contact.
+  :attr:`SumoStep.collisions` reports each collision once, in the step it starts;
+  :attr:`SumoStep.active_collisions` lists all that SUMO currently reports.
+* ``vehicle.remove`` does not put the vehicle into SUMO's arrived list, and a vehicle removed while
+  subscribed makes the next step fail ("Vehicle ... is not known"): :meth:`SumoAdapter.remove`
+  unsubscribes first, and :attr:`SumoStep.arrived` also lists every vehicle that vanished.
+* libsumo runs one simulation per process, and a second ``libsumo.start`` silently replaces the
+  running one: the adapter refuses a second concurrent adapter instead.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import logging
+import math
+import os
+import sys
+import xml.etree.ElementTree as ET
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType, TracebackType
+from typing import Any, Literal
+
+from controllers.decision import Neighbour
+from platoon_cosim.errors import ScenarioError, SimulationError
+
+__all__ = [
+    "Collision",
+    "Neighbour",
+    "SumoAdapter",
+    "SumoStep",
+    "SumoVehicle",
+    "cog_to_sumo",
+    "sumo_binary",
+    "sumo_to_cog",
+]
+
+_log = logging.getLogger(__name__)
+
+# TraCI variable ids (traci/constants.py). Spelled out here so that importing this module loads
+# neither libsumo nor traci; tests/test_sumo_adapter.py checks them against traci.constants.
+_VAR_TYPE = 0x4F
+_VAR_VEHICLECLASS = 0x49
+_VAR_LENGTH = 0x44
+_VAR_WIDTH = 0x4D
+_VAR_MINGAP = 0x4C
+_VAR_POSITION = 0x42
+_VAR_ANGLE = 0x43
+_VAR_SPEED = 0x40
+_VAR_SPEED_LAT = 0x32
+_VAR_LANE_ID = 0x51
+_VAR_LANE_INDEX = 0x52
+_VAR_ROAD_ID = 0x50
+_VAR_LANEPOSITION = 0x56
+_VAR_LANEPOSITION_LAT = 0xB8
+_VAR_TIME = 0x66
+_VAR_DEPARTED_VEHICLES_IDS = 0x74
+_VAR_ARRIVED_VEHICLES_IDS = 0x7A
+_VAR_TELEPORT_STARTING_VEHICLES_IDS = 0x76
+_VAR_TELEPORT_ENDING_VEHICLES_IDS = 0x78
+_VAR_MIN_EXPECTED_VEHICLES = 0x7D
+_MOVE_NORMAL = 0x02  # vehicle.moveTo reason: a normal move (no teleport)
+_INVALID = -1073741824.0  # libsumo.INVALID_DOUBLE_VALUE and INVALID_INT_VALUE (-2**30)
+
+_SIMULATION_VARS = (
+    _VAR_TIME,
+    _VAR_DEPARTED_VEHICLES_IDS,
+    _VAR_ARRIVED_VEHICLES_IDS,
+    _VAR_TELEPORT_STARTING_VEHICLES_IDS,
+    _VAR_TELEPORT_ENDING_VEHICLES_IDS,
+    _VAR_MIN_EXPECTED_VEHICLES,
+)
+
+#: Variables subscribed for every vehicle (read each step in one batch).
+_DYNAMIC_VARS = (
+    _VAR_POSITION,
+    _VAR_ANGLE,
+    _VAR_SPEED,
+    _VAR_SPEED_LAT,
+    _VAR_LANE_ID,
+    _VAR_LANE_INDEX,
+    _VAR_ROAD_ID,
+    _VAR_LANEPOSITION,
+    _VAR_LANEPOSITION_LAT,
+)
+
+#: Options the adapter adds unless the .sumocfg or ``extra_args`` set them.
+_DEFAULTS: tuple[tuple[str, str], ...] = (
+    ("lateral-resolution", "0.4"),  # the sublane model (DESIGN.md §3)
+    ("collision.mingap-factor", "0"),  # a collision is contact, not "closer than minGap"
+)
+
+
+def cog_to_sumo(x: float, y: float, psi: float, cog_to_front: float) -> tuple[float, float, float]:
+    """Convert a centre-of-gravity pose to SUMO's front-bumper position and angle.
+
+    Parameters
+    ----------
+    x, y
+        Centre of gravity [m].
+    psi
+        Heading [rad], from the +x axis, counter-clockwise.
+    cog_to_front
+        Distance from the centre of gravity to the front bumper along the heading [m].
+
+    Returns
+    -------
+    tuple of float
+        ``x_front, y_front`` [m] and SUMO's angle [deg], 0 = north (+y), clockwise, in [0, 360).
+    """
+    c, s = math.cos(psi), math.sin(psi)
+    return x + cog_to_front * c, y + cog_to_front * s, (90.0 - math.degrees(psi)) % 360.0
+
+
+def sumo_to_cog(
+    x_front: float, y_front: float, angle_deg: float, cog_to_front: float
+) -> tuple[float, float, float]:
+    """Convert SUMO's front-bumper position and angle to a centre-of-gravity pose.
+
+    Parameters
+    ----------
+    x_front, y_front
+        SUMO's vehicle position (middle of the front bumper) [m].
+    angle_deg
+        SUMO's angle [deg], 0 = north, clockwise.
+    cog_to_front
+        Distance from the centre of gravity to the front bumper [m].
+
+    Returns
+    -------
+    tuple of float
+        ``x, y`` [m] and ``psi`` [rad] from +x, counter-clockwise, in [-pi, pi].
+    """
+    psi = math.remainder(math.radians(90.0 - angle_deg), math.tau)
+    return x_front - cog_to_front * math.cos(psi), y_front - cog_to_front * math.sin(psi), psi
+
+
+@dataclass(frozen=True, slots=True)
+class SumoVehicle:
+    """One vehicle as SUMO reports it after a step (plain numbers, SUMO's conventions).
+
+    Off the road (:attr:`on_road` False) ``lane_id`` is ``""``, ``lane_index`` is -1 and
+    ``lane_position``/``lateral_offset`` are NaN.
+    """
+
+    id: str
+    type_id: str
+    vclass: str
+    x: float  # front bumper [m]
+    y: float  # front bumper [m]
+    angle: float  # [deg], 0 = north, clockwise
+    speed: float  # [m/s]
+    lateral_speed: float  # [m/s] (0 for a pushed vehicle)
+    lane_id: str
+    lane_index: int  # 0 = rightmost
+    edge_id: str
+    lane_position: float  # front bumper's distance from the lane's start [m]
+    lateral_offset: float  # front bumper's offset from the lane's centreline, left positive [m]
+    length: float  # [m]
+    width: float  # [m]
+
+    @property
+    def on_road(self) -> bool:
+        """Whether SUMO has the vehicle on a lane (others can see it)."""
+        return self.lane_id != ""
+
+
+@dataclass(frozen=True, slots=True)
+class Collision:
+    """A collision as SUMO reports it."""
+
+    collider: str  # the vehicle behind (or the one that caused it)
+    victim: str
+    type: str  # SUMO's collision type: "collision", "frontal", "side", "junction", ...
+    time: float  # simulation time of the step in which it was first reported [s]
+    lane: str  # lane id
+    pos: float = math.nan  # position on the lane [m]
+
+
+@dataclass(frozen=True)
+class SumoStep:
+    """Everything read from SUMO after one simulation step."""
+
+    time: float  # time of this state [s]: SUMO's label in its outputs (getTime() - step length)
+    vehicles: Mapping[str, SumoVehicle]  # every vehicle in the network (read-only mapping)
+    departed: tuple[str, ...]  # inserted in this step
+    arrived: tuple[str, ...]  # left in this step (arrived, removed, vanished)
+    teleport_starting: tuple[str, ...]
+    teleport_ending: tuple[str, ...]
+    collisions: tuple[Collision, ...]  # collisions that started in this step (each reported once)
+    active_collisions: tuple[Collision, ...] = ()  # every collision SUMO reports now
+    # SUMO is done: no vehicle runs or waits for insertion, or the end time is reached (libsumo
+    # would go on stepping past --end; traci's SUMO would close the connection)
+    finished: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class _Static:
+    """A vehicle's attributes that do not change while it drives (read once at departure)."""
+
+    type_id: str
+    vclass: str
+    length: float
+    width: float
+    min_gap: float
+
+
+def sumo_binary(gui: bool = False) -> Path:
+    """The ``sumo`` (or ``sumo-gui``) executable of the ``eclipse-sumo`` wheel.
+
+    Raises
+    ------
+    SimulationError
+        If the wheel or the executable is missing.
+    """
+    try:
+        import sumo  # type: ignore[import-untyped]  # the eclipse-sumo wheel
+    except ImportError as e:
+        raise SimulationError(
+            "the eclipse-sumo wheel is not installed: pip install eclipse-sumo"
+        ) from e
+    name = "sumo-gui" if gui else "sumo"
+    exe = Path(sumo.SUMO_HOME) / "bin" / (name + (".exe" if sys.platform == "win32" else ""))
+    if not exe.exists():
+        raise SimulationError(f"{name} not found at {exe}: reinstall the eclipse-sumo wheel")
+    return exe
+
+
+def _config_options(sumocfg: Path) -> set[str]:
+    """Names of the options a .sumocfg sets (its elements below the root)."""
+    try:
+        root = ET.parse(sumocfg).getroot()
+    except (ET.ParseError, OSError) as e:
+        raise ScenarioError(sumocfg, "", f"cannot read the SUMO configuration: {e}") from e
+    return {el.tag for el in root.iter() if el is not root}
+
+
+def _args_options(args: Sequence[str]) -> set[str]:
+    """Names of the options given in a command line (``--name value`` / ``--name=value``)."""
+    return {a[2:].split("=", 1)[0] for a in args if a.startswith("--")}
+
+
+def _load_libsumo() -> Any:
+    """Import libsumo, keeping its import-time prints (a pyarrow version note) out of stdout."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        import libsumo
+    if buf.getvalue().strip():
+        _log.debug("libsumo: %s", buf.getvalue().strip())
+    return libsumo
+
+
+#: The adapter that currently runs SUMO in this process (libsumo allows only one).
+_running: SumoAdapter | None = None
+
+
+class SumoAdapter:
+    """A running SUMO simulation, read in one batch per step.
+
+    Parameters
+    ----------
+    sumocfg
+        SUMO's configuration file.
+    gui
+        Run ``sumo-gui`` (through traci) instead of headless libsumo.
+    seed
+        SUMO's random seed (``--seed``); None keeps the configuration's.
+    end
+        End time (``--end``) [s]; None keeps the configuration's.
+    output_dir
+        If given, SUMO writes ``fcd.xml``, ``tripinfo.xml`` and ``summary.xml`` there.
+    extra_args
+        More SUMO options, appended last (they override the configuration and the defaults).
+    sync_shadow_lanes
+        Keep SUMO's *shadow lane* of every taken-over vehicle right (module docstring): SUMO only
+        recomputes it when a pushed vehicle changes its lane, so without this a truck moving
+        sideways inside its lane is invisible to the lane it enters, and keeps a phantom on the
+        lane it left. Only has an effect with the sublane model.
+    backend
+        ``"libsumo"`` or ``"traci"``; None picks libsumo headless and traci with the GUI.
+        ``backend="traci"`` with ``gui=False`` runs the plain ``sumo`` binary over a socket (the
+        GUI's code path, without a display).
+
+    Notes
+    -----
+    Use it as a context manager; SUMO starts on ``__enter__`` and is always closed on
+    ``__exit__``, also after an exception. The adapter adds ``--collision.action warn``,
+    ``--no-step-log``, ``--duration-log.disable true``, and, unless the configuration or
+    ``extra_args`` set them, ``--lateral-resolution 0.4`` (the sublane model) and
+    ``--collision.mingap-factor 0`` (module docstring).
+    """
+
+    def __init__(
+        self,
+        sumocfg: Path,
+        *,
+        gui: bool = False,
+        seed: int | None = None,
+        end: float | None = None,
+        output_dir: Path | None = None,
+        extra_args: Sequence[str] = (),
+        sync_shadow_lanes: bool = True,
+        backend: Literal["libsumo", "traci"] | None = None,
+    ) -> None:
+        self.sumocfg = Path(sumocfg).resolve()
+        self.gui = gui
+        self.seed = seed
+        self.end = end
+        self.output_dir = None if output_dir is None else Path(output_dir).resolve()
+        self.extra_args = tuple(str(a) for a in extra_args)
+        self.sync_shadow_lanes = sync_shadow_lanes
+        if backend is None:
+            backend = "traci" if gui else "libsumo"
+        if backend not in ("libsumo", "traci"):
+            raise ValueError(f"backend must be 'libsumo' or 'traci', got {backend!r}")
+        if gui and backend == "libsumo":
+            raise ValueError("the GUI needs backend='traci' (libsumo runs headless)")
+        self.backend: Literal["libsumo", "traci"] = backend
+        #: SUMO's step length [s], known once SUMO runs.
+        self.step_length = math.nan
+        self._api: Any = None
+        self._label = f"platoon-cosim-{os.getpid()}-{id(self)}"
+        self._reset()
+
+    def _reset(self) -> None:
+        """Forget everything about a previous run (start() calls it)."""
+        self._static: dict[str, _Static] = {}
+        self._controlled: dict[str, tuple[int, int]] = {}  # id -> (speed mode, lane-change mode)
+        self._removed: list[str] = []
+        self._last: SumoStep | None = None
+        self._collision_keys: set[tuple[str, str, str, str, float]] = set()
+        self._end = -1.0
+        self._lane_widths: dict[str, float] = {}
+        self._lane_numbers: dict[str, int] = {}
+        self._sublane = False
+        #: Number of shadow-lane corrections made (see ``sync_shadow_lanes``).
+        self.shadow_fixes = 0
+
+    # ------------------------------------------------------------------ life cycle
+    def command(self) -> list[str]:
+        """The SUMO command line this adapter runs (binary first)."""
+        if not self.sumocfg.is_file():
+            raise ScenarioError(self.sumocfg, "", "the SUMO configuration file does not exist")
+        given = _config_options(self.sumocfg) | _args_options(self.extra_args)
+        cmd = [str(sumo_binary(self.gui)), "-c", str(self.sumocfg)]
+        cmd += ["--collision.action", "warn", "--no-step-log", "--duration-log.disable", "true"]
+        for name, value in _DEFAULTS:
+            if name not in given:
+                cmd += [f"--{name}", value]
+        if self.seed is not None:
+            cmd += ["--seed", str(int(self.seed))]
+        if self.end is not None:
+            cmd += ["--end", repr(float(self.end))]
+        if self.output_dir is not None:
+            out = self.output_dir
+            cmd += ["--fcd-output", str(out / "fcd.xml"), "--fcd-output.geo", "false"]
+            cmd += ["--tripinfo-output", str(out / "tripinfo.xml")]
+            cmd += ["--summary-output", str(out / "summary.xml")]
+        if self.gui:
+            cmd += ["--start"]
+        return cmd + list(self.extra_args)
+
+    @property
+    def running(self) -> bool:
+        """Whether this adapter's SUMO runs."""
+        return self._api is not None
+
+    def start(self) -> SumoAdapter:
+        """Start SUMO (done by ``__enter__``).
+
+        Raises
+        ------
+        SimulationError
+            If another adapter runs in this process, or SUMO does not start.
+        ScenarioError
+            If the configuration file is missing or not XML.
+        """
+        global _running
+        if self._api is not None:
+            raise SimulationError("this SUMO adapter is already running")
+        if _running is not None:
+            raise SimulationError(
+                f"a SUMO simulation ({_running.sumocfg}) is already running in this process; "
+                "libsumo runs one at a time: close it first (leave its `with` block)"
+            )
+        cmd = self.command()
+        self._reset()
+        if self.output_dir is not None:
+            self.output_dir.mkdir(parents=True, exist_ok=True)
+        _log.debug("starting SUMO: %s", " ".join(cmd))
+        try:
+            if self.backend == "libsumo":
+                api = _load_libsumo()
+                api.start(cmd)
+            else:
+                import traci
+
+                traci.start(cmd, label=self._label)
+                api = traci.getConnection(self._label)
+        except Exception as e:  # libsumo.TraCIException, traci.FatalTraCIError, OSError
+            raise SimulationError(
+                f"SUMO did not start with {self.sumocfg}: {e} (SUMO's own messages are above)"
+            ) from e
+        self._api = api
+        _running = self
+        try:
+            self.step_length = float(api.simulation.getDeltaT())
+            self._end = float(api.simulation.getEndTime())  # -1: none
+            self._sublane = float(api.simulation.getOption("lateral-resolution")) > 0.0
+            api.simulation.subscribe(_SIMULATION_VARS)
+            for vid in api.vehicle.getIDList():  # vehicles of a loaded state
+                self._subscribe(vid)
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def close(self) -> None:
+        """Close SUMO (idempotent; done by ``__exit__``)."""
+        global _running
+        api, self._api = self._api, None
+        if _running is self:
+            _running = None
+        if api is None:
+            return
+        try:
+            api.close()
+        except Exception as e:  # closing a SUMO that already failed
+            _log.debug("closing SUMO: %s", e)
+
+    def __enter__(self) -> SumoAdapter:
+        return self.start()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ reading
+    def _require(self) -> Any:
+        if self._api is None:
+            raise SimulationError("SUMO is not running: use the adapter in a `with` block")
+        return self._api
+
+    def _subscribe(self, vid: str) -> None:
+        v = self._api.vehicle
+        v.subscribe(vid, _DYNAMIC_VARS)
+        self._static[vid] = _Static(
+            type_id=v.getTypeID(vid),
+            vclass=v.getVehicleClass(vid),
+            length=float(v.getLength(vid)),
+            width=float(v.getWidth(vid)),
+            min_gap=float(v.getMinGap(vid)),
+        )
+
+    def step(self) -> SumoStep:
+        """Advance SUMO by one step and read everything.
+
+        Returns
+        -------
+        SumoStep
+            All vehicles (from the per-vehicle subscriptions, one batch), the departed, arrived
+            and teleporting ids, and the collisions.
+
+        Raises
+        ------
+        SimulationError
+            If SUMO fails (the message says why).
+        """
+        api = self._require()
+        last = self._last
+        if self.sync_shadow_lanes and self._sublane and last is not None:
+            # just before the step, so that queries between two steps see SUMO's plain state
+            for vid in self._controlled:
+                veh = last.vehicles.get(vid)
+                if veh is not None and veh.on_road:
+                    self._sync_shadow_lane(veh)
+        try:
+            api.simulationStep()
+            sim = api.simulation.getSubscriptionResults()
+            departed = tuple(sim[_VAR_DEPARTED_VEHICLES_IDS])
+            for vid in departed:
+                self._subscribe(vid)
+            results = api.vehicle.getAllSubscriptionResults()
+            raw_collisions = api.simulation.getCollisions()
+        except SimulationError:
+            raise
+        except Exception as e:
+            raise SimulationError(f"SUMO failed in its step: {e}") from e
+        # the state just read is SUMO's state *at* getTime() - deltaT: the time its outputs (fcd,
+        # collisions, tripinfo) label it with; getTime() is already the next step's time
+        now = float(sim[_VAR_TIME])
+        t = round(now - self.step_length, 9)
+        finished = int(sim[_VAR_MIN_EXPECTED_VEHICLES]) <= 0 or (
+            self._end >= 0.0 and now >= self._end - 1e-9
+        )
+        vehicles: dict[str, SumoVehicle] = {}
+        for vid, r in results.items():
+            st = self._static.get(vid)
+            if st is None:  # subscribed by someone else: skip rather than guess
+                continue
+            vehicles[vid] = _vehicle(vid, st, r)
+        arrived = list(sim[_VAR_ARRIVED_VEHICLES_IDS]) + self._removed
+        self._removed = []
+        gone = [vid for vid in self._static if vid not in vehicles]
+        arrived += [vid for vid in gone if vid not in arrived]
+        for vid in gone:
+            del self._static[vid]
+            self._controlled.pop(vid, None)
+        active = tuple(
+            Collision(c.collider, c.victim, c.type, t, c.lane, float(c.pos)) for c in raw_collisions
+        )
+        # SUMO repeats a collision with the data of its first contact while it lasts: new ones
+        # are those not reported in the previous step
+        keys = [(c.collider, c.victim, c.type, c.lane, c.pos) for c in active]
+        new = tuple(
+            c for c, key in zip(active, keys, strict=True) if key not in self._collision_keys
+        )
+        self._collision_keys = set(keys)
+        step = SumoStep(
+            time=t,
+            vehicles=MappingProxyType(vehicles),
+            departed=departed,
+            arrived=tuple(arrived),
+            teleport_starting=tuple(sim[_VAR_TELEPORT_STARTING_VEHICLES_IDS]),
+            teleport_ending=tuple(sim[_VAR_TELEPORT_ENDING_VEHICLES_IDS]),
+            collisions=new,
+            active_collisions=active,
+            finished=finished,
+        )
+        self._last = step
+        return step
+
+    def _lane_width(self, lane_id: str) -> float:
+        w = self._lane_widths.get(lane_id)
+        if w is None:
+            w = self._lane_widths[lane_id] = float(self._api.lane.getWidth(lane_id))
+        return w
+
+    def _lane_number(self, edge_id: str) -> int:
+        n = self._lane_numbers.get(edge_id)
+        if n is None:
+            n = self._lane_numbers[edge_id] = int(self._api.edge.getLaneNumber(edge_id))
+        return n
+
+    def shadow_lane(self, vid: str) -> str:
+        """SUMO's shadow lane of ``vid``: the second lane its body occupies ("" if none)."""
+        return str(self._require().vehicle.getShadowLaneID(vid))
+
+    def _sync_shadow_lane(self, veh: SumoVehicle) -> None:
+        """Make SUMO's shadow lane of a pushed vehicle match the lanes its body overlaps.
+
+        SUMO recomputes the shadow lane of a vehicle moved by ``moveToXY`` only when the move puts
+        it on another lane. When the body starts or stops overlapping a neighbour lane while the
+        front bumper stays on its lane, the vehicle is filed on that neighbour lane for a moment
+        (``moveTo`` plus its true lateral position in that lane's coordinates, so it does not move)
+        and the next push files it back: a lane switch, after which SUMO's shadow lane is right.
+        """
+        api = self._api
+        half = 0.5 * self._lane_width(veh.lane_id)
+        side = 1 if veh.lateral_offset > 0.0 else -1
+        want = ""
+        if abs(veh.lateral_offset) + 0.5 * veh.width > half + 1e-6:
+            idx = veh.lane_index + side
+            if 0 <= idx < self._lane_number(veh.edge_id):
+                want = f"{veh.edge_id}_{idx}"
+        try:
+            have = str(api.vehicle.getShadowLaneID(veh.id))
+            if have == want:
+                return
+            other = want or have
+            if not other.startswith(veh.edge_id + "_"):
+                return  # a shadow on another edge (junctions): leave it to SUMO
+            other_side = 1 if int(other.rsplit("_", 1)[1]) > veh.lane_index else -1
+            shift = half + 0.5 * self._lane_width(other)  # between the two centrelines
+            api.vehicle.moveTo(veh.id, other, veh.lane_position, _MOVE_NORMAL)
+            api.vehicle.setLateralLanePosition(veh.id, veh.lateral_offset - other_side * shift)
+            self.shadow_fixes += 1
+        except Exception as e:  # never let the correction stop a run
+            _log.debug("shadow lane of %s not corrected: %s", veh.id, e)
+
+    # ------------------------------------------------------------------ writing
+    def take_over(self, vid: str) -> None:
+        """Take vehicle ``vid`` from SUMO's driver models: from now on the caller moves it.
+
+        Sets speed mode 0 (no safe-speed, acceleration or right-of-way checks) and lane-change
+        mode 0 (no lane changes and no lateral alignment of its own), and holds its current speed
+        (``setSpeed``) so that a step without a push keeps it at constant speed. Push it every step
+        with :meth:`push_pose`.
+        """
+        api = self._require()
+        v = api.vehicle
+        try:
+            if vid not in self._controlled:
+                self._controlled[vid] = (int(v.getSpeedMode(vid)), int(v.getLaneChangeMode(vid)))
+            v.setSpeedMode(vid, 0)
+            v.setLaneChangeMode(vid, 0)
+            v.setSpeed(vid, max(0.0, float(v.getSpeed(vid))))
+        except Exception as e:
+            raise SimulationError(f"cannot take over vehicle {vid!r}: {e}") from e
+
+    def release(self, vid: str) -> None:
+        """Give vehicle ``vid`` back to SUMO's driver models (its modes from before take-over)."""
+        api = self._require()
+        speed_mode, lc_mode = self._controlled.pop(vid, (31, 1621))  # SUMO's defaults
+        try:
+            api.vehicle.setSpeed(vid, -1.0)  # back to car following
+            api.vehicle.setSpeedMode(vid, speed_mode)
+            api.vehicle.setLaneChangeMode(vid, lc_mode)
+        except Exception as e:
+            raise SimulationError(f"cannot release vehicle {vid!r}: {e}") from e
+
+    def push_pose(
+        self, vid: str, x: float, y: float, psi: float, speed: float, cog_to_front: float
+    ) -> None:
+        """Place vehicle ``vid`` at the plant's pose for the next step.
+
+        Parameters
+        ----------
+        vid
+            A vehicle taken over with :meth:`take_over`.
+        x, y, psi
+            The plant's centre of gravity [m] and heading [rad from +x, CCW].
+        speed
+            The plant's speed [m/s]; SUMO reports it at the next step (clamped at 0: a negative
+            ``setSpeed`` would hand the speed back to SUMO).
+        cog_to_front
+            Centre of gravity to front bumper [m].
+
+        Notes
+        -----
+        ``moveToXY(vid, "", -1, x_front, y_front, angle, keepRoute=2)`` then ``setSpeed``: SUMO maps
+        the vehicle onto the nearest lane (any edge; off the road it stays where it is put, see the
+        module docstring). Takes effect in the next :meth:`step`.
+        """
+        api = self._require()
+        xf, yf, angle = cog_to_sumo(x, y, psi, cog_to_front)
+        try:
+            api.vehicle.moveToXY(vid, "", -1, xf, yf, angle, keepRoute=2)
+            api.vehicle.setSpeed(vid, max(0.0, float(speed)))
+        except Exception as e:
+            raise SimulationError(f"cannot move {vid!r} to ({xf:.2f}, {yf:.2f}): {e}") from e
+
+    def set_speed(self, vid: str, speed: float) -> None:
+        """Ask SUMO to drive vehicle ``vid`` at ``speed`` [m/s] (its own models still drive it).
+
+        SUMO keeps this speed until told otherwise (its speed mode still applies: safe gaps,
+        acceleration bounds). A negative ``speed`` hands the speed back to SUMO's car following.
+        """
+        api = self._require()
+        try:
+            api.vehicle.setSpeed(vid, float(speed) if speed >= 0.0 else -1.0)
+        except Exception as e:
+            raise SimulationError(f"cannot set the speed of vehicle {vid!r}: {e}") from e
+
+    def remove(self, vid: str) -> None:
+        """Remove vehicle ``vid`` from the simulation (listed in the next step's ``arrived``)."""
+        api = self._require()
+        try:
+            api.vehicle.unsubscribe(vid)  # else SUMO's next step fails on the dead subscription
+            api.vehicle.remove(vid)
+        except Exception as e:
+            raise SimulationError(f"cannot remove vehicle {vid!r}: {e}") from e
+        self._static.pop(vid, None)
+        self._controlled.pop(vid, None)
+        self._removed.append(vid)
+
+    @property
+    def controlled(self) -> frozenset[str]:
+        """Ids of the vehicles taken over (and not released)."""
+        return frozenset(self._controlled)
+
+    # ------------------------------------------------------------------ neighbourhood
+    def _speed(self, vid: str) -> float:
+        last = self._last
+        if last is not None and vid in last.vehicles:
+            return last.vehicles[vid].speed
+        return float(self._api.vehicle.getSpeed(vid))
+
+    def _min_gap(self, vid: str) -> float:
+        st = self._static.get(vid)
+        return st.min_gap if st is not None else float(self._api.vehicle.getMinGap(vid))
+
+    def lane_neighbours(self, vid: str, left: bool) -> tuple[Neighbour | None, Neighbour | None]:
+        """Nearest leader and follower of ``vid`` in the lane to its left (or right).
+
+        Parameters
+        ----------
+        vid
+            The vehicle.
+        left
+            The lane to the left (True) or to the right (False) of ``vid``'s current lane.
+
+        Returns
+        -------
+        tuple
+            ``(leader, follower)``, each a :class:`~controllers.decision.Neighbour` with the
+            **bumper-to-bumper** gap [m] (SUMO's ``getNeighbors`` distance plus the minGap it
+            subtracts) and the speed from the last step, or None. Both None if there is no such
+            lane. The gap can be negative for a vehicle alongside.
+        """
+        api = self._require()
+        side = 0 if left else 1  # bit 0: right; bit 1: leaders (vehicle.getNeighbors)
+        try:
+            leaders = api.vehicle.getNeighbors(vid, side | 2)
+            followers = api.vehicle.getNeighbors(vid, side)
+        except Exception as e:
+            raise SimulationError(f"cannot read the neighbours of {vid!r}: {e}") from e
+        leader = follower = None
+        if leaders:
+            lid, dist = min(leaders, key=lambda p: p[1])
+            leader = Neighbour(lid, float(dist) + self._min_gap(vid), self._speed(lid))
+        if followers:
+            fid, dist = min(followers, key=lambda p: p[1])
+            follower = Neighbour(fid, float(dist) + self._min_gap(fid), self._speed(fid))
+        return leader, follower
+
+    def leader(self, vid: str, distance: float) -> tuple[str, float] | None:
+        """The vehicle ahead of ``vid`` in its lane within ``distance`` [m], or None.
+
+        Returns
+        -------
+        tuple or None
+            ``(id, gap)`` with the **bumper-to-bumper** gap [m] (SUMO's ``getLeader`` distance plus
+            ``vid``'s minGap, which SUMO subtracts).
+        """
+        api = self._require()
+        try:
+            r = api.vehicle.getLeader(vid, float(distance))
+        except Exception as e:
+            raise SimulationError(f"cannot read the leader of {vid!r}: {e}") from e
+        if not r or not r[0]:
+            return None
+        return str(r[0]), float(r[1]) + self._min_gap(vid)
+
+
+def _number(value: float) -> float:
+    """SUMO's invalid marker (-2**30) as NaN."""
+    return math.nan if value == _INVALID else float(value)
+
+
+def _vehicle(vid: str, st: _Static, r: Mapping[int, Any]) -> SumoVehicle:
+    x, y = r[_VAR_POSITION][:2]
+    lane_id = str(r[_VAR_LANE_ID])
+    on_road = lane_id != ""
+    return SumoVehicle(
+        id=vid,
+        type_id=st.type_id,
+        vclass=st.vclass,
+        x=_number(x),
+        y=_number(y),
+        angle=_number(r[_VAR_ANGLE]),
+        speed=_number(r[_VAR_SPEED]),
+        lateral_speed=_number(r[_VAR_SPEED_LAT]),
+        lane_id=lane_id,
+        lane_index=int(r[_VAR_LANE_INDEX]) if on_road else -1,
+        edge_id=str(r[_VAR_ROAD_ID]),
+        lane_position=_number(r[_VAR_LANEPOSITION]) if on_road else math.nan,
+        lateral_offset=_number(r[_VAR_LANEPOSITION_LAT]) if on_road else math.nan,
+        length=st.length,
+        width=st.width,
+    )
