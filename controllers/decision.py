@@ -314,11 +314,11 @@ def step(
             behind_c = _member_after(st.members, req.behind)
             waiting = [v for v in (req.vehicle, behind_c) if v is not None and not in_c(v)]
             safe, why = _target_safe(obs, req.vehicle, params)
-            in_gap = dict(obs.intruders).get(behind_c) if behind_c is not None else None
-            followed = dict(st.intruder_of)
-            if in_gap is not None or (behind_c is not None and behind_c in followed):
+            in_gap = dict(obs.intruders).get(behind_c or "")
+            followed = dict(st.intruder_of).get(behind_c or "")
+            if in_gap is not None or followed is not None:
                 # the gap holds a foreign vehicle (or just did: behind_c's errors are stale)
-                reason = f"intruder {in_gap.id if in_gap else followed[behind_c]} in the gap"
+                reason = f"intruder {in_gap.id if in_gap else followed} in the gap"
             elif waiting:
                 reason = f"waiting for (20): {', '.join(waiting)}"
             elif not safe:

@@ -101,9 +101,9 @@ def _phase_spans(ts: pd.DataFrame) -> list[tuple[float, float, str]]:
     """(start, end, phase) spans from the time series' phase column."""
     per_t = ts.groupby("t", sort=True)["phase"].first()
     spans: list[tuple[float, float, str]] = []
-    for t, ph in per_t.items():
+    for t, ph in zip(per_t.index.to_numpy(float), per_t.to_numpy(str), strict=True):
         if spans and spans[-1][2] == ph:
-            spans[-1] = (spans[-1][0], float(t), ph)
+            spans[-1] = (spans[-1][0], float(t), str(ph))
         else:
             spans.append((float(t), float(t), str(ph)))
     return spans
