@@ -123,9 +123,9 @@ class Observation:
 class SafetyParams:
     """Gating of lane changes in traffic (beyond the paper)."""
 
-    deceleration: float = 3.0  # braking deceleration assumed for both vehicles [m/s^2]
-    time_gap: float = 1.0  # time gap kept on top of the braking distances [s]
-    margin: float = 5.0  # standstill margin [m]
+    deceleration: float = 6.0  # emergency braking deceleration assumed for both vehicles [m/s^2]
+    time_gap: float = 0.8  # reaction time gap kept on top of the braking distances [s]
+    margin: float = 3.0  # standstill margin [m]
     # a cut-out vehicle has left the platoon's lane once it is within this distance of its
     # target centreline (|e_y|): only then does the member behind it close up [m]
     leave_tolerance: float = 0.5

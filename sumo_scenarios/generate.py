@@ -72,7 +72,7 @@ def vehicle(vid: str, vtype: str, pos: float, lane: int, speed: float) -> str:
     """One platoon vehicle of the routes file."""
     return (
         f'    <vehicle id="{vid}" type="{vtype}" route="main" depart="0" departPos="{pos:.1f}" '
-        f'departLane="{lane}" departSpeed="{speed:.1f}"/>'
+        f'departLane="{lane}" departSpeed="{speed:.1f}" insertionChecks="none"/>'
     )
 
 

@@ -59,6 +59,11 @@ EY_OUT = (0.0, 1.5)  # lateral error outside (20)
 # --- a tiny driver around step() ---------------------------------------------------------------
 
 
+#: The lane-change gating these tests were written for (stricter than the defaults): braking at
+#: 3 m/s^2, a 1 s time gap, 5 m margin; the formula is the same.
+CLASSIC = SafetyParams(deceleration=3.0, time_gap=1.0, margin=5.0)
+
+
 @dataclass
 class Sim:
     """Holds the FSM state and the world's persistent lanes/errors/speeds; one step per call."""
@@ -66,7 +71,7 @@ class Sim:
     members: tuple[str, ...] = MEMBERS
     candidates: tuple[tuple[str, str], ...] = ()
     platoon_lane: int = PL
-    params: SafetyParams | None = None
+    params: SafetyParams | None = None  # None: CLASSIC
     state: FsmState = field(init=False)
     lanes: dict[str, int] = field(init=False)
     errors: dict[str, tuple[float, float]] = field(init=False)
@@ -99,7 +104,9 @@ class Sim:
     ) -> Decision:
         self.lanes |= lanes or {}
         self.errors |= errors or {}
-        self.state, d = step(self.state, self.obs(requests=requests, **kw), self.params)
+        self.state, d = step(
+            self.state, self.obs(requests=requests, **kw), (self.params or CLASSIC)
+        )
         self.t += 0.05
         return d
 
@@ -480,12 +487,12 @@ def test_switching_set_20_tolerances_are_parameters() -> None:
 @pytest.mark.parametrize(
     ("params", "v_rear", "v_front", "expected"),
     [
-        (SafetyParams(), 20.0, 20.0, 25.0),  # time gap 1 s * 20 + 5 m
-        (SafetyParams(), 20.0, 15.0, (400 - 225) / 6 + 20 + 5),  # rear faster: braking term
-        (SafetyParams(), 15.0, 20.0, 20.0),  # rear slower: no braking term
-        (SafetyParams(), 0.0, 0.0, 5.0),  # standstill margin
+        (CLASSIC, 20.0, 20.0, 25.0),  # time gap 1 s * 20 + 5 m
+        (CLASSIC, 20.0, 15.0, (400 - 225) / 6 + 20 + 5),  # rear faster: braking term
+        (CLASSIC, 15.0, 20.0, 20.0),  # rear slower: no braking term
+        (CLASSIC, 0.0, 0.0, 5.0),  # standstill margin
         (SafetyParams(deceleration=5.0, time_gap=0.5, margin=2.0), 30.0, 10.0, 80 + 15 + 2),
-        (SafetyParams(time_gap=0.0, margin=0.0), 25.0, 20.0, 37.5),
+        (SafetyParams(deceleration=3.0, time_gap=0.0, margin=0.0), 25.0, 20.0, 37.5),
     ],
 )
 def test_safe_distance_formula(
@@ -542,12 +549,12 @@ def test_cut_in_waits_for_20_before_looking_at_the_gap() -> None:
 def test_safe_gap_uses_the_lane_changers_speed_on_each_side() -> None:
     sim = sim_in(GG, "V1")
     sim.speeds["C"] = 25.0
-    need_ahead = SafetyParams().safe_distance(25.0, 20.0)  # C is the rear vehicle: 67.5 m
+    need_ahead = CLASSIC.safe_distance(25.0, 20.0)  # C is the rear vehicle: 67.5 m
     assert need_ahead == pytest.approx(67.5)
     d = sim.step(target_leader=Neighbour("car7", 67.0, 20.0))
     assert d.phase is GG and "< 67.5 m" in d.reason
     # behind: the follower (rear) is slower than C: only the time gap and the margin
-    need_behind = SafetyParams().safe_distance(20.0, 25.0)
+    need_behind = CLASSIC.safe_distance(20.0, 25.0)
     d = sim.step(target_follower=Neighbour("car8", need_behind - 0.01, 20.0))
     assert d.phase is GG and "car8 behind" in d.reason
     d = sim.step(
@@ -943,7 +950,7 @@ def _check_step(before: FsmState, obs: Observation, after: FsmState, d: Decision
         return vid is None or (v is not None and abs(v.e_x) <= 0.5 and abs(v.e_y) <= 0.05)
 
     def safe(vid: str) -> bool:
-        v, p = obs.vehicle(vid), SafetyParams()
+        v, p = obs.vehicle(vid), CLASSIC
         assert v is not None
         lead, follow = obs.target_leader, obs.target_follower
         return (lead is None or lead.gap >= p.safe_distance(v.v, lead.v)) and (
@@ -977,7 +984,7 @@ def _check_step(before: FsmState, obs: Observation, after: FsmState, d: Decision
         v = obs.vehicle(m)
         assert act is not None and act.kind is Kind.CUT_OUT and act.vehicle == m
         assert before.phase is LC and v is not None  # ...only in its target lane, near its line
-        assert v.lane == act.target_lane and abs(v.e_y) <= SafetyParams().leave_tolerance
+        assert v.lane == act.target_lane and abs(v.e_y) <= CLASSIC.leave_tolerance
 
     # events are consistent with the phase changes
     changes = [e for e in d.events if e.from_phase != e.to_phase]
@@ -1010,8 +1017,8 @@ def test_fsm_invariants_over_random_observation_sequences(specs: list[dict]) -> 
     state = initial_state(H_MEMBERS, H_CANDIDATES)
     for k, spec in enumerate(specs):
         obs = _observation(0.05 * k, spec)
-        new, d = step(state, obs)
+        new, d = step(state, obs, CLASSIC)
         _check_step(state, obs, new, d)
         assert assignments(new, obs) == d.assignments
-        assert step(state, obs) == (new, d)  # pure: same inputs, same outputs
+        assert step(state, obs, CLASSIC) == (new, d)  # pure: same inputs, same outputs
         state = new

@@ -88,5 +88,5 @@ def test_cut_in_and_cut_out_requests(scenario_dir):
 
 def test_missing_platoon_toml(scenario_dir):
     (scenario_dir / "platoon.toml").unlink()
-    with pytest.raises(ScenarioError, match="platoon.toml: file not found"):
+    with pytest.raises(ScenarioError, match=r"platoon\.toml: file not found"):
         load_scenario(scenario_dir)

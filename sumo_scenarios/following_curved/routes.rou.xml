@@ -6,10 +6,10 @@
     <vType id="car" vClass="passenger" length="4.5" width="1.8" maxSpeed="36.1" speedFactor="normc(1.0,0.1,0.8,1.2)" sigma="0.5" lcStrategic="1.0" lcCooperative="1.0"/>
     <vType id="truck" vClass="truck" length="12.0" width="2.55" maxSpeed="25.0" speedFactor="normc(1.0,0.05,0.9,1.1)" sigma="0.5"/>
     <route id="main" edges="approach arc exit"/>
-    <vehicle id="V0" type="leader_truck" route="main" depart="0" departPos="300.0" departLane="0" departSpeed="20.0"/>
-    <vehicle id="V1" type="platoon_truck" route="main" depart="0" departPos="264.0" departLane="0" departSpeed="20.0"/>
-    <vehicle id="V2" type="platoon_truck" route="main" depart="0" departPos="228.0" departLane="0" departSpeed="20.0"/>
-    <vehicle id="V3" type="platoon_truck" route="main" depart="0" departPos="192.0" departLane="0" departSpeed="20.0"/>
+    <vehicle id="V0" type="leader_truck" route="main" depart="0" departPos="300.0" departLane="0" departSpeed="20.0" insertionChecks="none"/>
+    <vehicle id="V1" type="platoon_truck" route="main" depart="0" departPos="264.0" departLane="0" departSpeed="20.0" insertionChecks="none"/>
+    <vehicle id="V2" type="platoon_truck" route="main" depart="0" departPos="228.0" departLane="0" departSpeed="20.0" insertionChecks="none"/>
+    <vehicle id="V3" type="platoon_truck" route="main" depart="0" departPos="192.0" departLane="0" departSpeed="20.0" insertionChecks="none"/>
     <flow id="cars_l0" type="car" route="main" begin="0" end="100.0" vehsPerHour="1020" departLane="0" departSpeed="desired" departPos="base"/>
     <flow id="cars_l1" type="car" route="main" begin="0" end="100.0" vehsPerHour="1020" departLane="1" departSpeed="desired" departPos="base"/>
     <flow id="cars_l2" type="car" route="main" begin="0" end="100.0" vehsPerHour="1020" departLane="2" departSpeed="desired" departPos="base"/>

@@ -1,0 +1,213 @@
+"""Time series, events and timings of a co-simulation run -> pandas; the run's summary.
+
+The column names of ``timeseries.parquet`` and of ``events.csv`` and the keys of
+``summary.json`` are a contract (README, "Outputs"): changing one is a deliberate act.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import pandas as pd
+
+from controllers import decision as fsm
+from controllers.dmpc import OuterStatus
+from controllers.nmpc import InnerStatus
+from platoon_cosim.outputs import atomic_write_text
+
+if TYPE_CHECKING:
+    from controllers.coordinator import RoadState, StepOutput
+    from platoon_cosim.scenario import Scenario
+    from platoon_cosim.sumo_adapter import SumoStep
+
+#: Columns of ``timeseries.parquet``, one row per controlled vehicle per inner step.
+TIMESERIES_COLUMNS = [
+    "t", "vehicle", "phase", "predecessor", "lane_target", "x", "y", "psi", "v_x", "v_y",
+    "gamma", "F_x", "delta_f", "e_x", "e_y", "e_psi", "v_x_ref", "v_y_ref", "gamma_ref", "gap",
+    "outer_solve_s", "inner_solve_s", "fallback",
+]  # fmt: skip
+#: Columns of ``events.csv``.
+EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason"]
+#: How long after the last phase switch the errors count as settled [s].
+SETTLE_S = 10.0
+
+
+class Recorder:
+    """Collects one run; :meth:`write` puts the outputs into a folder."""
+
+    def __init__(self, scenario: Scenario, end: float | None) -> None:
+        self.scenario = scenario
+        self.end = end
+        self.rows: list[tuple[Any, ...]] = []
+        self.events: list[fsm.Event] = []
+        self.collisions: list[Any] = []
+        self.background: dict[str, list[float]] = {}
+        self.sumo_s = 0.0
+        self.control_s = 0.0
+        self.wall_s = 0.0
+        self.sim_time = 0.0
+        self.outer_u: dict[str, list[tuple[float, np.ndarray]]] = {}
+        self.softened = 0
+        self.phases: list[str] = []
+
+    # -- collecting ---------------------------------------------------------------------------
+    def add_sumo_time(self, s: float) -> None:
+        """Account wall time spent in SUMO."""
+        self.sumo_s += s
+
+    def add_control_time(self, s: float) -> None:
+        """Account wall time spent in the controllers."""
+        self.control_s += s
+
+    def event(self, e: fsm.Event) -> None:
+        """Record an event."""
+        self.events.append(e)
+
+    def record_sumo(self, t: float, step: SumoStep) -> None:
+        """Record what SUMO reports at ``t`` (collisions, background traffic)."""
+        self.sim_time = t
+        self.collisions.extend(step.collisions)
+        for vid, v in step.vehicles.items():
+            if vid not in self.scenario.controlled and vid != self.scenario.leader:
+                self.background.setdefault(vid, []).append(v.speed)
+
+    def record(
+        self,
+        t: float,
+        out: StepOutput,
+        states: dict[str, RoadState],
+        plants: dict[str, np.ndarray],
+        step: SumoStep,
+    ) -> None:
+        """One row per controlled truck at ``t`` (plant state at ``t``, before integrating)."""
+        self.record_sumo(t, step)
+        d = out.decision
+        self.phases.append(d.phase.value)
+        self.events.extend(d.events)
+        for req, why in d.rejected:
+            self.events.append(fsm.Event(t, req.vehicle, d.phase.value, d.phase.value,
+                                         f"request {req.kind.value} rejected: {why}"))  # fmt: skip
+        for vid, cmd in out.commands.items():
+            a = d.assignments[vid]
+            p = plants[vid]
+            e = out.errors[vid]
+            me, pred = states[vid], states.get(a.predecessor)
+            gap = pred.s - me.s - 0.5 * (pred.length + me.length) if pred is not None else math.nan
+            outer = cmd.outer
+            fallback = cmd.inner.status is InnerStatus.FALLBACK or (
+                outer is not None and outer.status is OuterStatus.FALLBACK
+            )
+            if outer is not None:
+                self.outer_u.setdefault(vid, []).append((t, outer.u0.copy()))
+                self.softened += outer.status is OuterStatus.SOFTENED
+            z = cmd.zeta[0]
+            self.rows.append((
+                t, vid, d.phase.value, a.predecessor, a.lane, p[0], p[1], p[2], p[3], p[4], p[5],
+                cmd.F_x, cmd.delta_f, e[0], e[1], e[2], z[0], z[1], z[2], gap,
+                outer.solve_time_s if outer is not None else math.nan,
+                cmd.inner.solve_time_s, fallback,
+            ))  # fmt: skip
+
+    def finish(self, wall_s: float) -> None:
+        """Close the run with its wall time."""
+        self.wall_s = wall_s
+
+    # -- results -------------------------------------------------------------------------------
+    def timeseries(self) -> pd.DataFrame:
+        """The time series (columns :data:`TIMESERIES_COLUMNS`)."""
+        return pd.DataFrame(self.rows, columns=TIMESERIES_COLUMNS)
+
+    def events_frame(self) -> pd.DataFrame:
+        """The events (columns :data:`EVENT_COLUMNS`)."""
+        return pd.DataFrame(
+            [(e.t, e.vehicle, e.from_phase, e.to_phase, e.reason) for e in self.events],
+            columns=EVENT_COLUMNS,
+        )
+
+    def platoon_collisions(self) -> list[Any]:
+        """Collisions that involve a platoon vehicle."""
+        ours = {*self.scenario.controlled, self.scenario.leader}
+        return [c for c in self.collisions if c.collider in ours or c.victim in ours]
+
+    def summary(self, seed: int | None) -> dict[str, Any]:
+        """The figures of ``summary.json``."""
+        ts = self.timeseries()
+        outer = self.scenario.controller.outer_loop
+        du_min, du_max = outer.increment_bounds()
+        violations, worst = 0, 0.0
+        for seq in self.outer_u.values():
+            u = np.array([s[1] for s in seq])
+            if len(u) > 1:
+                du = np.diff(u, axis=0)
+                violations += int(
+                    np.sum(np.any((du > du_max + 1e-7) | (du < du_min - 1e-7), axis=1))
+                )
+                bound = np.where(du >= 0, du_max, -du_min)
+                worst = max(worst, float(np.max(np.abs(du) / bound)))
+        switches = [e.t for e in self.events if e.from_phase != e.to_phase and e.to_phase]
+        settled_from = (max(switches) if switches else 0.0) + SETTLE_S
+        settled = ts[ts["t"] >= settled_from]
+
+        def stats(col: str) -> dict[str, float | None]:
+            if settled.empty:
+                return {"rms": None, "max": None}
+            x = settled[col].to_numpy(float)
+            return {"rms": float(np.sqrt(np.mean(x**2))), "max": float(np.max(np.abs(x)))}
+
+        def pct(col: str) -> dict[str, float | None]:
+            x = ts[col].dropna().to_numpy(float)
+            if x.size == 0:
+                return {"p50": None, "p99": None, "max": None}
+            return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
+                    "max": float(np.max(x))}  # fmt: skip
+
+        bg_speeds = [np.mean(v) for v in self.background.values()]
+        outer_t, inner_t = pct("outer_solve_s"), pct("inner_solve_s")
+        phases: list[str] = []
+        for ph in self.phases:
+            if not phases or phases[-1] != ph:
+                phases.append(ph)
+        return {
+            "scenario": self.scenario.name,
+            "sumocfg": str(self.scenario.sumocfg),
+            "seed": seed,
+            "sim_time_s": self.sim_time,
+            "wall_time_s": self.wall_s,
+            "real_time_factor": self.sim_time / self.wall_s if self.wall_s > 0 else None,
+            "wall_time_sumo_s": self.sumo_s,
+            "wall_time_controllers_s": self.control_s,
+            "collisions_platoon": len(self.platoon_collisions()),
+            "collisions_total": len(self.collisions),
+            "min_gap_m": float(ts["gap"].min()) if not ts.empty else None,
+            "phases": phases,
+            "settled_from_s": settled_from,
+            "spacing_error_settled": stats("e_x"),
+            "lateral_error_settled": stats("e_y"),
+            "outer_solve_p50_s": outer_t["p50"],
+            "outer_solve_p99_s": outer_t["p99"],
+            "outer_solve_max_s": outer_t["max"],
+            "inner_solve_p50_s": inner_t["p50"],
+            "inner_solve_p99_s": inner_t["p99"],
+            "inner_solve_max_s": inner_t["max"],
+            "fallbacks": int(ts["fallback"].sum()) if not ts.empty else 0,
+            "softened_outer_steps": self.softened,
+            "increment_violations": violations,
+            "max_increment_ratio": worst,
+            "background_vehicles": len(self.background),
+            "background_mean_speed_mps": float(np.mean(bg_speeds)) if bg_speeds else None,
+        }
+
+    def write(self, folder: Path, *, seed: int | None, csv: bool = False) -> dict[str, Any]:
+        """Write ``timeseries.parquet`` (and ``.csv``), ``events.csv``, ``summary.json``."""
+        ts = self.timeseries()
+        ts.to_parquet(folder / "timeseries.parquet", index=False)
+        if csv:
+            ts.to_csv(folder / "timeseries.csv", index=False)
+        self.events_frame().to_csv(folder / "events.csv", index=False)
+        summary = self.summary(seed)
+        atomic_write_text(folder / "summary.json", json.dumps(summary, indent=2) + "\n")
+        return summary

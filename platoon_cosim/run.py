@@ -1,0 +1,58 @@
+"""``platoon-cosim run``: one scenario end to end, outputs complete or absent."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from platoon_cosim.loop import run_loop
+from platoon_cosim.outputs import staged_output_dir
+from platoon_cosim.scenario import Scenario
+
+
+def run_scenario(
+    scenario: Scenario,
+    out: Path,
+    *,
+    end: float | None = None,
+    seed: int | None = None,
+    gui: bool = False,
+    csv: bool = False,
+    force: bool = False,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Co-simulate ``scenario`` and write its outputs into ``out`` (DESIGN.md §5).
+
+    ``timeseries.parquet`` (and ``.csv`` with ``csv``), ``events.csv``, ``summary.json``, SUMO's
+    ``fcd.xml``, ``tripinfo.xml`` and ``summary.xml``, and the figures ``run.png`` and
+    ``timing.png``. Everything is written into a temporary folder that replaces ``out`` at the
+    end; an error or an interrupt leaves ``out`` as it was.
+
+    Returns
+    -------
+    dict
+        The summary.
+    """
+    from platoon_cosim import plots
+
+    stop = end if end is not None else scenario.end
+    with staged_output_dir(out, force=force) as tmp:
+        bar = None
+        callback = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=stop, unit="s", desc=scenario.name, leave=False)
+
+            def callback(t: float) -> None:
+                bar.n = min(t, bar.total or t)
+                bar.refresh()
+
+        try:
+            rec = run_loop(scenario, tmp, end=end, seed=seed, gui=gui, progress=callback)
+        finally:
+            if bar is not None:
+                bar.close()
+        summary = rec.write(tmp, seed=seed, csv=csv)
+        plots.run_figures(rec.timeseries(), tmp, f"{scenario.name} (seed {seed})")
+    return summary

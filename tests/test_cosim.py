@@ -1,0 +1,162 @@
+"""Every bundled scenario co-simulated in SUMO for real (headless libsumo), shortened with --end.
+
+Asserted per scenario: no collision involving a platoon vehicle; the manoeuvre's phase sequence
+in ``events.csv``; spacing errors below e_x^s and lateral errors below e_y^s once settled;
+increment bounds never violated; background vehicles present and moving; and the trucks'
+positions in SUMO's fcd output equal the plant poses (after the bumper conversion) to 0.05 m at
+every step.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from platoon_cosim.scenario import load_scenario
+from platoon_cosim.sumo_adapter import cog_to_sumo
+
+ROOT = Path(__file__).resolve().parent.parent / "sumo_scenarios"
+
+
+def run_cli(scenario: Path, out: Path, end: float) -> dict:
+    """``platoon-cosim run`` in its own process (libsumo runs one simulation per process)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "platoon_cosim.cli", "run", str(scenario), "--out", str(out),
+         "--end", str(end), "--seed", "1", "--quiet"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "Traceback" not in proc.stderr
+    return json.loads((out / "summary.json").read_text())
+
+
+VF, GG, LC = "vehicle-following", "gap-generation", "lane-changing"
+#: scenario -> (end [s], accepted phase sequences, window [s] in which errors must be settled)
+CASES = {
+    "cut_in_constant_speed": (70.0, [[VF, GG, LC, VF]], (62.0, 70.0)),
+    "cut_in_varying_speed": (100.0, [[VF, GG, LC, VF]], (90.0, 100.0)),
+    "cut_out_constant_speed": (70.0, [[VF, LC, VF], [VF, GG, LC, VF]], (62.0, 70.0)),
+    "cut_out_varying_speed": (100.0, [[VF, LC, VF], [VF, GG, LC, VF]], (90.0, 100.0)),
+    "following_curved": (70.0, [[VF]], (40.0, 60.0)),
+}
+
+
+@pytest.fixture(scope="module", params=list(CASES))
+def run(request, tmp_path_factory):
+    name = request.param
+    scenario = load_scenario(ROOT / name)
+    out = tmp_path_factory.mktemp(name) / "out"
+    end = CASES[name][0]
+    summary = run_cli(ROOT / name, out, end)
+    return name, scenario, out, summary
+
+
+def test_outputs(run):
+    _, _, out, summary = run
+    for f in ("timeseries.parquet", "events.csv", "summary.json", "fcd.xml", "tripinfo.xml",
+              "summary.xml", "run.png", "timing.png"):  # fmt: skip
+        assert (out / f).stat().st_size > 0, f
+    assert json.loads((out / "summary.json").read_text()) == summary
+    for key in ("sim_time_s", "wall_time_s", "real_time_factor", "collisions_platoon",
+                "collisions_total", "min_gap_m", "outer_solve_p99_s", "inner_solve_p99_s",
+                "fallbacks", "increment_violations"):  # fmt: skip
+        assert summary[key] is not None, key
+
+
+def test_no_platoon_collision_and_bounds(run):
+    _, _, _, summary = run
+    assert summary["collisions_platoon"] == 0
+    assert summary["increment_violations"] == 0
+    assert summary["fallbacks"] == 0
+
+
+def test_phase_sequence(run):
+    name, _, out, _ = run
+    events = pd.read_csv(out / "events.csv")
+    switches = events[events["from_phase"] != events["to_phase"]]
+    seq = [VF, *switches["to_phase"].tolist()]
+    assert seq in CASES[name][1], seq
+
+
+def test_errors_settled(run):
+    name, scenario, out, _ = run
+    ts = pd.read_parquet(out / "timeseries.parquet")
+    lo, hi = CASES[name][2]
+    late = ts[(ts["t"] >= lo) & (ts["t"] <= hi)]
+    members = late[late["vehicle"].isin(scenario.controlled)]
+    assert not members.empty
+    outer = scenario.controller.outer_loop
+    assert members["e_x"].abs().max() < outer.e_x_s
+    assert members["e_y"].abs().max() < outer.e_y_s
+
+
+def test_background_traffic_present_and_moving(run):
+    _, _, _, summary = run
+    assert summary["background_vehicles"] >= 10
+    assert summary["background_mean_speed_mps"] > 10.0
+
+
+def test_fcd_equals_the_plant_poses(run):
+    _, scenario, out, _ = run
+    ts = pd.read_parquet(out / "timeseries.parquet")
+    fcd = {}
+    for step in ET.parse(out / "fcd.xml").getroot().iter("timestep"):
+        t = round(float(step.attrib["time"]), 2)
+        for v in step.iter("vehicle"):
+            if v.attrib["id"] in scenario.controlled:
+                fcd[(t, v.attrib["id"])] = (float(v.attrib["x"]), float(v.attrib["y"]))
+    worst, n = 0.0, 0
+    for row in ts.itertuples():
+        key = (round(row.t, 2), row.vehicle)
+        if key not in fcd:
+            continue
+        xf, yf, _ = cog_to_sumo(row.x, row.y, row.psi, 6.0)  # 12 m trucks, CoG at the middle
+        worst = max(worst, float(np.hypot(xf - fcd[key][0], yf - fcd[key][1])))
+        n += 1
+    assert n > 0.9 * len(ts)
+    assert worst < 0.05
+
+
+def _gating_scenario(tmp_path: Path, with_car: bool) -> Path:
+    """cut_out_constant_speed without background flows, optionally with one car alongside V2
+    in the target lane that is slowly overtaking it."""
+    dst = tmp_path / ("with_car" if with_car else "free")
+    shutil.copytree(ROOT / "cut_out_constant_speed", dst)
+    routes = dst / "routes.rou.xml"
+    text = re.sub(r"\s*<flow [^>]*/>", "", routes.read_text())
+    car = ('    <vType id="slow_car" vClass="passenger" length="4.5" maxSpeed="21.5" sigma="0" '
+           'lcStrategic="-1" lcKeepRight="0" lcSpeedGain="0"/>\n'
+           '    <vehicle id="car1" type="slow_car" route="main" depart="0" departPos="250" '
+           'departLane="1" departSpeed="21.5"/>\n')  # fmt: skip
+    if with_car:
+        text = text.replace("</routes>", car + "</routes>")
+    routes.write_text(text)
+    toml = dst / "platoon.toml"
+    toml.write_text(toml.read_text().replace("time = 40.0", "time = 5.0"))
+    return dst
+
+
+def test_a_car_in_the_target_lane_delays_the_lane_change(tmp_path):
+    runs = {}
+    for with_car in (False, True):
+        out = tmp_path / f"out_{with_car}"
+        summary = run_cli(_gating_scenario(tmp_path, with_car), out, 40.0)
+        events = pd.read_csv(out / "events.csv")
+        runs[with_car] = (summary, events)
+    switch = "to_phase == 'lane-changing' and from_phase != 'lane-changing'"
+    free_lc = runs[False][1].query(switch)["t"].iloc[0]
+    summary, events = runs[True]
+    assert summary["collisions_total"] == 0
+    first = events.iloc[0]
+    assert first["to_phase"] == GG and "car1" in first["reason"]
+    lc = events.query(switch)["t"]
+    assert len(lc) == 1 and lc.iloc[0] > free_lc + 2.0
