@@ -175,10 +175,11 @@ SCENARIOS = {
 
 def platoon_vehicles(s: dict) -> str:
     """The leader, the members at their desired spacing and the candidate beside its slot."""
-    v0, head = 20.0, 300.0  # leader speed and position of its front bumper [m]
+    v0 = 20.0  # leader speed [m/s]
     gap = s["d0"] + (0.8 * v0 if s["policy"] == "constant-time-headway" else 0.0)
+    order = sorted({*s["members"], *s["candidates"]}, key=lambda v: int(v[1:]))
+    head = max(300.0, 100.0 + gap * len(order))  # front bumper of the leader [m]
     rows = [vehicle("V0", "leader_truck", head, 0, v0)]
-    order = ["V1", "V2", "V3"]
     pos = head
     for vid in order:
         if vid in s["members"]:
@@ -189,27 +190,40 @@ def platoon_vehicles(s: dict) -> str:
     return "\n".join(rows)
 
 
-def main() -> None:
-    """Write every scenario folder."""
-    for name, s in SCENARIOS.items():
-        folder = HERE / name
-        folder.mkdir(exist_ok=True)
-        net = s["network"]
-        for suffix in ("net.xml", "nod.xml", "edg.xml"):
-            shutil.copyfile(NETWORKS / f"{net}.{suffix}", folder / f"highway.{suffix}")
-        edges = {"straight_highway": "highway", "curved_highway": "approach arc exit"}[net]
-        (folder / "scenario.sumocfg").write_text(SUMOCFG.format(title=s["title"], end=s["end"]))
-        (folder / "routes.rou.xml").write_text(
-            ROUTES.format(
-                title=s["title"],
-                vtypes="\n".join(f'    <vType id="{i}" {a}/>' for i, a in VTYPES),
-                edges=edges,
-                platoon=platoon_vehicles(s),
-                flows=flows(s["end"]),
-            )
+def following(n: int, end: float = 60.0) -> dict:
+    """A vehicle-following scenario with ``n`` trucks on the straight highway (benchmarks)."""
+    return dict(
+        title=f"Vehicle-following of {n} trucks at 20 m/s, d0 = 20 m", network="straight_highway",
+        members=[f"V{i}" for i in range(1, n + 1)], candidates=[], policy="constant-spacing",
+        d0=20.0, profile=CONSTANT, manoeuvres=[], end=end,
+    )  # fmt: skip
+
+
+def write(folder: Path, s: dict) -> None:
+    """Write one scenario folder from its description ``s``."""
+    folder.mkdir(parents=True, exist_ok=True)
+    net = s["network"]
+    for suffix in ("net.xml", "nod.xml", "edg.xml"):
+        shutil.copyfile(NETWORKS / f"{net}.{suffix}", folder / f"highway.{suffix}")
+    edges = {"straight_highway": "highway", "curved_highway": "approach arc exit"}[net]
+    (folder / "scenario.sumocfg").write_text(SUMOCFG.format(title=s["title"], end=s["end"]))
+    (folder / "routes.rou.xml").write_text(
+        ROUTES.format(
+            title=s["title"],
+            vtypes="\n".join(f'    <vType id="{i}" {a}/>' for i, a in VTYPES),
+            edges=edges,
+            platoon=platoon_vehicles(s),
+            flows=flows(s["end"]),
         )
-        (folder / "platoon.toml").write_text(platoon_toml(s) + "\n")
-        print(f"wrote {folder.relative_to(HERE.parent)}")
+    )
+    (folder / "platoon.toml").write_text(platoon_toml(s) + "\n")
+
+
+def main() -> None:
+    """Write every bundled scenario folder."""
+    for name, s in SCENARIOS.items():
+        write(HERE / name, s)
+        print(f"wrote sumo_scenarios/{name}")
 
 
 if __name__ == "__main__":

@@ -1,0 +1,98 @@
+"""Co-simulation speed: the default scenario end to end, and platoons of 10 and 20 trucks.
+
+Each run is ``platoon-cosim run`` in its own process (libsumo runs one simulation per process);
+the figures come from its ``summary.json``: the real-time factor (simulated / wall time) and the
+share of the wall time spent in SUMO (stepping and reading), in the controllers (decision layer,
+DMPC, NMPC, plant integration and pushing the poses) and in the rest (observation building,
+recording, start-up). Targets on this machine: >= 30x real time for the default scenario,
+>= 10x for 20 trucks.
+
+Usage: ``python benchmarks/bench_cosim.py [--json] [--end T]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parent.parent
+TARGETS = {"default": 30.0, "20 trucks": 10.0}
+
+
+def _generator() -> Any:
+    spec = importlib.util.spec_from_file_location(
+        "generate", ROOT / "sumo_scenarios" / "generate.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def run_one(scenario: Path, out: Path, end: float | None) -> dict[str, Any]:
+    """``platoon-cosim run`` in a subprocess; returns its summary."""
+    cmd = [sys.executable, "-m", "platoon_cosim.cli", "run", str(scenario), "--out", str(out),
+           "--quiet", "--seed", "1"]  # fmt: skip
+    if end is not None:
+        cmd += ["--end", str(end)]
+    subprocess.run(cmd, check=True)
+    return json.loads((out / "summary.json").read_text())
+
+
+def measure(end: float | None = None) -> dict[str, dict[str, float]]:
+    """Run the three cases and return their figures."""
+    gen = _generator()
+    cases: dict[str, dict[str, float]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        scenarios = {"default": ROOT / "sumo_scenarios" / "cut_in_constant_speed"}
+        for n in (10, 20):
+            folder = Path(tmp) / f"following_{n}"
+            gen.write(folder, gen.following(n))
+            scenarios[f"{n} trucks"] = folder
+        for name, folder in scenarios.items():
+            s = run_one(folder, Path(tmp) / f"out_{name.replace(' ', '_')}", end)
+            wall = s["wall_time_s"]
+            rest = wall - s["wall_time_sumo_s"] - s["wall_time_controllers_s"]
+            cases[name] = {
+                "sim_time_s": s["sim_time_s"],
+                "wall_time_s": wall,
+                "real_time_factor": s["real_time_factor"],
+                "share_sumo": s["wall_time_sumo_s"] / wall,
+                "share_controllers": s["wall_time_controllers_s"] / wall,
+                "share_rest": rest / wall,
+                "background_vehicles": s["background_vehicles"],
+                "collisions_platoon": s["collisions_platoon"],
+            }
+    return cases
+
+
+def main() -> None:
+    """Print the table (or JSON) and the verdict against the targets."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--end", type=float, help="end time [s] of every run")
+    args = parser.parse_args()
+    cases = measure(args.end)
+    if args.json:
+        print(json.dumps(cases, indent=2))
+        return
+    print(f"{'case':12s} {'sim [s]':>8s} {'wall [s]':>9s} {'x real time':>12s} {'SUMO':>6s} "
+          f"{'ctrl':>6s} {'rest':>6s} {'background':>11s}")  # fmt: skip
+    for name, c in cases.items():
+        print(f"{name:12s} {c['sim_time_s']:8.1f} {c['wall_time_s']:9.1f} "
+              f"{c['real_time_factor']:12.1f} {c['share_sumo']:6.0%} {c['share_controllers']:6.0%} "
+              f"{c['share_rest']:6.0%} {c['background_vehicles']:11.0f}")  # fmt: skip
+    for name, target in TARGETS.items():
+        rtf = cases[name]["real_time_factor"]
+        verdict = "ok" if rtf >= target else "MISSED"
+        print(f"target {name}: >= {target:.0f}x real time: {rtf:.1f}x {verdict}")
+
+
+if __name__ == "__main__":
+    main()
