@@ -46,8 +46,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from controllers import _checks
-from controllers.codegen import InterpretedFunction, fast_function
+from controllers import _checks, codegen
+from controllers.codegen import InterpretedFunction
 from controllers.errors import ParameterError
 from controllers.vehicle import VehicleParams, dynamics, peak_slip_angle, rk4_step, slip_angles
 
@@ -55,6 +55,9 @@ FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 
 SOLVERS = ("gauss-newton", "ipopt")
+
+#: Gauss-Newton functions by (model, weights, Gamma_h, compiled): see ``Nmpc.__init__``.
+_FUNCTIONS: dict[tuple[Any, ...], tuple[Any, Any]] = {}
 
 
 @dataclass(frozen=True, slots=True)
@@ -182,20 +185,27 @@ class Nmpc:
         self._no_rows = np.zeros((0, 2 * h))
         # The cost is divided by the largest weight: same minimiser, numbers of order 1.
         self._cost_scale = float(max(max(params.Gamma_x), np.max(np.abs(self.gamma_h))))
-        x0 = ca.SX.sym("x0", 3)
-        Us = ca.SX.sym("U", 2 * h)
-        Z = ca.SX.sym("Z", 3 * (h + 1))
-        res, X, slips = self._residuals(x0, Us, Z)
-        G = ca.vertcat(X, slips)
-        residuals = ca.Function("nmpc_residuals", [x0, Us, Z], [res, G])
-        gn = ca.Function(
-            "nmpc_gn",
-            [x0, Us, Z],
-            [res, ca.densify(ca.jacobian(res, Us)), G, ca.densify(ca.jacobian(G, Us))],
-        )
-        wrap = fast_function if compiled else InterpretedFunction
-        self._gn = wrap(gn)
-        self._residual_fun = wrap(residuals)
+        # The functions depend only on the model, the weights and Gamma_h: built once per process
+        # and shared by every truck with the same ones (calls are sequential; the buffers of a
+        # compiled function are read before its next call).
+        key = (vehicle, params.tau2, params.h, params.Gamma_x, params.Gamma_u,
+               params.n_substeps, self.gamma_h.tobytes(),
+               compiled and codegen.c_compiler() is not None)  # fmt: skip
+        if key not in _FUNCTIONS:
+            x0 = ca.SX.sym("x0", 3)
+            Us = ca.SX.sym("U", 2 * h)
+            Z = ca.SX.sym("Z", 3 * (h + 1))
+            res, X, slips = self._residuals(x0, Us, Z)
+            G = ca.vertcat(X, slips)
+            residuals = ca.Function("nmpc_residuals", [x0, Us, Z], [res, G])
+            gn = ca.Function(
+                "nmpc_gn",
+                [x0, Us, Z],
+                [res, ca.densify(ca.jacobian(res, Us)), G, ca.densify(ca.jacobian(G, Us))],
+            )
+            wrap = codegen.fast_function if compiled else InterpretedFunction
+            _FUNCTIONS[key] = (wrap(gn), wrap(residuals))
+        self._gn, self._residual_fun = _FUNCTIONS[key]
         self._U: FloatArray | None = None  # previous solution (scaled)
         self._ipopt: Any = None
         self._ipopt_lam: tuple[Any, Any] | None = None
