@@ -137,3 +137,39 @@ def test_reproduce_with_overrides(tmp_path, capsys):
     assert capsys.readouterr().out == ""
     doc = json.loads((out / "summary.json").read_text())
     assert doc["controllers"]["dmpc"]["increment_violations"] == 0
+
+
+def test_run_refuses_a_bad_scenario_without_traceback(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nope.sumocfg"), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("platoon-cosim: error: ") and "file not found" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_scenarios_lists_the_bundled_ones(capsys):
+    assert main(["scenarios"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 5 and any("(default)" in line for line in lines)
+
+
+def test_an_interrupted_run_leaves_nothing(tmp_path):
+    """Ctrl-C in the middle of a SUMO run: exit 130, no output folder, no temporary folder."""
+    out = tmp_path / "out"
+    code = f"""
+import sys
+import platoon_cosim.loop as loop
+real = loop.plant_step
+calls = [0]
+def interrupted(*args, **kwargs):
+    calls[0] += 1
+    if calls[0] > 100:
+        raise KeyboardInterrupt
+    return real(*args, **kwargs)
+loop.plant_step = interrupted
+from platoon_cosim.cli import main
+sys.exit(main(["run", "--out", {str(out)!r}, "--end", "20", "--quiet"]))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 130, proc.stderr[-2000:]
+    assert "interrupted; nothing was written" in proc.stderr
+    assert list(tmp_path.iterdir()) == []
