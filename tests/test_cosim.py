@@ -160,3 +160,35 @@ def test_a_car_in_the_target_lane_delays_the_lane_change(tmp_path):
     assert first["to_phase"] == GG and "car1" in first["reason"]
     lc = events.query(switch)["t"]
     assert len(lc) == 1 and lc.iloc[0] > free_lc + 2.0
+
+
+def test_a_member_removed_by_sumo_re_forms_the_platoon(tmp_path):
+    """SUMO removes V2 in the middle of cut_out_constant_speed: reported, V3 closes up to V1."""
+    out = tmp_path / "out"
+    code = f"""
+import sys
+from platoon_cosim.sumo_adapter import SumoAdapter
+real = SumoAdapter.step
+state = {{"t": 0.0}}
+def step(self):
+    if abs(state["t"] - 20.0) < 1e-6:  # between two SUMO steps, as SUMO itself would
+        self.remove("V2")
+    s = real(self)
+    state["t"] = s.time
+    return s
+SumoAdapter.step = step
+from platoon_cosim.cli import main
+sys.exit(main(["run", {str(ROOT / "cut_out_constant_speed")!r}, "--out", {str(out)!r},
+               "--end", "45", "--seed", "1", "--quiet"]))
+"""
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    events = pd.read_csv(out / "events.csv")
+    assert any("V2 left the simulation" in r for r in events["reason"])
+    ts = pd.read_parquet(out / "timeseries.parquet")
+    assert ts[ts["t"] > 20.1]["vehicle"].isin(["V2"]).sum() == 0
+    v3 = ts[(ts["vehicle"] == "V3") & (ts["t"] > 20.1)]
+    assert set(v3["predecessor"]) == {"V1"}
+    assert v3[v3["t"] > 40.0]["e_x"].abs().max() < 0.5  # closed up to V1 at d0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["collisions_platoon"] == 0
