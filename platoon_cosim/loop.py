@@ -149,11 +149,9 @@ def run_loop(
             _handle_arrivals(step, st, rec, scenario)
             for vid in step.departed:
                 if vid in controlled and vid in step.vehicles:
-                    v = step.vehicles[vid]
                     sumo.take_over(vid)
-                    x, y, psi = sumo_to_cog(v.x, v.y, v.angle, cog_to_front(scenario, v.length))
-                    st.plants[vid] = np.array([x, y, psi, v.speed, 0.0, 0.0])
-                    st.lengths[vid] = v.length
+                    st.lengths[vid] = step.vehicles[vid].length
+                    _sync_plant(st, scenario, step, vid)
                     if st.controller is not None and vid not in st.controller.trucks:
                         st.controller.add_truck(vid)
             if scenario.leader in step.vehicles and scenario.leader_profile is not None:
@@ -182,8 +180,12 @@ def run_loop(
                         vid, nx[0], nx[1], nx[2], nx[3], cog_to_front(scenario, st.lengths[vid])
                     )
                 rec.add_control_time(time.perf_counter() - t_ctrl0)
+                uncontrolled = [v for v in st.plants if v not in out.commands]
             else:
                 rec.record_sumo(t, step)
+                uncontrolled = list(st.plants)
+            for vid in uncontrolled:  # not driven this step: SUMO moved it, follow SUMO
+                _sync_plant(st, scenario, step, vid)
             if progress is not None:
                 progress(t)
             if stop is not None and t >= stop - 1e-9:
@@ -192,6 +194,15 @@ def run_loop(
                 break
     rec.finish(time.perf_counter() - wall0)
     return rec
+
+
+def _sync_plant(st: LoopState, scenario: Scenario, step: SumoStep, vid: str) -> None:
+    """Set truck ``vid``'s plant to SUMO's pose and speed (at departure, or while not driven)."""
+    v = step.vehicles.get(vid)
+    if v is None:
+        return
+    x, y, psi = sumo_to_cog(v.x, v.y, v.angle, cog_to_front(scenario, v.length))
+    st.plants[vid] = np.array([x, y, psi, v.speed, 0.0, 0.0])
 
 
 def _handle_arrivals(step: SumoStep, st: LoopState, rec: Recorder, scenario: Scenario) -> None:
