@@ -173,6 +173,7 @@ class PlatoonController:
         target_follower: fsm.Neighbour | None = None,
         intruders: Mapping[str, tuple[str, RoadState]] | None = None,
         requests: Sequence[fsm.Request] = (),
+        road_bounds: Sequence[tuple[float, float]] | None = None,
     ) -> StepOutput:
         """One inner step of Algorithm 1 for every controlled truck.
 
@@ -193,6 +194,9 @@ class PlatoonController:
             and its platoon predecessor in the platoon's lane.
         requests
             New manoeuvre requests.
+        road_bounds
+            ``(e_y_min, e_y_max)`` per lane that keep a truck whose desired centreline is that
+            lane inside the road (23); intersected with the per-centreline bounds of (24).
         """
         intruders = intruders or {}
         all_states = dict(states)
@@ -254,6 +258,10 @@ class PlatoonController:
             me = all_states[vid]
             x = self.error_state(vid, a, all_states, lane_offsets)
             x_min, x_max = p.outer.state_bounds(min(a.centreline_set, p.outer.n_centrelines - 1))
+            if road_bounds is not None:  # (23): the road's edges, for this centreline
+                lo, hi = road_bounds[a.lane]
+                x_min, x_max = x_min.copy(), x_max.copy()
+                x_min[1], x_max[1] = max(x_min[1], lo), min(x_max[1], hi)
             if a.positions_apart > 1:  # gap-generation: e_x starts a gap short (step 4)
                 x_min = x_min.copy()
                 x_min[0] -= p.spacing.desired_distance(me.v_x, a.positions_apart - 1)

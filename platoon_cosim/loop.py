@@ -55,8 +55,10 @@ class LoopState:
 
     plants: dict[str, FloatArray] = field(default_factory=dict)  # [x, y, psi, v_x, v_y, gamma]
     lengths: dict[str, float] = field(default_factory=dict)
+    widths: dict[str, float] = field(default_factory=dict)
     controller: PlatoonController | None = None
     fired: set[int] = field(default_factory=set)  # manoeuvres already triggered
+    road_bounds: list[tuple[float, float]] | None = None  # (23) per lane, from the network
     removed: set[str] = field(default_factory=set)
 
 
@@ -84,6 +86,17 @@ def route_edges(scenario: Scenario, vid: str) -> list[str]:
     raise SimulationError(
         f"no route found for {vid} in {', '.join(map(str, scenario.route_files))}"
     )
+
+
+def road_bounds(road: Road, width: float) -> list[tuple[float, float]]:
+    """``(e_y_min, e_y_max)`` per lane keeping a truck of ``width`` inside the road (23).
+
+    With ``e_y = d_line - d`` and the road's edges at ``d_right < d_left``, the truck's centre
+    must stay within ``[d_right + w/2, d_left - w/2]``.
+    """
+    right, left = road.boundaries()
+    half = 0.5 * width
+    return [(d - (left - half), d - (right + half)) for d in road.lane_offsets()]
 
 
 def cog_to_front(scenario: Scenario, length: float) -> float:
@@ -151,6 +164,8 @@ def run_loop(
                 if vid in controlled and vid in step.vehicles:
                     sumo.take_over(vid)
                     st.lengths[vid] = step.vehicles[vid].length
+                    st.widths[vid] = step.vehicles[vid].width
+                    st.road_bounds = road_bounds(road, max(st.widths.values()))
                     _sync_plant(st, scenario, step, vid)
                     if st.controller is not None and vid not in st.controller.trucks:
                         st.controller.add_truck(vid)
@@ -276,7 +291,7 @@ def _control_step(
     lead, follow = _target_neighbours(scenario, ctrl, states, lanes, sumo, requests)
     out = ctrl.step(
         t, states, lanes, scenario.lane, target_leader=lead, target_follower=follow,
-        intruders=intruders, requests=requests,
+        intruders=intruders, requests=requests, road_bounds=st.road_bounds,
     )  # fmt: skip
     return out, states
 

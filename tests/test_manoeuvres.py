@@ -163,3 +163,26 @@ def test_an_intruder_becomes_the_predecessor_until_it_leaves():
     during = (r.t >= 10.0) & (r.t < 20.0)
     assert (r.foreign["car2"][during, 0] - r.state["V2"][during, 0]).min() > 0.5 * (4.5 + 12.0)
     assert r.increment_excess(cfg.controller.outer) <= 1e-7
+
+
+def test_road_bounds_23_tighten_the_lateral_state_set(monkeypatch):
+    """The e_y bounds handed to a truck's outer loop are the road's (23) intersected with (24)."""
+    from controllers.coordinator import PlatoonController, RoadState
+    from controllers.hierarchical import TruckController
+
+    seen = {}
+    real = TruckController.step
+
+    def spy(self, m):
+        seen["m"] = m
+        return real(self, m)
+
+    monkeypatch.setattr(TruckController, "step", spy)
+    ctrl = PlatoonController(CoordinatorParams(), "V0", ["V1"])
+    states = {"V0": RoadState(100.0, 0.0, 0.0, 20.0), "V1": RoadState(80.0, 0.0, 0.0, 20.0)}
+    lanes = [0.0, 3.75, 7.5]
+    ctrl.step(0.0, states, lanes, 0, road_bounds=[(-8.1, 0.6), (-4.35, 4.35), (-0.6, 8.1)])
+    m = seen["m"]
+    assert m.x_min[1] == -2.0 and m.x_max[1] == pytest.approx(0.6)  # the right edge binds
+    ctrl.step(0.05, states, lanes, 0)
+    assert seen["m"].x_max[1] == 2.0  # without road bounds: Table III's
