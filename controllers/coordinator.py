@@ -143,6 +143,21 @@ class PlatoonController:
         phase = st.phase if active is not None else fsm.Phase.VEHICLE_FOLLOWING
         self.state = replace(st, members=members, outsiders=outsiders, active=active, phase=phase)
 
+    def next_lane_change(
+        self, platoon_lane: int, due: Sequence[fsm.Request] = ()
+    ) -> tuple[str, int] | None:
+        """``(truck, target lane)`` of the manoeuvre in progress, else of the next to start.
+
+        The world uses it to look up that truck's target-lane neighbours for the gating.
+        """
+        st = self.state
+        upcoming = [*([st.active] if st.active else []), *st.queue, *due]
+        if not upcoming:
+            return None
+        req = upcoming[0]
+        target = platoon_lane if req.kind is fsm.Kind.CUT_IN else req.target_lane
+        return (req.vehicle, platoon_lane if target is None else target)
+
     # ------------------------------------------------------------------------------------------
     def error_state(
         self,

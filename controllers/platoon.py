@@ -315,32 +315,24 @@ def _target_neighbours(
     The lane changer is that of the active manoeuvre, else of the next one to start (queued or
     arriving now). Only background vehicles count: the platoon's own gap is the FSM's (20).
     """
-    upcoming = [*([ctrl.state.active] if ctrl.state.active else []), *ctrl.state.queue, *due]
-    req = upcoming[0] if upcoming else None
-    if req is None or req.vehicle not in road:
+    change = ctrl.next_lane_change(0, due)
+    if change is None or change[0] not in road:
         return None, None
-    target = 0 if req.kind is fsm.Kind.CUT_IN else (req.target_lane or 0)
-    me = road[req.vehicle]
+    changer, target = change
+    me = road[changer]
     everyone = {**road, **others}
-    ahead = [
-        (v.s, vid)
-        for vid, v in everyone.items()
-        if vid != req.vehicle and nearest_lane(v.d, lane_offsets) == target and v.s > me.s
+    in_target = [
+        (v.s, oid)
+        for oid, v in everyone.items()
+        if oid != changer and nearest_lane(v.d, lane_offsets) == target
     ]
-    behind = [
-        (v.s, vid)
-        for vid, v in everyone.items()
-        if vid != req.vehicle and nearest_lane(v.d, lane_offsets) == target and v.s <= me.s
-    ]
+    ahead = [x for x in in_target if x[0] > me.s]
+    behind = [x for x in in_target if x[0] <= me.s]
     lead = follow = None
-    if ahead:
-        vid = min(ahead)[1]
-        if vid in others:
-            o = others[vid]
-            lead = fsm.Neighbour(vid, max(0.0, o.s - me.s - 0.5 * (o.length + me.length)), o.v_x)
-    if behind:
-        vid = max(behind)[1]
-        if vid in others:
-            o = others[vid]
-            follow = fsm.Neighbour(vid, max(0.0, me.s - o.s - 0.5 * (o.length + me.length)), o.v_x)
+    if ahead and (oid := min(ahead)[1]) in others:
+        o = others[oid]
+        lead = fsm.Neighbour(oid, max(0.0, o.s - me.s - 0.5 * (o.length + me.length)), o.v_x)
+    if behind and (oid := max(behind)[1]) in others:
+        o = others[oid]
+        follow = fsm.Neighbour(oid, max(0.0, me.s - o.s - 0.5 * (o.length + me.length)), o.v_x)
     return lead, follow

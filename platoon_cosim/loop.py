@@ -305,16 +305,14 @@ def _target_neighbours(
     due: list[fsm.Request],
 ) -> tuple[fsm.Neighbour | None, fsm.Neighbour | None]:
     """SUMO's leader and follower in the lane changer's target lane (background traffic only)."""
-    upcoming = [*([ctrl.state.active] if ctrl.state.active else []), *ctrl.state.queue, *due]
-    if not upcoming or upcoming[0].vehicle not in states:
+    change = ctrl.next_lane_change(scenario.lane, due)
+    if change is None or change[0] not in states:
         return None, None
-    req = upcoming[0]
-    me = states[req.vehicle]
-    current = nearest_lane(me.d, lanes)
-    target = scenario.lane if req.kind is fsm.Kind.CUT_IN else (req.target_lane or 0)
+    vid, target = change
+    current = nearest_lane(states[vid].d, lanes)
     if target == current:
         return None, None
-    lead, follow = sumo.lane_neighbours(req.vehicle, left=target > current)
+    lead, follow = sumo.lane_neighbours(vid, left=target > current)
     platoon = {ctrl.leader, *ctrl.trucks}
     lead = lead if lead is not None and lead.id not in platoon else None
     follow = follow if follow is not None and follow.id not in platoon else None
