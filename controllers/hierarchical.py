@@ -28,7 +28,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from controllers.dmpc import (
     Dmpc,
@@ -187,9 +187,3 @@ class TruckController:
         zeta[:, 1] = u[:, 1]
         zeta[:, 2] = gamma_des - u[:, 2]
         return zeta
-
-
-def measured(values: ArrayLike) -> tuple[float, float, float]:
-    """A 3-vector as a tuple of floats (for :class:`TruckMeasurement`)."""
-    a = np.asarray(values, dtype=float).ravel()
-    return (float(a[0]), float(a[1]), float(a[2]))

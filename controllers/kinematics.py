@@ -204,6 +204,24 @@ class OuterLoopParams:
         """Bounds of the increment set (27) as arrays ``(du_min, du_max)``."""
         return np.array(self.du_min, dtype=float), np.array(self.du_max, dtype=float)
 
+    def increment_excess(self, u_seq: FloatArray) -> FloatArray:
+        """Excess of each increment of an applied input sequence over (27).
+
+        Parameters
+        ----------
+        u_seq
+            Inputs ``u(k-1), u(k), ...``, shape (n, 3).
+
+        Returns
+        -------
+        ndarray
+            Shape (n - 1, 3): ``max(du - du_max, du_min - du)`` per step and component; a value
+            above 0 is a violation.
+        """
+        du_min, du_max = self.increment_bounds()
+        du = np.diff(np.asarray(u_seq, dtype=float), axis=0)
+        return np.maximum(du - du_max, du_min - du)
+
     def in_switching_set(self, x: FloatArray) -> bool:
         """Whether ``x`` lies in the switching set C_i of (20)."""
         return bool(abs(x[0]) <= self.e_x_s and abs(x[1]) <= self.e_y_s)

@@ -159,13 +159,10 @@ class PlatoonRun:
 
     def increment_excess(self, params: OuterLoopParams) -> float:
         """Largest excess of an applied outer increment over its bounds (27) (<= 0 is fine)."""
-        du_min, du_max = params.increment_bounds()
-        worst = -np.inf
-        for vid, u in self.outer_u.items():
-            seq = np.vstack([self.outer_u_before[vid], u])
-            du = np.diff(seq, axis=0)
-            worst = max(worst, float(np.max(np.maximum(du - du_max, du_min - du))))
-        return worst
+        return max(
+            float(params.increment_excess(np.vstack([self.outer_u_before[vid], u])).max())
+            for vid, u in self.outer_u.items()
+        )
 
     def phase_sequence(self) -> list[str]:
         """The phases in order of appearance (consecutive repeats merged)."""

@@ -143,9 +143,7 @@ class Recorder:
             u = np.array([s[1] for s in seq])
             if len(u) > 1:
                 du = np.diff(u, axis=0)
-                violations += int(
-                    np.sum(np.any((du > du_max + 1e-7) | (du < du_min - 1e-7), axis=1))
-                )
+                violations += int(np.sum(np.any(outer.increment_excess(u) > 1e-7, axis=1)))
                 bound = np.where(du >= 0, du_max, -du_min)
                 worst = max(worst, float(np.max(np.abs(du) / bound)))
         switches = [e.t for e in self.events if e.from_phase != e.to_phase and e.to_phase]

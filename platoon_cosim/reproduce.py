@@ -102,9 +102,8 @@ def summarise(run: LpvRun, case: OuterLoopCase, p: OuterLoopParams) -> dict[str,
     """The figures behind the paper's claims for one controller's run."""
     x_min, x_max = p.state_bounds(0)
     u_min, u_max = p.input_bounds()
-    du_min, du_max = p.increment_bounds()
-    du = np.diff(np.vstack([case.u_prev, run.u]), axis=0)  # includes u(0) - u(-1)
-    inc_excess = np.maximum(du - du_max, du_min - du).max(axis=0)
+    excess = p.increment_excess(np.vstack([case.u_prev, run.u]))  # includes u(0) - u(-1)
+    inc_excess = excess.max(axis=0)
     in_excess = np.maximum(run.u - u_max, u_min - run.u).max(axis=0)
     # State bounds apply to x(k+1), k >= 0 (29d): x(0) is given.
     st_excess = np.maximum(run.x[1:] - x_max, x_min - run.x[1:]).max(axis=0)
@@ -115,9 +114,7 @@ def summarise(run: LpvRun, case: OuterLoopCase, p: OuterLoopParams) -> dict[str,
         "final_abs_max": float(np.abs(run.x[-1]).max()),
         "settling_time_s": settle,  # first time after which x stays in C_i (20)
         "increment_excess": inc_excess.tolist(),  # max over time of the excess, per component
-        "increment_violations": int(
-            np.sum(np.any((du > du_max + _TOL) | (du < du_min - _TOL), axis=1))
-        ),
+        "increment_violations": int(np.sum(np.any(excess > _TOL, axis=1))),
         "input_violations": int(
             np.sum(np.any((run.u > u_max + _TOL) | (run.u < u_min - _TOL), axis=1))
         ),
