@@ -72,6 +72,18 @@ class QpBackend(Protocol):
         ...
 
 
+def _daqp_solution(z: Any, exitflag: int, info: dict[str, Any], elapsed: float) -> QpSolution:
+    """A :class:`QpSolution` from what DAQP returns (exit flag >= 1 is success)."""
+    z = np.asarray(z, dtype=float)
+    return QpSolution(
+        z=z,
+        ok=exitflag >= 1 and bool(np.isfinite(z).all()),
+        status=f"daqp exitflag {exitflag}",
+        iterations=int(info.get("iterations", 0)),
+        solve_time_s=elapsed,
+    )
+
+
 class DaqpBackend:
     """DAQP (dual active set), warm-started from the previous active set.
 
@@ -112,21 +124,14 @@ class DaqpBackend:
         z, _fval, exitflag, info = self._daqp.solve(
             H, g, C, upper, lower, self._sense, **self._settings
         )
-        elapsed = time.perf_counter() - t0
-        ok = exitflag >= 1 and bool(np.all(np.isfinite(z)))
+        sol = _daqp_solution(z, exitflag, info, time.perf_counter() - t0)
         # Warm start: the constraints active now (non-zero multiplier) start active next time.
         lam = np.asarray(info.get("lam", ()), dtype=float)
         self._sense[:] = 0
-        if self._warm_start and ok and lam.shape == self._sense.shape:
+        if self._warm_start and sol.ok and lam.shape == self._sense.shape:
             self._sense[lam > 0.0] = 1  # ACTIVE at the upper bound
             self._sense[lam < 0.0] = 3  # ACTIVE | LOWER
-        return QpSolution(
-            z=np.asarray(z, dtype=float),
-            ok=ok,
-            status=f"daqp exitflag {exitflag}",
-            iterations=int(info.get("iterations", 0)),
-            solve_time_s=elapsed,
-        )
+        return sol
 
 
 class DaqpModelBackend:
@@ -165,17 +170,10 @@ class DaqpModelBackend:
         else:
             self._model.update(H=H, f=g, A=C, bupper=upper, blower=lower)
         z, _fval, exitflag, info = self._model.solve()
-        elapsed = time.perf_counter() - t0
-        ok = exitflag >= 1 and bool(np.isfinite(z).all())
-        if not ok:
+        sol = _daqp_solution(z, exitflag, info, time.perf_counter() - t0)
+        if not sol.ok:
             self._model = None
-        return QpSolution(
-            z=np.asarray(z, dtype=float),
-            ok=ok,
-            status=f"daqp exitflag {exitflag}",
-            iterations=int(info.get("iterations", 0)),
-            solve_time_s=elapsed,
-        )
+        return sol
 
 
 class ProxsuiteBackend:
