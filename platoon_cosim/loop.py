@@ -62,32 +62,6 @@ class LoopState:
     removed: set[str] = field(default_factory=set)
 
 
-def route_edges(scenario: Scenario, vid: str) -> list[str]:
-    """The edges of vehicle ``vid``'s route in the scenario's routes (for the road geometry)."""
-    import xml.etree.ElementTree as ET
-
-    for rf in scenario.route_files:
-        root = ET.parse(rf).getroot()
-        routes = {
-            r.attrib["id"]: r.attrib["edges"].split()
-            for r in root.iter("route")
-            if "id" in r.attrib
-        }
-        for el in root.iter():
-            if el.tag in ("vehicle", "trip") and el.attrib.get("id") == vid:
-                if "route" in el.attrib:
-                    return routes[el.attrib["route"]]
-                inner = el.find("route")
-                if inner is not None:
-                    return inner.attrib["edges"].split()
-                if "from" in el.attrib and "to" in el.attrib:
-                    via = el.attrib.get("via", "").split()
-                    return [el.attrib["from"], *via, el.attrib["to"]]
-    raise SimulationError(
-        f"no route found for {vid} in {', '.join(map(str, scenario.route_files))}"
-    )
-
-
 def road_bounds(road: Road, width: float) -> list[tuple[float, float]]:
     """``(e_y_min, e_y_max)`` per lane keeping a truck of ``width`` inside the road (23).
 
@@ -135,7 +109,7 @@ def run_loop(
         vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, spacing=scenario.spacing,
         safety=scenario.safety, topology=scenario.topology,
     )  # fmt: skip
-    road = Road.from_net(scenario.net_file, route_edges(scenario, scenario.leader))
+    road = Road.from_net(scenario.net_file, scenario.routes[scenario.leader])
     lanes = road.lane_offsets()
     stop = end if end is not None else scenario.end
     rec = Recorder(scenario, stop)

@@ -126,7 +126,12 @@ class Scenario:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     safety: fsm.SafetyParams = field(default_factory=fsm.SafetyParams)
     truck: TruckGeometry = field(default_factory=TruckGeometry)
-    vehicle_ids: frozenset[str] = frozenset()  # every vehicle id the routes define
+    routes: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # edges by vehicle id
+
+    @property
+    def vehicle_ids(self) -> frozenset[str]:
+        """Every vehicle id the routes define."""
+        return frozenset(self.routes)
 
     @property
     def name(self) -> str:
@@ -167,17 +172,31 @@ def _sumocfg_values(path: Path) -> dict[str, str]:
     return values
 
 
-def _route_ids(path: Path) -> set[str]:
-    """Ids of the vehicles, trips and flows a routes file defines (flows: their own id)."""
+def _routes(path: Path) -> dict[str, tuple[str, ...]]:
+    """The edges of every vehicle and trip a routes file defines, by id (flows are not read)."""
     try:
         root = ET.parse(path).getroot()
     except FileNotFoundError as e:
         raise ScenarioError(path, "", "route file not found") from e
     except ET.ParseError as e:
         raise ScenarioError(path, "", f"is not valid XML: {e}") from e
-    return {
-        el.attrib["id"] for el in root.iter() if el.tag in ("vehicle", "trip") and "id" in el.attrib
+    named = {
+        r.attrib["id"]: r.attrib.get("edges", "") for r in root.iter("route") if "id" in r.attrib
     }
+    out: dict[str, tuple[str, ...]] = {}
+    for el in root.iter():
+        if el.tag not in ("vehicle", "trip") or "id" not in el.attrib:
+            continue
+        a = el.attrib
+        inner = el.find("route")
+        if "route" in a:
+            edges = named.get(a["route"], "")
+        elif inner is not None:
+            edges = inner.attrib.get("edges", "")
+        else:
+            edges = " ".join([a.get("from", ""), a.get("via", ""), a.get("to", "")])
+        out[a["id"]] = tuple(edges.split())
+    return out
 
 
 def load_scenario(sumocfg: Path) -> Scenario:
@@ -206,9 +225,10 @@ def load_scenario(sumocfg: Path) -> Scenario:
     route_files = tuple(
         folder / r.strip() for r in values.get("route-files", "").split(",") if r.strip()
     )
-    ids: set[str] = set()
+    routes: dict[str, tuple[str, ...]] = {}
     for rf in route_files:
-        ids |= _route_ids(rf)
+        routes.update(_routes(rf))
+    ids = set(routes)
     try:
         step_length = float(values.get("step-length", "1"))
     except ValueError as e:
@@ -281,6 +301,10 @@ def load_scenario(sumocfg: Path) -> Scenario:
                 f"vehicle {vid!r} is not defined in the routes "
                 f"({', '.join(str(r.name) for r in route_files)})",
             )
+    if not routes[leader]:
+        raise ScenarioError(
+            toml_path, "platoon.leader", f"vehicle {leader!r} has no route (the road follows it)"
+        )
 
     spacing_t = _table(data, "spacing", toml_path)
     _keys(spacing_t, {"policy", "d0", "time_headway"}, toml_path, "spacing")
@@ -314,7 +338,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
         sumocfg=sumocfg, net_file=net_file, route_files=route_files, step_length=step_length,
         end=end, leader=leader, members=tuple(members), topology=topo, lane=lane,
         spacing=spacing, leader_profile=profile, manoeuvres=manoeuvres, controller=controller,
-        safety=safety, truck=truck, vehicle_ids=frozenset(ids),
+        safety=safety, truck=truck, routes=routes,
     )  # fmt: skip
 
 
