@@ -203,3 +203,15 @@ def test_synthetic_polyline_circle() -> None:
         Road([[0.0, 0.0], [0.0, 0.0]], [3.5])
     with pytest.raises(ValueError, match="positive"):
         Road(pts, [0.0])
+
+
+def test_road_bounds_23_of_the_bundled_highway():
+    """The README's example: a 2.55 m truck on the rightmost lane may go 0.6 m right of it."""
+    from platoon_cosim.loop import road_bounds
+
+    root = Path(__file__).resolve().parent.parent / "sumo_scenarios" / "cut_in_constant_speed"
+    road = Road.from_net(root / "highway.net.xml", ["highway"])
+    bounds = road_bounds(road, 2.55)
+    assert bounds[0] == pytest.approx((-8.1, 0.6), abs=1e-6)
+    assert bounds[1] == pytest.approx((-4.35, 4.35), abs=1e-6)
+    assert bounds[2] == pytest.approx((-0.6, 8.1), abs=1e-6)

@@ -492,3 +492,13 @@ def test_plant_rhs_stacks_pose_rates_on_dynamics() -> None:
         np.concatenate([pose_rates(0.4, 18.0, 0.3, -0.05), dynamics(s[3:], u, HEAVY)]),
         rtol=1e-15,
     )
+
+
+def test_peak_slip_angle_is_the_argmax_of_the_magic_formula():
+    from controllers.vehicle import peak_slip_angle
+
+    p = VehicleParams()
+    a = peak_slip_angle(p.B_f, p.C_f, p.D_f, p.E_f)
+    assert a == pytest.approx(0.209, abs=1e-3)  # the README's figure
+    grid = np.linspace(0.0, 1.5, 30001)
+    assert abs(grid[np.argmax(magic_formula(grid, p.B_f, p.C_f, p.D_f, p.E_f))] - a) < 1e-4
