@@ -7,6 +7,11 @@ DMPC, NMPC, plant integration and pushing the poses) and in the rest (observatio
 recording, start-up). Targets on this machine: >= 30x real time for the default scenario,
 >= 10x for 20 trucks.
 
+The baseline of each case is **SUMO alone**: the same scenario, with the exact command line the
+co-simulation starts SUMO with (sublane model, outputs, seed, end), run by the ``sumo`` binary with
+SUMO's own drivers for the trucks too, timed in this process. Its real-time factor bounds what any
+controller implementation can reach; the co-simulation's is printed as a ratio of it.
+
 Usage: ``python benchmarks/bench_cosim.py [--json] [--end T]``.
 """
 
@@ -18,6 +23,7 @@ import json
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +51,21 @@ def run_one(scenario: Path, out: Path, end: float | None) -> dict[str, Any]:
     return json.loads((out / "summary.json").read_text())
 
 
+def sumo_alone(scenario: Path, out: Path, end: float | None) -> float:
+    """Wall time [s] of SUMO alone on ``scenario``, with the co-simulation's own command line."""
+    from platoon_cosim.loop import SUMO_ARGS
+    from platoon_cosim.scenario import load_scenario
+    from platoon_cosim.sumo_adapter import SumoAdapter
+
+    sumocfg = next(scenario.glob("*.sumocfg"))
+    stop = end if end is not None else load_scenario(sumocfg).end  # as the co-simulation's
+    cmd = SumoAdapter(sumocfg, seed=1, end=stop, output_dir=out, extra_args=SUMO_ARGS).command()
+    out.mkdir(parents=True)
+    t0 = time.perf_counter()
+    subprocess.run(cmd, check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
 def measure(end: float | None = None) -> dict[str, dict[str, float]]:
     """Run the three cases and return their figures."""
     gen = _generator()
@@ -56,7 +77,9 @@ def measure(end: float | None = None) -> dict[str, dict[str, float]]:
             gen.write(folder, gen.following(n))
             scenarios[f"{n} trucks"] = folder
         for name, folder in scenarios.items():
-            s = run_one(folder, Path(tmp) / f"out_{name.replace(' ', '_')}", end)
+            tag = name.replace(" ", "_")
+            s = run_one(folder, Path(tmp) / f"out_{tag}", end)
+            alone = sumo_alone(folder, Path(tmp) / f"alone_{tag}", end)
             wall = s["wall_time_s"]
             rest = wall - s["wall_time_sumo_s"] - s["wall_time_controllers_s"]
             cases[name] = {
@@ -68,6 +91,8 @@ def measure(end: float | None = None) -> dict[str, dict[str, float]]:
                 "share_rest": rest / wall,
                 "background_vehicles": s["background_vehicles"],
                 "collisions_platoon": s["collisions_platoon"],
+                "sumo_alone_real_time_factor": s["sim_time_s"] / alone,
+                "ratio_to_sumo_alone": s["real_time_factor"] / (s["sim_time_s"] / alone),
             }
     return cases
 
@@ -83,15 +108,22 @@ def main() -> None:
         print(json.dumps(cases, indent=2))
         return
     print(f"{'case':12s} {'sim [s]':>8s} {'wall [s]':>9s} {'x real time':>12s} {'SUMO':>6s} "
-          f"{'ctrl':>6s} {'rest':>6s} {'background':>11s}")  # fmt: skip
+          f"{'ctrl':>6s} {'rest':>6s} {'background':>11s} {'SUMO alone':>11s} "
+          f"{'of SUMO alone':>14s}")  # fmt: skip
     for name, c in cases.items():
         print(f"{name:12s} {c['sim_time_s']:8.1f} {c['wall_time_s']:9.1f} "
               f"{c['real_time_factor']:12.1f} {c['share_sumo']:6.0%} {c['share_controllers']:6.0%} "
-              f"{c['share_rest']:6.0%} {c['background_vehicles']:11.0f}")  # fmt: skip
+              f"{c['share_rest']:6.0%} {c['background_vehicles']:11.0f} "
+              f"{c['sumo_alone_real_time_factor']:10.1f}x "
+              f"{c['ratio_to_sumo_alone']:14.2f}")  # fmt: skip
     for name, target in TARGETS.items():
-        rtf = cases[name]["real_time_factor"]
+        rtf, ceiling = cases[name]["real_time_factor"], cases[name]["sumo_alone_real_time_factor"]
         verdict = "ok" if rtf >= target else "MISSED"
-        print(f"target {name}: >= {target:.0f}x real time: {rtf:.1f}x {verdict}")
+        bound = " (SUMO alone is slower than the target)" if ceiling < target else ""
+        print(
+            f"target {name}: >= {target:.0f}x real time: {rtf:.1f}x {verdict}; "
+            f"SUMO alone {ceiling:.1f}x{bound}"
+        )
 
 
 if __name__ == "__main__":

@@ -153,8 +153,6 @@ class Nmpc:
         *,
         compiled: bool = True,
     ) -> None:
-        import casadi as ca
-
         self.vehicle, self.params = vehicle, params
         self.name = params.solver
         self.gamma_h = np.asarray(gamma_h, dtype=float)
@@ -192,20 +190,14 @@ class Nmpc:
                params.n_substeps, self.gamma_h.tobytes(),
                compiled and codegen.c_compiler() is not None)  # fmt: skip
         if key not in _FUNCTIONS:
-            x0 = ca.SX.sym("x0", 3)
-            Us = ca.SX.sym("U", 2 * h)
-            Z = ca.SX.sym("Z", 3 * (h + 1))
-            res, X, slips = self._residuals(x0, Us, Z)
-            G = ca.vertcat(X, slips)
-            residuals = ca.Function("nmpc_residuals", [x0, Us, Z], [res, G])
-            gn = ca.Function(
-                "nmpc_gn",
-                [x0, Us, Z],
-                [res, ca.densify(ca.jacobian(res, Us)), G, ca.densify(ca.jacobian(G, Us))],
-            )
-            wrap = codegen.fast_function if compiled else InterpretedFunction
-            _FUNCTIONS[key] = (wrap(gn), wrap(residuals))
-        self._gn, self._residual_fun = _FUNCTIONS[key]
+            _FUNCTIONS[key] = self._build_functions(compiled)
+        self._lin, self._eval = _FUNCTIONS[key]
+        # bounds of the stacked constrained quantities [U; xhat(1..h); alpha(0..h-1)], and of
+        # xhat(1..h) alone for the reported violation: inputs of the two functions
+        self._bounds_lo = np.concatenate([self._U_lo, self._X_lo])
+        self._bounds_hi = np.concatenate([self._U_hi, self._X_hi])
+        self._xs_lo, self._xs_hi = np.tile(self._x_min, h), np.tile(self._x_max, h)
+        self._xs = np.empty((h + 1, 3))
         self._U: FloatArray | None = None  # previous solution (scaled)
         self._ipopt: Any = None
         self._ipopt_lam: tuple[Any, Any] | None = None
@@ -239,11 +231,56 @@ class Nmpc:
         r.append(ca.mtimes(Lh, x - Z[3 * h : 3 * h + 3]))  # ||xhat_e(h)||_{Gamma_h}
         return ca.vertcat(*r), ca.vertcat(*xs[1:]), ca.vertcat(*slips)
 
-    def _evaluate(
-        self, x0: FloatArray, U: FloatArray, Z: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        r, X = self._residual_fun(x0, U, Z)
-        return r.ravel().copy(), X.ravel().copy()
+    def _build_functions(self, compiled: bool) -> tuple[Any, Any]:
+        """The two functions of a Gauss-Newton step, compiled to C when asked (and possible).
+
+        ``lin(x0, U, Z, lo, hi)``, the QP at the clipped guess ``Uc = clip(U, lo_U, hi_U)``:
+        ``H = 2 J^T J + reg``, ``g = 2 J^T r``, the rows ``A = d[xhat(1..h); alpha] / dU``, the
+        bounds ``lo - [Uc; G(Uc)]`` and ``hi - [Uc; G(Uc)]`` of the step, ``Uc`` and ``r^T r``.
+        ``evaluate(x0, U, Z, xs_lo, xs_hi)``: ``r^T r``, the predicted states ``xhat(1..h)``,
+        the terminal value of (44e) and the largest excess of ``xhat(1..h)`` over (8).
+        Everything after the outer solve but the QP itself thus runs in two C calls.
+        """
+        import casadi as ca
+
+        h = self.params.h
+        n_u, n_g = 2 * h, 3 * h + 2 * h
+        x0 = ca.SX.sym("x0", 3)
+        U = ca.SX.sym("U", n_u)
+        Z = ca.SX.sym("Z", 3 * (h + 1))
+        lo, hi = ca.SX.sym("lo", n_u + n_g), ca.SX.sym("hi", n_u + n_g)
+        V = ca.SX.sym("V", n_u)  # the linearisation point (casadi differentiates by symbols)
+        res, X, slips = self._residuals(x0, V, Z)
+        G = ca.vertcat(X, slips)
+        J = ca.jacobian(res, V)
+        at = ca.Function(
+            "at", [x0, V, Z],
+            [2.0 * ca.mtimes(J.T, J) + ca.DM(self._reg), 2.0 * ca.mtimes(J.T, res),
+             ca.jacobian(G, V), ca.vertcat(V, G), ca.dot(res, res)],
+        )  # fmt: skip
+        Uc = ca.fmin(ca.fmax(U, lo[:n_u]), hi[:n_u])
+        H, g, A, stacked, cost = at(x0, Uc, Z)
+        lin = ca.Function(
+            "nmpc_lin",
+            [x0, U, Z, lo, hi],
+            [ca.densify(H), ca.densify(g), ca.densify(A), lo - stacked, hi - stacked, Uc, cost],
+        )
+        xs_lo, xs_hi = ca.SX.sym("xs_lo", 3 * h), ca.SX.sym("xs_hi", 3 * h)
+        res, X, _ = self._residuals(x0, U, Z)
+        e_h = X[3 * h - 3 :] - Z[3 * h :]
+        evaluate = ca.Function(
+            "nmpc_evaluate",
+            [x0, U, Z, xs_lo, xs_hi],
+            [ca.dot(res, res), X, ca.dot(e_h, ca.mtimes(ca.DM(self.gamma_h), e_h)),
+             ca.mmax(ca.fmax(X - xs_hi, xs_lo - X))],
+        )  # fmt: skip
+        wrap = codegen.fast_function if compiled else InterpretedFunction
+        return wrap(lin), wrap(evaluate)
+
+    def _evaluate(self, x0: FloatArray, U: FloatArray, Z: FloatArray) -> tuple[float, FloatArray]:
+        """``r^T r`` (the cost (45) / cost_scale) and a copy of ``xhat(1..h)`` for ``U``."""
+        c, X, _, _ = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
+        return float(c[0, 0]), X.ravel().copy()
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -291,19 +328,19 @@ class Nmpc:
             status = InnerStatus.FALLBACK
             self.fallbacks += 1
         self._U = U
-        r, X = self._evaluate(x0, U, Z)
-        xs = np.vstack([x0, X[: 3 * h].reshape(h, 3)])
-        excess = float(np.max(np.maximum(xs[1:] - self._x_max, self._x_min - xs[1:])))
-        e_h = xs[-1] - Z[-3:]
+        c, X, tv, excess = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
+        xs = self._xs.copy()
+        xs[0] = x0
+        xs[1:] = X.reshape(h, 3)
         return InnerResult(
             u=U.reshape(h, 2) * self._scale,
             x=xs,
             status=status,
             solve_time_s=time.perf_counter() - t0,
             iterations=iterations,
-            cost=float(r @ r) * self._cost_scale,
-            state_violation=max(excess, 0.0),
-            terminal_value=float(e_h @ self.gamma_h @ e_h),
+            cost=float(c[0, 0]) * self._cost_scale,
+            state_violation=max(float(excess[0, 0]), 0.0),
+            terminal_value=float(tv[0, 0]),
         )
 
     def _solve_gauss_newton(
@@ -311,20 +348,15 @@ class Nmpc:
     ) -> tuple[FloatArray | None, int, InnerStatus]:
         import daqp
 
-        lb_u, ub_u, x_lo, x_hi = self._U_lo, self._U_hi, self._X_lo, self._X_hi
-        U = np.clip(U, lb_u, ub_u)
+        n_u = U.size
         status = InnerStatus.OPTIMAL
-        cost = None
         for iteration in range(1, self.params.max_iterations + 1):
-            r_, J, X_, JX = self._gn(x0, U, Z)
-            r, X = r_.ravel(), X_.ravel()
-            H = 2.0 * J.T.dot(J) + self._reg
-            g = 2.0 * J.T.dot(r)
-            upper = np.concatenate([ub_u - U, x_hi - X])
-            lower = np.concatenate([lb_u - U, x_lo - X])
-            d, _, flag, _ = daqp.solve(H, g, JX, upper, lower)
+            H, g, A, lower, upper, Uc, c = self._lin(x0, U, Z, self._bounds_lo, self._bounds_hi)
+            U, cost = Uc.ravel().copy(), float(c[0, 0])
+            g = g.ravel()
+            d, _, flag, _ = daqp.solve(H, g, A, upper.ravel(), lower.ravel())
             if flag < 1:  # state bounds (8) infeasible from here: solve without them
-                d, _, flag, _ = daqp.solve(H, g, self._no_rows, ub_u - U, lb_u - U)
+                d, _, flag, _ = daqp.solve(H, g, self._no_rows, upper[:n_u, 0], lower[:n_u, 0])
                 status = InnerStatus.STATE_SOFTENED
                 if flag < 1:
                     return None, iteration, InnerStatus.FALLBACK
@@ -332,16 +364,14 @@ class Nmpc:
             if self.params.max_iterations == 1:
                 return U + d, 1, status  # real-time iteration: one full step
             # Backtracking on the cost (Gauss-Newton is a descent direction).
-            cost = float(r @ r) if cost is None else cost
-            step = 1.0
+            step, slope = 1.0, float(g @ d)
             while step > 1e-4:
                 trial = U + step * d
-                r_t, _ = self._evaluate(x0, trial, Z)
-                c_t = float(r_t @ r_t)
-                if c_t <= cost + 1e-4 * step * float(g @ d):
+                c_t, _ = self._evaluate(x0, trial, Z)
+                if c_t <= cost + 1e-4 * step * slope:
                     break
                 step *= 0.5
-            U, cost = trial, c_t
+            U = trial
             if step * float(np.max(np.abs(d))) < self.params.tolerance:
                 return U, iteration, status
         if status is InnerStatus.OPTIMAL:

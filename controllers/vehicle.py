@@ -5,7 +5,8 @@ angles (5). The same Python code evaluates them on floats and numpy arrays (the 
 tests) and on casadi ``SX``/``MX`` symbols (the NMPC prediction model, :func:`casadi_dynamics`,
 :func:`casadi_discrete`): a tiny dispatch picks ``casadi.sin``/``casadi.atan``/``casadi.vertcat``
 when an argument is a casadi object and ``math``/``numpy`` otherwise. casadi is imported only
-when a casadi object is met or a casadi function is built.
+when a casadi object is met or a casadi function is built (:func:`plant_step` builds and
+compiles one at its first single-state call).
 
 Frames and states
 -----------------
@@ -508,6 +509,40 @@ def rk4_step(
     return x
 
 
+#: Compiled single-state plant steps by ``(p, dt, n_substeps)``, built at first use and shared
+#: by every truck of the process (calls are sequential; the output is copied at once).
+_PLANT_STEPS: dict[tuple[VehicleParams, float, int], Any] = {}
+#: ``(p, dt, n_substeps, function)`` of the last single-state call: the platoon steps every truck
+#: with the same parameters object, and hashing its 22 fields for the dict costs about 1 us.
+_last_step: tuple[Any, Any, Any, Any] = (None, None, None, None)
+
+
+def _plant_step_function(p: VehicleParams, dt: float, n_substeps: int) -> Any:
+    """The casadi function of one plant step, compiled to C if possible (cached per process).
+
+    It is :func:`rk4_step` over :func:`plant_rhs` evaluated on ``SX`` symbols: the same
+    equations as the Python-float path, compiled by :func:`controllers.codegen.fast_function`.
+    Returns a ``CompiledFunction``, or an ``InterpretedFunction`` (``.compiled`` is False)
+    when no C compiler is found or compiling fails.
+    """
+    key = (p, dt, n_substeps)
+    fun = _PLANT_STEPS.get(key)
+    if fun is None:
+        import casadi
+
+        from controllers import codegen
+
+        X = casadi.SX.sym("state", 6)
+        U = casadi.SX.sym("uhat", 2)
+        # float/int: a numpy scalar times an SX would build a numpy object array.
+        x_next = rk4_step(lambda z, w: plant_rhs(z, w, p), X, U, float(dt), int(n_substeps))
+        step = casadi.Function(
+            "plant_step", [X, U], [casadi.densify(x_next)], ["state", "uhat"], ["state_next"]
+        )
+        fun = _PLANT_STEPS[key] = codegen.fast_function(step)
+    return fun
+
+
 def plant_step(
     state: ArrayLike, uhat: ArrayLike, dt: float, p: VehicleParams, n_substeps: int = 4
 ) -> FloatArray:
@@ -516,9 +551,13 @@ def plant_step(
     With Table II's ``m = 1800 kg`` the lateral dynamics are stiff (about 28 1/s at 20 m/s),
     hence several RK4 sub-steps inside one inner-loop period ``tau2 = 0.05 s``.
 
-    For a single state this runs :func:`rk4_step`'s scheme unrolled on Python floats over the
-    same equations as :func:`plant_rhs` (the plant's hot path); a batch of shape ``(6, N)``
-    goes through :func:`rk4_step` and :func:`plant_rhs`.
+    A single state (the plant's hot path) goes through compiled C when a C compiler is found:
+    :func:`rk4_step` over :func:`plant_rhs` evaluated on casadi ``SX`` symbols, compiled by
+    :func:`controllers.codegen.fast_function` once per ``(p, dt, n_substeps)`` and process
+    (the first call builds it; the shared library is cached on disk). Without a compiler it
+    runs :func:`rk4_step`'s scheme unrolled on Python floats over the same equations. A batch
+    of shape ``(6, N)`` goes through :func:`rk4_step` and :func:`plant_rhs` on numpy arrays.
+    All three evaluate the same equations and agree to rounding.
 
     Parameters
     ----------
@@ -536,12 +575,15 @@ def plant_step(
     Returns
     -------
     numpy.ndarray
-        The state after ``dt``, same shape as ``state``.
+        The state after ``dt``, same shape as ``state`` (a new array).
 
     Raises
     ------
     ParameterError
         If ``dt`` or ``n_substeps`` is invalid, or ``v_x <= 0`` (``"state.v_x"``).
+    ValueError
+        If ``state`` is not of shape ``(6,)`` or ``(6, N)``, or a single state's ``uhat`` does
+        not hold 2 numbers.
     """
     positive("dt", dt)
     positive_int("n_substeps", n_substeps)
@@ -553,9 +595,37 @@ def plant_step(
             raise ParameterError("state.v_x", "the single-track model needs v_x > 0")
         out: FloatArray = rk4_step(lambda z, w: plant_rhs(z, w, p), s, uhat, dt, n_substeps)
         return out
-    X, Y, psi, v_x, v_y, gamma = s.tolist()
+    v_x = s.item(3)
     if not v_x > 0:
         raise ParameterError("state.v_x", f"the single-track model needs v_x > 0, got {v_x!r}")
+    global _last_step
+    last_p, last_dt, last_n, fun = _last_step
+    if not (p is last_p and dt == last_dt and n_substeps == last_n):
+        fun = _plant_step_function(p, dt, n_substeps)
+        _last_step = (p, dt, n_substeps, fun)
+    if not fun.compiled:  # interpreted casadi is slower than the Python floats
+        return _plant_step_python(s, uhat, dt, p, n_substeps)
+    u = np.asarray(uhat, dtype=float)
+    if u.shape != (2,):
+        raise ValueError(f"expected uhat of shape (2,) for a single state, got {u.shape}")
+    # The output buffer is reused by the next call: copy it.
+    next_state: FloatArray = fun(s, u)[0][:, 0].copy()
+    return next_state
+
+
+def _plant_step_python(
+    state: ArrayLike, uhat: ArrayLike, dt: float, p: VehicleParams, n_substeps: int = 4
+) -> FloatArray:
+    """Advance a single plant state by ``dt`` on Python floats (no C compiler found).
+
+    :func:`rk4_step`'s scheme unrolled over the same equations as :func:`plant_rhs`: the
+    single-state path of :func:`plant_step` when its casadi function is not compiled (interpreted
+    casadi is slower than this), and the reference of the tests. Same parameters and result as
+    :func:`plant_step` for a state of shape ``(6,)``.
+
+    No validation: ``state`` holds 6 numbers with ``v_x > 0``, ``dt > 0``, ``n_substeps >= 1``.
+    """
+    X, Y, psi, v_x, v_y, gamma = np.asarray(state, dtype=float).tolist()
     F_x, delta_f = np.asarray(uhat, dtype=float).tolist()
     sin, cos, atan = math.sin, math.cos, math.atan
     pose, body = _pose, _body_rates

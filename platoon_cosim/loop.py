@@ -47,6 +47,10 @@ FloatArray = NDArray[np.float64]
 
 #: RK4 sub-steps of each truck's plant per SUMO step (stiff for the paper's 1800 kg).
 PLANT_SUBSTEPS = 4
+#: What the loop adds to SUMO's command line: SUMO's warnings about the pushed trucks (implied
+#: speeds, "emergency braking" of a plant that brakes harder than a vType's decel) say nothing
+#: SUMO could act on, so they are silenced.
+SUMO_ARGS = ("--no-warnings", "true")
 
 
 @dataclass
@@ -116,11 +120,9 @@ def run_loop(
     st = LoopState()
     controlled = set(scenario.controlled)
     wall0 = time.perf_counter()
-    # SUMO's warnings about the pushed trucks (implied speeds, "emergency braking" of a plant
-    # that brakes harder than a vType's decel) say nothing SUMO could act on: silenced.
     with SumoAdapter(
         scenario.sumocfg, gui=gui, seed=seed, end=stop, output_dir=out_dir,
-        extra_args=("--no-warnings", "true"),
+        extra_args=SUMO_ARGS,
     ) as sumo:  # fmt: skip
         if abs(sumo.step_length - scenario.step_length) > 1e-9:
             raise SimulationError(
@@ -245,13 +247,14 @@ def _control_step(
         + sum(st.lengths.values())
         + len(st.plants) * 2.0 * scenario.spacing.desired_distance(40.0)
     )
+    lane, hx, hy = scenario.lane, head.x, head.y
     others = {
         vid: _sumo_road_state(road, v, scenario)
         for vid, v in step.vehicles.items()
-        if vid not in states
+        if v.lane_index == lane  # the cheap test first: most vehicles fail it
+        and math.hypot(v.x - hx, v.y - hy) < reach
+        and vid not in states
         and vid not in st.plants
-        and v.lane_index == scenario.lane
-        and math.hypot(v.x - head.x, v.y - head.y) < reach
     }
     intruders = find_intruders(
         [ctrl.leader, *ctrl.state.members], states, others, lanes, scenario.lane

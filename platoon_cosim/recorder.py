@@ -45,7 +45,9 @@ class Recorder:
         self.rows: list[tuple[Any, ...]] = []
         self.events: list[fsm.Event] = []
         self.collisions: list[Any] = []
+        # per background vehicle: [sum of its speeds [m/s], number of steps seen]
         self.background: dict[str, list[float]] = {}
+        self._platoon = frozenset([*scenario.controlled, scenario.leader])
         self.sumo_s = 0.0
         self.control_s = 0.0
         self.wall_s = 0.0
@@ -71,9 +73,15 @@ class Recorder:
         """Record what SUMO reports at ``t`` (collisions, background traffic)."""
         self.sim_time = t
         self.collisions.extend(step.collisions)
+        platoon, background = self._platoon, self.background
         for vid, v in step.vehicles.items():
-            if vid not in self.scenario.controlled and vid != self.scenario.leader:
-                self.background.setdefault(vid, []).append(v.speed)
+            if vid not in platoon:
+                acc = background.get(vid)
+                if acc is None:
+                    background[vid] = [v.speed, 1.0]
+                else:
+                    acc[0] += v.speed
+                    acc[1] += 1.0
 
     def record(
         self,
@@ -163,7 +171,7 @@ class Recorder:
             return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
                     "max": float(np.max(x))}  # fmt: skip
 
-        bg_speeds = [np.mean(v) for v in self.background.values()]
+        bg_speeds = [total / n for total, n in self.background.values()]
         outer_t, inner_t = pct("outer_solve_s"), pct("inner_solve_s")
         phases: list[str] = []
         for ph in self.phases:

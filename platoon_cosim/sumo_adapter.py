@@ -78,7 +78,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType, TracebackType
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 from controllers.decision import Neighbour
 from platoon_cosim.errors import ScenarioError, SimulationError
@@ -194,12 +194,12 @@ def sumo_to_cog(
     return x_front - cog_to_front * math.cos(psi), y_front - cog_to_front * math.sin(psi), psi
 
 
-@dataclass(frozen=True, slots=True)
-class SumoVehicle:
+class SumoVehicle(NamedTuple):
     """One vehicle as SUMO reports it after a step (plain numbers, SUMO's conventions).
 
     Off the road (:attr:`on_road` False) ``lane_id`` is ``""``, ``lane_index`` is -1 and
-    ``lane_position``/``lateral_offset`` are NaN.
+    ``lane_position``/``lateral_offset`` are NaN. A named tuple, not a dataclass: one is built for
+    every vehicle in every step, and a tuple is built several times faster.
     """
 
     id: str
@@ -802,23 +802,19 @@ def _number(value: float) -> float:
 
 
 def _vehicle(vid: str, st: _Static, r: Mapping[int, Any]) -> SumoVehicle:
+    """A :class:`SumoVehicle` from one subscription result (the hot path of every step).
+
+    On a lane SUMO's values are all valid (libsumo and traci give Python floats and strs); off
+    the road the lane's values are SUMO's invalid marker, and the position may be too.
+    """
+    lane_id = r[_VAR_LANE_ID]
     x, y = r[_VAR_POSITION][:2]
-    lane_id = str(r[_VAR_LANE_ID])
-    on_road = lane_id != ""
-    return SumoVehicle(
-        id=vid,
-        type_id=st.type_id,
-        vclass=st.vclass,
-        x=_number(x),
-        y=_number(y),
-        angle=_number(r[_VAR_ANGLE]),
-        speed=_number(r[_VAR_SPEED]),
-        lateral_speed=_number(r[_VAR_SPEED_LAT]),
-        lane_id=lane_id,
-        lane_index=int(r[_VAR_LANE_INDEX]) if on_road else -1,
-        edge_id=str(r[_VAR_ROAD_ID]),
-        lane_position=_number(r[_VAR_LANEPOSITION]) if on_road else math.nan,
-        lateral_offset=_number(r[_VAR_LANEPOSITION_LAT]) if on_road else math.nan,
-        length=st.length,
-        width=st.width,
-    )
+    if lane_id:
+        return SumoVehicle(vid, st.type_id, st.vclass, x, y, r[_VAR_ANGLE], r[_VAR_SPEED],
+                           r[_VAR_SPEED_LAT], lane_id, r[_VAR_LANE_INDEX], r[_VAR_ROAD_ID],
+                           r[_VAR_LANEPOSITION], r[_VAR_LANEPOSITION_LAT], st.length,
+                           st.width)  # fmt: skip
+    return SumoVehicle(vid, st.type_id, st.vclass, _number(x), _number(y),
+                       _number(r[_VAR_ANGLE]), _number(r[_VAR_SPEED]), _number(r[_VAR_SPEED_LAT]),
+                       "", -1, str(r[_VAR_ROAD_ID]), math.nan, math.nan, st.length,
+                       st.width)  # fmt: skip

@@ -112,13 +112,13 @@ def test_prediction_is_the_plant_model(inner):
 def test_interpreted_fallback_without_a_compiler(inner, monkeypatch, caplog):
     veh = VehicleParams()
     compiled = make(veh, inner)
-    assert compiled._gn.compiled == (codegen.c_compiler() is not None)
+    assert compiled._lin.compiled == (codegen.c_compiler() is not None)
     monkeypatch.setattr(codegen, "c_compiler", lambda: None)
     monkeypatch.setattr(codegen, "_warned", False)
     with caplog.at_level(logging.WARNING, logger="controllers.codegen"):
         a = make(veh, inner)
         make(veh, inner)
-    assert not a._gn.compiled
+    assert not a._lin.compiled
     assert sum("no C compiler" in rec.message for rec in caplog.records) == 1  # logged once
     x0, zeta = np.array([18.0, 0.1, 0.02]), np.tile([20.0, 0.0, 0.0], (inner.h + 1, 1))
     np.testing.assert_allclose(a.solve(x0, zeta).u0, compiled.solve(x0, zeta).u0, rtol=1e-9)

@@ -14,9 +14,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 
+from controllers import codegen
+from controllers import vehicle as vehicle_module
 from controllers.errors import ParameterError
 from controllers.vehicle import (
     VehicleParams,
+    _plant_step_function,
+    _plant_step_python,
     casadi_discrete,
     casadi_dynamics,
     dynamics,
@@ -403,6 +407,90 @@ def test_plant_step_batch_matches_single_states() -> None:
         np.testing.assert_allclose(
             batch[:, j], plant_step(S[:, j], U[:, j], TAU2, LIGHT), rtol=1e-13
         )
+
+
+def _random_plant_states(
+    rng: np.random.Generator, p: VehicleParams, n: int
+) -> list[tuple[FloatArray, FloatArray]]:
+    """``n`` valid ``(state, uhat)`` pairs: any pose, speeds and inputs inside (7)-(8)."""
+    return [
+        (
+            np.concatenate(
+                [rng.uniform(-1000, 1000, 2), rng.uniform(-math.pi, math.pi, 1), _random_xhat(rng)]
+            ),
+            _random_uhat(rng, p),
+        )
+        for _ in range(n)
+    ]
+
+
+def _need_compiled(p: VehicleParams, dt: float, n_substeps: int) -> Any:
+    if codegen.c_compiler() is None:
+        pytest.skip("no C compiler: plant_step runs the Python-float path")
+    fun = _plant_step_function(p, dt, n_substeps)
+    assert fun.compiled  # a compiler was found: compiling must have worked
+    return fun
+
+
+@BOTH
+@pytest.mark.parametrize("n_substeps", [1, 4])
+@pytest.mark.parametrize("dt", [TAU2, 0.01])
+def test_compiled_plant_step_equals_the_python_floats(
+    p: VehicleParams, n_substeps: int, dt: float
+) -> None:
+    _need_compiled(p, dt, n_substeps)
+    rng = np.random.default_rng(5)
+    for s, u in _random_plant_states(rng, p, 200):
+        got = plant_step(s, u, dt, p, n_substeps)
+        expected = _plant_step_python(s, u, dt, p, n_substeps)
+        assert got.shape == (6,) and got.dtype == np.float64
+        np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-12)
+
+
+def test_compiled_plant_step_returns_a_new_array() -> None:
+    s = np.array([0.0, 0.0, 0.0, 20.0, 0.1, 0.02])
+    first = plant_step(s, [1000.0, 0.01], TAU2, LIGHT)
+    kept = first.copy()
+    second = plant_step(first, [-5000.0, -0.02], TAU2, LIGHT)
+    np.testing.assert_array_equal(first, kept)  # not overwritten by the next call
+    assert second is not first and not np.shares_memory(first, second)
+    np.testing.assert_array_equal(s, [0.0, 0.0, 0.0, 20.0, 0.1, 0.02])  # input untouched
+
+
+def test_plant_step_function_is_cached_per_params_dt_and_substeps() -> None:
+    fun = _plant_step_function(LIGHT, TAU2, 4)
+    # Same key, an equal (not identical) parameters object: the same function.
+    assert _plant_step_function(VehicleParams(), TAU2, 4) is fun
+    assert vehicle_module._PLANT_STEPS[(LIGHT, TAU2, 4)] is fun
+    plant_step([0.0, 0.0, 0.0, 20.0, 0.0, 0.0], [0.0, 0.0], TAU2, VehicleParams(), 4)
+    assert vehicle_module._PLANT_STEPS[(LIGHT, TAU2, 4)] is fun  # not rebuilt
+    # Any other key: another function.
+    assert _plant_step_function(HEAVY, TAU2, 4) is not fun
+    assert _plant_step_function(LIGHT, 0.01, 4) is not fun
+    assert _plant_step_function(LIGHT, TAU2, 1) is not fun
+
+
+def test_plant_step_single_state_checks_uhat() -> None:
+    s = [0.0, 0.0, 0.0, 20.0, 0.0, 0.0]
+    with pytest.raises(ValueError):
+        plant_step(s, [0.0, 0.0, 0.0], TAU2, LIGHT)
+    with pytest.raises(ValueError):
+        plant_step(s, [0.0], TAU2, LIGHT)
+
+
+def test_without_a_compiler_plant_step_runs_the_python_floats(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr(codegen, "c_compiler", lambda: None)
+    monkeypatch.setattr(codegen, "_warned", False)  # restored afterwards: logs once per session
+    monkeypatch.setattr(vehicle_module, "_PLANT_STEPS", {})
+    monkeypatch.setattr(vehicle_module, "_last_step", (None, None, None, None))
+    rng = np.random.default_rng(6)
+    for s, u in _random_plant_states(rng, HEAVY, 20):
+        np.testing.assert_array_equal(
+            plant_step(s, u, TAU2, HEAVY), _plant_step_python(s, u, TAU2, HEAVY, 4)
+        )
+    assert not vehicle_module._PLANT_STEPS[(HEAVY, TAU2, 4)].compiled  # interpreted casadi
 
 
 # ------------------------------------------------------------------------------------------
