@@ -14,6 +14,7 @@ heading relative to the road's tangent; lane ``j`` has its centreline at ``d = l
 
 from __future__ import annotations
 
+import bisect
 import itertools
 import math
 from collections.abc import Mapping, Sequence
@@ -302,6 +303,10 @@ class PlatoonController:
         return StepOutput(decision=decision, commands=commands, errors=errors)
 
 
+def _first(pair: tuple[float, str]) -> float:
+    return pair[0]
+
+
 def _gap(rear: RoadState, front: RoadState) -> float:
     """Bumper-to-bumper gap between two vehicles in road coordinates [m]."""
     return max(0.0, front.s - rear.s - 0.5 * (front.length + rear.length))
@@ -334,16 +339,18 @@ def find_intruders(
         behind the vehicle ahead of it in the chain.
     """
     found: dict[str, tuple[str, RoadState]] = {}
+    # the candidates in the platoon's lane, sorted by s once: each gap is then a bisection
+    in_lane = sorted(
+        (o.s, oid) for oid, o in others.items() if nearest_lane(o.d, lane_offsets) == platoon_lane
+    )
+    if not in_lane:
+        return found
     for ahead, member in itertools.pairwise(chain):
         if ahead not in states or member not in states:
             continue
         lo, hi = states[member].s, states[ahead].s
-        inside = [
-            (o.s, oid)
-            for oid, o in others.items()
-            if nearest_lane(o.d, lane_offsets) == platoon_lane and lo < o.s < hi
-        ]
-        if inside:
-            oid = min(inside)[1]
+        k = bisect.bisect_right(in_lane, lo, key=_first)  # the first with s > lo
+        if k < len(in_lane) and in_lane[k][0] < hi:
+            oid = in_lane[k][1]
             found[member] = (oid, others[oid])
     return found

@@ -7,8 +7,12 @@ with a time-varying leader speed under constant time headway, d0 = 10 m, T_h = 0
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from controllers import decision as fsm
 from controllers.coordinator import CoordinatorParams
@@ -186,3 +190,33 @@ def test_road_bounds_23_tighten_the_lateral_state_set(monkeypatch):
     assert m.x_min[1] == -2.0 and m.x_max[1] == pytest.approx(0.6)  # the right edge binds
     ctrl.step(0.05, states, lanes, 0)
     assert seen["m"].x_max[1] == 2.0  # without road bounds: Table III's
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    gaps=st.lists(st.floats(5.0, 60.0), min_size=1, max_size=8),
+    others=st.lists(
+        st.tuples(st.floats(-50.0, 450.0), st.sampled_from([-0.5, 0.0, 0.4, 1.9, 3.75, 7.5])),
+        max_size=30,
+    ),
+)
+def test_find_intruders_is_the_nearest_vehicle_in_each_gap(gaps, others):
+    """find_intruders (sorted once, bisected per gap) equals a scan of every gap."""
+    from controllers.coordinator import RoadState, find_intruders, nearest_lane
+
+    lanes = [0.0, 3.75, 7.5]
+    chain = [f"V{i}" for i in range(len(gaps) + 1)]
+    s = 400.0 - np.concatenate([[0.0], np.cumsum(gaps)])
+    states = {vid: RoadState(float(si), 0.0, 0.0, 20.0) for vid, si in zip(chain, s, strict=True)}
+    bg = {f"c{k}": RoadState(si, d, 0.0, 20.0) for k, (si, d) in enumerate(others)}
+    want = {}
+    for ahead, member in itertools.pairwise(chain):
+        lo, hi = states[member].s, states[ahead].s
+        inside = sorted(
+            (o.s, oid) for oid, o in bg.items() if nearest_lane(o.d, lanes) == 0 and lo < o.s < hi
+        )
+        if inside:
+            want[member] = inside[0][1]
+    got = find_intruders(chain, states, bg, lanes, 0)
+    assert {m: oid for m, (oid, _) in got.items()} == want
+    assert all(got[m][1] is bg[oid] for m, oid in want.items())
