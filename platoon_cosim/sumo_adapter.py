@@ -346,7 +346,8 @@ class SumoAdapter:
     ``__exit__``, also after an exception. The adapter adds ``--collision.action warn``,
     ``--no-step-log``, ``--duration-log.disable true``, and, unless the configuration or
     ``extra_args`` set them, ``--lateral-resolution 0.4`` (the sublane model) and
-    ``--collision.mingap-factor 0`` (module docstring).
+    ``--collision.mingap-factor 0`` (module docstring); with the GUI ``--start`` and, unless set,
+    ``--quit-on-end true``.
     """
 
     def __init__(
@@ -416,7 +417,9 @@ class SumoAdapter:
             cmd += ["--tripinfo-output", str(out / "tripinfo.xml")]
             cmd += ["--summary-output", str(out / "summary.xml")]
         if self.gui:
-            cmd += ["--start"]
+            # start at once, and close the window at the end: sumo-gui otherwise stays open
+            # after the last step and closing the connection waits for a person to close it
+            cmd += ["--start"] + ([] if "quit-on-end" in given else ["--quit-on-end", "true"])
         return cmd + list(self.extra_args)
 
     @property

@@ -192,3 +192,36 @@ sys.exit(main(["run", {str(ROOT / "cut_out_constant_speed")!r}, "--out", {str(ou
     assert v3[v3["t"] > 40.0]["e_x"].abs().max() < 0.5  # closed up to V1 at d0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["collisions_platoon"] == 0
+
+
+@pytest.mark.skipif(
+    shutil.which("xvfb-run") is None, reason="sumo-gui needs a display: install Xvfb (xvfb-run)"
+)
+def test_gui_runs_the_same_co_simulation(tmp_path):
+    """``--gui`` (sumo-gui through traci, on a virtual display) gives the headless run's results.
+
+    The window closes by itself at the end (``--quit-on-end``), so the run finishes and writes its
+    outputs without anybody at the screen.
+    """
+    scenario = ROOT / "cut_in_constant_speed"
+    cmd = [sys.executable, "-m", "platoon_cosim.cli", "run", str(scenario), "--end", "42",
+           "--seed", "1", "--quiet"]  # fmt: skip
+    gui = subprocess.run(
+        ["xvfb-run", "-a", *cmd, "--gui", "--out", str(tmp_path / "gui")],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert gui.returncode == 0, gui.stderr[-3000:]
+    assert "Traceback" not in gui.stderr
+    run_cli(scenario, tmp_path / "headless", 42.0)
+    timing = ["outer_solve_s", "inner_solve_s"]
+    a, b = (pd.read_parquet(tmp_path / k / "timeseries.parquet") for k in ("gui", "headless"))
+    assert len(a) > 0 and (a["phase"] == GG).any()  # the cut-in request at 40 s was taken up
+    pd.testing.assert_frame_equal(a.drop(columns=timing), b.drop(columns=timing))
+    events = [pd.read_csv(tmp_path / k / "events.csv") for k in ("gui", "headless")]
+    pd.testing.assert_frame_equal(*events)
+    summaries = [
+        json.loads((tmp_path / k / "summary.json").read_text()) for k in ("gui", "headless")
+    ]
+    for key in ("sim_time_s", "collisions_platoon", "collisions_total", "min_gap_m",
+                "background_vehicles", "increment_violations", "fallbacks"):  # fmt: skip
+        assert summaries[0][key] == summaries[1][key], key
