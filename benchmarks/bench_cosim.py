@@ -51,6 +51,13 @@ def run_one(scenario: Path, out: Path, end: float | None) -> dict[str, Any]:
     return json.loads((out / "summary.json").read_text())
 
 
+def truck_steps(out: Path) -> int:
+    """Controlled truck-steps of a run: the rows of its time series (one per truck and step)."""
+    import pandas as pd
+
+    return len(pd.read_parquet(out / "timeseries.parquet", columns=["t"]))
+
+
 def sumo_alone(scenario: Path, out: Path, end: float | None) -> float:
     """Wall time [s] of SUMO alone on ``scenario``, with the co-simulation's own command line."""
     from platoon_cosim.loop import SUMO_ARGS
@@ -91,6 +98,9 @@ def measure(end: float | None = None) -> dict[str, dict[str, float]]:
                 "share_rest": rest / wall,
                 "background_vehicles": s["background_vehicles"],
                 "collisions_platoon": s["collisions_platoon"],
+                "controllers_per_truck_step_ms": 1e3
+                * s["wall_time_controllers_s"]
+                / truck_steps(Path(tmp) / f"out_{tag}"),
                 "sumo_alone_real_time_factor": s["sim_time_s"] / alone,
                 "ratio_to_sumo_alone": s["real_time_factor"] / (s["sim_time_s"] / alone),
             }
@@ -108,12 +118,13 @@ def main() -> None:
         print(json.dumps(cases, indent=2))
         return
     print(f"{'case':12s} {'sim [s]':>8s} {'wall [s]':>9s} {'x real time':>12s} {'SUMO':>6s} "
-          f"{'ctrl':>6s} {'rest':>6s} {'background':>11s} {'SUMO alone':>11s} "
-          f"{'of SUMO alone':>14s}")  # fmt: skip
+          f"{'ctrl':>6s} {'rest':>6s} {'background':>11s} {'ctrl/truck-step':>16s} "
+          f"{'SUMO alone':>11s} {'of SUMO alone':>14s}")  # fmt: skip
     for name, c in cases.items():
         print(f"{name:12s} {c['sim_time_s']:8.1f} {c['wall_time_s']:9.1f} "
               f"{c['real_time_factor']:12.1f} {c['share_sumo']:6.0%} {c['share_controllers']:6.0%} "
               f"{c['share_rest']:6.0%} {c['background_vehicles']:11.0f} "
+              f"{c['controllers_per_truck_step_ms']:13.3f} ms "
               f"{c['sumo_alone_real_time_factor']:10.1f}x "
               f"{c['ratio_to_sumo_alone']:14.2f}")  # fmt: skip
     for name, target in TARGETS.items():

@@ -131,7 +131,7 @@ def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
 
     cc = c_compiler()
     if cc is None:
-        _warn_once("no C compiler found: the NMPC uses interpreted casadi functions (slower)")
+        _warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
         return InterpretedFunction(fun)
     folder = cache_folder()
     digest = hashlib.sha256(fun.serialize().encode()).hexdigest()[:20]

@@ -231,11 +231,15 @@ class PlatoonController:
             )
             self._last = fsm.assignments(self.state, bare)
         observed = []
+        # each truck's error state against its previous assignment (what the FSM observes),
+        # reused below when the decision keeps that assignment
+        before: dict[str, tuple[fsm.Assignment, FloatArray]] = {}
         for vid in self.trucks:
             me = all_states[vid]
             e = np.zeros(3)
             if vid in self._last and self._last[vid].predecessor in all_states:
                 e = self.error_state(vid, self._last[vid], all_states, lane_offsets)
+                before[vid] = (self._last[vid], e)
             observed.append(
                 fsm.VehicleObs(
                     id=vid, s=me.s, v=me.v_x, lane=lanes[vid], e_x=float(e[0]), e_y=float(e[1]),
@@ -272,7 +276,11 @@ class PlatoonController:
             if vid not in self.trucks or a.predecessor not in all_states:
                 continue
             me = all_states[vid]
-            x = self.error_state(vid, a, all_states, lane_offsets)
+            seen = before.get(vid)
+            if seen is not None and seen[0] == a:
+                x = seen[1]
+            else:
+                x = self.error_state(vid, a, all_states, lane_offsets)
             x_min, x_max = p.outer.state_bounds(min(a.centreline_set, p.outer.n_centrelines - 1))
             if road_bounds is not None:  # (23): the road's edges, for this centreline
                 lo, hi = road_bounds[a.lane]

@@ -72,6 +72,10 @@ class TruckCommand:
     outer: OuterResult | None  # the outer result if the outer loop ran at this step
 
 
+#: Signs of the outer input ``u = [v_x_pred - v_x^r, v_y^r, gamma_des - gamma^r]`` in (33).
+_REFERENCE_SIGNS = np.array([-1.0, 1.0, -1.0])
+
+
 class TruckController:
     """Outer loop every ``tau1``, inner loop every ``tau2`` (Algorithm 1) for one truck.
 
@@ -179,11 +183,12 @@ class TruckController:
     def reference(self, v_x_pred: float, gamma_des: float) -> FloatArray:
         """Reference (33) over the inner horizon from the current point of ``u*`` on."""
         assert self._u_fine is not None  # set by the first outer solve
-        n = self.inner.params.h + 1
-        idx = np.minimum(np.arange(self._offset, self._offset + n), len(self._u_fine) - 1)
-        u = self._u_fine[idx]
-        zeta = np.empty((n, 3))
-        zeta[:, 0] = v_x_pred - u[:, 0]
-        zeta[:, 1] = u[:, 1]
-        zeta[:, 2] = gamma_des - u[:, 2]
+        n, k, last = self.inner.params.h + 1, self._offset, len(self._u_fine) - 1
+        if k + n - 1 <= last:
+            u = self._u_fine[k : k + n]
+        else:  # beyond the outer horizon: its last input is held
+            u = self._u_fine[np.minimum(np.arange(k, k + n), last)]
+        zeta = u * _REFERENCE_SIGNS  # [v_x_pred - u_1, u_2, gamma_des - u_3]
+        zeta[:, 0] += v_x_pred
+        zeta[:, 2] += gamma_des
         return zeta

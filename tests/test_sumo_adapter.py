@@ -325,9 +325,9 @@ class _LaneChange:
     fixes: int = 0
 
 
-def _push_lane_change(sync: bool) -> _LaneChange:
+def _push_lane_change(sync: bool, extra_args: tuple[str, ...] = ()) -> _LaneChange:
     out = _LaneChange()
-    with adapter("lane_change.rou.xml", sync_shadow_lanes=sync) as sumo:
+    with adapter("lane_change.rou.xml", sync_shadow_lanes=sync, extra_args=extra_args) as sumo:
         truck = sumo.step().vehicles["T"]
         x, _, _ = sumo_to_cog(truck.x, truck.y, truck.angle, COG_TO_FRONT)
         sumo.take_over("T")
@@ -375,6 +375,21 @@ def test_without_the_correction_sumo_misses_the_first_half_of_a_pushed_lane_chan
     assert run.shadows[-1] == "highway_1"  # a phantom on the lane the truck left
     synced = _push_lane_change(sync=True)
     assert synced.f_max_speed < run.f_max_speed - 0.5  # F saw the truck coming and slowed earlier
+
+
+def test_the_continuous_lane_change_model_is_no_substitute_for_the_sublane_model() -> None:
+    """``--lanechange.duration`` without the sublane model (SUMO is much faster so) keeps the
+    pushed position, but files the truck on the lane it enters only once its front is there, and
+    keeps a phantom on the lane it left to the end: F in the target lane sees it late."""
+    run = _push_lane_change(
+        sync=True, extra_args=("--lateral-resolution", "-1", "--lanechange.duration", "3")
+    )  # (the pushed x, y are checked in every step)
+    assert run.fixes == 0  # the correction needs the sublane model
+    on_1 = [i for i, lane in enumerate(run.lanes) if lane == 1]
+    assert on_1 and all(run.shadows[i] == "" for i in on_1)  # invisible to lane 2 till then
+    assert run.lanes[-1] == 2 and run.shadows[-1] == "highway_1"  # the phantom
+    synced = _push_lane_change(sync=True)
+    assert synced.f_max_speed < run.f_max_speed - 0.5
 
 
 # ---------------------------------------------------------------- the curved road
