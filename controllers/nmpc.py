@@ -27,8 +27,9 @@ Two solvers behind one interface (:class:`Nmpc`, ``solver=``):
 * ``"gauss-newton"`` (default): single shooting, Gauss-Newton Hessian ``2 J^T J`` of the
   residuals, one dense QP (DAQP) per iteration over the input increments, warm-started from the
   shifted previous solution. ``max_iterations=1`` is the real-time iteration; more iterations
-  with a backtracking line search converge to full optimality. The residuals and their Jacobian
-  are one casadi function, compiled to C when a compiler is found (else interpreted, logged once).
+  with a backtracking line search converge to full optimality. Each iteration is two casadi
+  functions, the QP's data at the current inputs and the evaluation of the result, compiled to C
+  when a compiler is found (else interpreted, logged once), around one DAQP solve.
 * ``"ipopt"``: the reference, casadi's ``nlpsol`` with IPOPT, silent, warm-started.
 
 A solver failure or a non-finite result falls back to the shifted previous input sequence,

@@ -1,0 +1,27 @@
+"""``benchmarks/bench_cosim.py`` keeps working: its JSON on short runs (no timing assertions)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+SCRIPT = Path(__file__).resolve().parent.parent / "benchmarks" / "bench_cosim.py"
+
+
+def test_short_runs_report_every_figure() -> None:
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--json", "--end", "2"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    cases = json.loads(proc.stdout)
+    assert set(cases) == {"default", "10 trucks", "20 trucks"}
+    for name, c in cases.items():
+        assert c["sim_time_s"] > 1.5, name
+        shares = c["share_sumo"] + c["share_controllers"] + c["share_rest"]
+        assert abs(shares - 1.0) < 1e-9 and min(c["share_sumo"], c["share_controllers"]) > 0
+        assert c["controllers_per_truck_step_ms"] > 0 and c["sumo_alone_real_time_factor"] > 0
+        assert c["ratio_to_sumo_alone"] == c["real_time_factor"] / c["sumo_alone_real_time_factor"]
+        assert c["collisions_platoon"] == 0
