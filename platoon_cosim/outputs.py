@@ -25,6 +25,13 @@ def check_output_dir(out: Path, *, force: bool) -> None:
         raise ScenarioError(out, "", "exists and is not a folder")
 
 
+def _umask() -> int:
+    """The process's umask (Python can only read it by setting it)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 @contextlib.contextmanager
 def staged_output_dir(out: Path, *, force: bool = False) -> Iterator[Path]:
     """Yield a temporary folder that replaces ``out`` when the block completes.
@@ -49,6 +56,7 @@ def staged_output_dir(out: Path, *, force: bool = False) -> Iterator[Path]:
     try:
         parent.mkdir(parents=True, exist_ok=True)
         tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=parent))
+        os.chmod(tmp, 0o777 & ~_umask())  # a folder as mkdir makes it (mkdtemp's is private)
     except OSError as e:
         raise SimulationError(f"cannot create the output folder {out}: {e.strerror}") from e
     try:
@@ -69,6 +77,7 @@ def atomic_write_text(path: Path, text: str) -> None:
     """Write ``text`` to ``path`` through a temporary file and a rename."""
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
+        os.fchmod(fd, 0o666 & ~_umask())  # a file as open() makes it (mkstemp's is private)
         with os.fdopen(fd, "w") as f:
             f.write(text)
         os.replace(tmp, path)

@@ -10,8 +10,10 @@ every step.
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
+import stat
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -70,6 +72,12 @@ def test_outputs(run):
                 "collisions_total", "min_gap_m", "outer_solve_p99_s", "inner_solve_p99_s",
                 "fallbacks", "increment_violations"):  # fmt: skip
         assert summary[key] is not None, key
+    # permissions as mkdir and open() give them, not the private ones of a temporary folder
+    mask = os.umask(0)
+    os.umask(mask)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o777 & ~mask
+    for f in out.iterdir():
+        assert stat.S_IMODE(f.stat().st_mode) == 0o666 & ~mask, f.name
 
 
 def test_no_platoon_collision_and_bounds(run):
