@@ -130,6 +130,7 @@ def run_loop(
                 f"{scenario.step_length} s"
             )
         dt = sumo.step_length
+        rec.seed = sumo.seed_used
         while True:
             t_sumo0 = time.perf_counter()
             step = sumo.step()

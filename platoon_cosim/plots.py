@@ -135,9 +135,11 @@ def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
     axes[0].legend(loc="best", fontsize=8, ncol=4)
     axes[-1].set_xlabel("t [s]")
     handles = [plt.Rectangle((0, 0), 1, 1, color=c, ec="0.5") for p, c in PHASE_COLOURS.items()]
-    axes[0].figure.legend(handles, list(PHASE_COLOURS), loc="upper right", fontsize=8)
-    fig.suptitle(title)
-    fig.tight_layout()
+    # the title on the left, the phases on the right, both above the axes (never over a curve)
+    fig.legend(handles, list(PHASE_COLOURS), loc="upper right", fontsize=8, ncol=len(handles),
+               bbox_to_anchor=(0.99, 0.995))  # fmt: skip
+    fig.suptitle(title, x=0.02, ha="left")
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.965))
     paths.append(folder / "run.png")
     fig.savefig(paths[-1], dpi=100)
     plt.close(fig)

@@ -55,6 +55,7 @@ class Recorder:
         self.outer_u: dict[str, list[tuple[float, np.ndarray]]] = {}
         self.softened = 0
         self.phases: list[str] = []
+        self.seed: int | None = None  # the seed SUMO ran with (None: drawn by SUMO)
 
     # -- collecting ---------------------------------------------------------------------------
     def add_sumo_time(self, s: float) -> None:
@@ -141,7 +142,7 @@ class Recorder:
         ours = {*self.scenario.controlled, self.scenario.leader}
         return [c for c in self.collisions if c.collider in ours or c.victim in ours]
 
-    def summary(self, seed: int | None) -> dict[str, Any]:
+    def summary(self) -> dict[str, Any]:
         """The figures of ``summary.json``."""
         ts = self.timeseries()
         outer = self.scenario.controller.outer_loop
@@ -180,7 +181,7 @@ class Recorder:
         return {
             "scenario": self.scenario.name,
             "sumocfg": str(self.scenario.sumocfg),
-            "seed": seed,
+            "seed": self.seed,
             "sim_time_s": self.sim_time,
             "wall_time_s": self.wall_s,
             "real_time_factor": self.sim_time / self.wall_s if self.wall_s > 0 else None,
@@ -207,13 +208,13 @@ class Recorder:
             "background_mean_speed_mps": float(np.mean(bg_speeds)) if bg_speeds else None,
         }
 
-    def write(self, folder: Path, *, seed: int | None, csv: bool = False) -> dict[str, Any]:
+    def write(self, folder: Path, *, csv: bool = False) -> dict[str, Any]:
         """Write ``timeseries.parquet`` (and ``.csv``), ``events.csv``, ``summary.json``."""
         ts = self.timeseries()
         ts.to_parquet(folder / "timeseries.parquet", index=False)
         if csv:
             ts.to_csv(folder / "timeseries.csv", index=False)
         self.events_frame().to_csv(folder / "events.csv", index=False)
-        summary = self.summary(seed)
+        summary = self.summary()
         atomic_write_text(folder / "summary.json", json.dumps(summary, indent=2) + "\n")
         return summary

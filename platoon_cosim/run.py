@@ -53,6 +53,6 @@ def run_scenario(
         finally:
             if bar is not None:
                 bar.close()
-        summary = rec.write(tmp, seed=seed, csv=csv)
-        plots.run_figures(rec.timeseries(), tmp, f"{scenario.name} (seed {seed})")
+        summary = rec.write(tmp, csv=csv)
+        plots.run_figures(rec.timeseries(), tmp, f"{scenario.name} (seed {rec.seed})")
     return summary

@@ -395,6 +395,9 @@ class SumoAdapter:
         self._sublane = False
         #: Number of shadow-lane corrections made (see ``sync_shadow_lanes``).
         self.shadow_fixes = 0
+        #: The random seed SUMO runs with (``seed``, else the configuration's; None if SUMO
+        #: draws one, ``--random``), known once SUMO runs.
+        self.seed_used: int | None = None
 
     # ------------------------------------------------------------------ life cycle
     def command(self) -> list[str]:
@@ -469,6 +472,8 @@ class SumoAdapter:
             self.step_length = float(api.simulation.getDeltaT())
             self._end = float(api.simulation.getEndTime())  # -1: none
             self._sublane = float(api.simulation.getOption("lateral-resolution")) > 0.0
+            if str(api.simulation.getOption("random")).lower() not in ("true", "1"):
+                self.seed_used = int(float(api.simulation.getOption("seed")))
             api.simulation.subscribe(_SIMULATION_VARS)
             for vid in api.vehicle.getIDList():  # vehicles of a loaded state
                 self._subscribe(vid)

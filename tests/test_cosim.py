@@ -68,6 +68,7 @@ def test_outputs(run):
               "summary.xml", "run.png", "timing.png"):  # fmt: skip
         assert (out / f).stat().st_size > 0, f
     assert json.loads((out / "summary.json").read_text()) == summary
+    assert summary["seed"] == 1  # --seed 1 (tests/test_sumo_adapter.py: the .sumocfg's seed)
     for key in ("sim_time_s", "wall_time_s", "real_time_factor", "collisions_platoon",
                 "collisions_total", "min_gap_m", "outer_solve_p99_s", "inner_solve_p99_s",
                 "fallbacks", "increment_violations"):  # fmt: skip

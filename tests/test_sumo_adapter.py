@@ -561,3 +561,22 @@ def test_step_after_a_sumo_error_is_a_simulation_error() -> None:
             sumo.take_over("nobody")
         with pytest.raises(SimulationError, match="nobody"):
             sumo.push_pose("nobody", 0.0, 0.0, 0.0, 1.0, 1.0)
+
+
+def test_the_seed_sumo_runs_with_is_known(tmp_path: Path) -> None:
+    """``seed_used``: the caller's seed, else the configuration's, else None if SUMO draws one."""
+    with adapter("pose.rou.xml", seed=7) as sumo:
+        assert sumo.seed_used == 7
+    root = ET.parse(CFG).getroot()  # the same configuration with absolute paths and a seed
+    for el in root.iter():
+        if el.tag.endswith("-file") or el.tag.endswith("-files"):
+            el.set("value", str((CFG.parent / el.get("value", "")).resolve()))
+    ET.SubElement(ET.SubElement(root, "random_number"), "seed", value="31")
+    seeded = tmp_path / "seeded.sumocfg"
+    ET.ElementTree(root).write(seeded)
+    with SumoAdapter(seeded) as sumo:
+        assert sumo.seed_used == 31
+    with SumoAdapter(seeded, seed=5) as sumo:
+        assert sumo.seed_used == 5
+    with adapter("pose.rou.xml", extra_args=("--random", "true")) as sumo:
+        assert sumo.seed_used is None
