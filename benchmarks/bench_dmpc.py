@@ -7,35 +7,7 @@ table, ``--json`` for one JSON object, ``--quick`` for a smoke test with fewer s
 
 from __future__ import annotations
 
-import argparse
-import json
-from collections.abc import Sequence
-
-from platoon_cosim.bench import REPEATS, dmpc_benchmark, format_dmpc_table
-
-#: The names this script had before the code moved to ``platoon_cosim.bench``.
-run = dmpc_benchmark
-format_table = format_dmpc_table
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    """Command-line entry point: print the table, or one JSON object with ``--json``.
-
-    Parameters
-    ----------
-    argv
-        Arguments (default: ``sys.argv[1:]``).
-    """
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--quick", action="store_true", help="fewer steps (smoke test)")
-    parser.add_argument(
-        "--repeats", type=int, default=REPEATS, help="timed replays per backend (min kept)"
-    )
-    args = parser.parse_args(argv)
-    result = dmpc_benchmark(args.quick, repeats=args.repeats)
-    print(json.dumps(result, indent=2) if args.json else format_dmpc_table(result))
-
+from platoon_cosim.bench import dmpc_benchmark, format_dmpc_table, script_main
 
 if __name__ == "__main__":
-    main()
+    script_main(__doc__, dmpc_benchmark, format_dmpc_table)

@@ -7,31 +7,7 @@ table, ``--json`` for one JSON object, ``--quick`` for a smoke test with fewer s
 
 from __future__ import annotations
 
-import argparse
-import json
-from collections.abc import Sequence
-
-from platoon_cosim.bench import REPEATS, format_nmpc_table, nmpc_benchmark
-
-
-def main(argv: Sequence[str] | None = None) -> None:
-    """Command-line entry point: print the table, or one JSON object with ``--json``.
-
-    Parameters
-    ----------
-    argv
-        Arguments (default: ``sys.argv[1:]``).
-    """
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--json", action="store_true", help="print one JSON object")
-    parser.add_argument("--quick", action="store_true", help="fewer steps (smoke test)")
-    parser.add_argument(
-        "--repeats", type=int, default=REPEATS, help="timed replays per solver (min kept)"
-    )
-    args = parser.parse_args(argv)
-    result = nmpc_benchmark(args.quick, repeats=args.repeats)
-    print(json.dumps(result, indent=2) if args.json else format_nmpc_table(result))
-
+from platoon_cosim.bench import format_nmpc_table, nmpc_benchmark, script_main
 
 if __name__ == "__main__":
-    main()
+    script_main(__doc__, nmpc_benchmark, format_nmpc_table)

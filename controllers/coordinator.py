@@ -17,6 +17,7 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
+import operator
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
@@ -311,10 +312,6 @@ class PlatoonController:
         return StepOutput(decision=decision, commands=commands, errors=errors)
 
 
-def _first(pair: tuple[float, str]) -> float:
-    return pair[0]
-
-
 def _gap(rear: RoadState, front: RoadState) -> float:
     """Bumper-to-bumper gap between two vehicles in road coordinates [m]."""
     return max(0.0, front.s - rear.s - 0.5 * (front.length + rear.length))
@@ -357,7 +354,7 @@ def find_intruders(
         if ahead not in states or member not in states:
             continue
         lo, hi = states[member].s, states[ahead].s
-        k = bisect.bisect_right(in_lane, lo, key=_first)  # the first with s > lo
+        k = bisect.bisect_right(in_lane, lo, key=operator.itemgetter(0))  # the first with s > lo
         if k < len(in_lane) and in_lane[k][0] < hi:
             oid = in_lane[k][1]
             found[member] = (oid, others[oid])

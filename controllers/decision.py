@@ -412,29 +412,16 @@ def step(
     intruders = dict(obs.intruders)
     old = dict(st.intruder_of)
     new: dict[str, str] = {}
+    phase = st.phase.value
     for member in st.members:
         if member in intruders:
-            new[member] = intruders[member].id
-            if old.get(member) != intruders[member].id:
-                events.append(
-                    Event(
-                        obs.t,
-                        member,
-                        st.phase.value,
-                        st.phase.value,
-                        f"intruder {intruders[member].id} ahead: following it",
-                    )
-                )
+            new[member] = iid = intruders[member].id
+            if old.get(member) != iid:
+                why = f"intruder {iid} ahead: following it"
+                events.append(Event(obs.t, member, phase, phase, why))
         elif member in old:
-            events.append(
-                Event(
-                    obs.t,
-                    member,
-                    st.phase.value,
-                    st.phase.value,
-                    f"intruder {old[member]} left: following the platoon again",
-                )
-            )
+            why = f"intruder {old[member]} left: following the platoon again"
+            events.append(Event(obs.t, member, phase, phase, why))
     st = replace(st, intruder_of=tuple(sorted(new.items())))
     if not reason:
         reason = _describe(st)

@@ -56,9 +56,11 @@ NMPC gets ``zeta(t) = r((k + t) tau2)``, ``t = 0..h``, a perfect preview as from
 
 from __future__ import annotations
 
+import argparse
 import gc
+import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -1149,3 +1151,36 @@ def format_summary(doc: dict[str, Any]) -> str:
             f"{rt['tau2_s']} s: {verdict}",
         ]
     )
+
+
+def script_main(
+    doc: str | None,
+    benchmark: Callable[..., dict[str, Any]],
+    render: Callable[[dict[str, Any]], str],
+    argv: Sequence[str] | None = None,
+) -> None:
+    """The command line of ``benchmarks/bench_dmpc.py`` and ``benchmarks/bench_nmpc.py``.
+
+    Prints ``render(result)``, or one JSON object with ``--json``; ``--quick`` runs fewer steps,
+    ``--repeats`` sets the timed replays per solver (the minimum is kept).
+
+    Parameters
+    ----------
+    doc
+        The script's docstring (its first line describes it in ``--help``).
+    benchmark
+        :func:`dmpc_benchmark` or :func:`nmpc_benchmark`.
+    render
+        The matching table formatter.
+    argv
+        Arguments (default: ``sys.argv[1:]``).
+    """
+    parser = argparse.ArgumentParser(description=doc.splitlines()[0] if doc else None)
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--quick", action="store_true", help="fewer steps (smoke test)")
+    parser.add_argument(
+        "--repeats", type=int, default=REPEATS, help="timed replays per solver (min kept)"
+    )
+    args = parser.parse_args(argv)
+    result = benchmark(args.quick, repeats=args.repeats)
+    print(json.dumps(result, indent=2) if args.json else render(result))

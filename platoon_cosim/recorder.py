@@ -139,7 +139,7 @@ class Recorder:
 
     def platoon_collisions(self) -> list[Any]:
         """Collisions that involve a platoon vehicle."""
-        ours = {*self.scenario.controlled, self.scenario.leader}
+        ours = self._platoon
         return [c for c in self.collisions if c.collider in ours or c.victim in ours]
 
     def summary(self) -> dict[str, Any]:
