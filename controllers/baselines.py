@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controllers import _checks
-from controllers.dmpc import Dmpc, OuterResult, OuterStatus
+from controllers.dmpc import N_SLACKS, Dmpc, OuterResult, OuterStatus
 from controllers.kinematics import A_matrix, B_matrix, OuterLoopParams
 from controllers.qp import DEFAULT_BACKEND
 from controllers.terminal import terminal_ingredients
@@ -101,7 +101,7 @@ class PidController:
             status=OuterStatus.OPTIMAL,
             solve_time_s=time.perf_counter() - t0,
             iterations=0,
-            slack=np.zeros(4),
+            slack=np.zeros(N_SLACKS),
             cost=float(x @ (Q * x) + u @ (R * u)),
         )
 

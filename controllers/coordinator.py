@@ -26,13 +26,14 @@ from numpy.typing import NDArray
 
 from controllers import decision as fsm
 from controllers.dmpc import Dmpc
+from controllers.envelope import EnvelopeParams, outer_params
 from controllers.hierarchical import TruckCommand, TruckController, TruckMeasurement
 from controllers.kinematics import OuterLoopParams, Spacing
 from controllers.nmpc import InnerLoopParams, Nmpc
 from controllers.qp import DEFAULT_BACKEND
 from controllers.terminal import gamma_h, terminal_ingredients
 from controllers.topology import TopologyParams, neighbour_trajectories, neighbours
-from controllers.vehicle import VehicleParams
+from controllers.vehicle import VehicleParams, steady_sideslip
 
 FloatArray = NDArray[np.float64]
 
@@ -62,9 +63,20 @@ class CoordinatorParams:
     safety: fsm.SafetyParams = field(default_factory=fsm.SafetyParams)
     topology: TopologyParams = field(default_factory=TopologyParams)
     backend: str = DEFAULT_BACKEND
+    # the physical envelope (controllers.envelope); None = the paper's sets alone
+    envelope: EnvelopeParams | None = None
 
     def __post_init__(self) -> None:
         self.topology.check(self.outer.Q)  # Remark 6: Q_i >= sum of F_i
+        if self.envelope is not None:
+            self.envelope.check_vehicle(self.vehicle)
+
+    @property
+    def outer_sets(self) -> OuterLoopParams:
+        """The outer loop's parameters with the envelope's sets (26), (27), if any."""
+        if self.envelope is None:
+            return self.outer
+        return outer_params(self.outer, self.envelope, self.vehicle.v_x_max)
 
 
 @dataclass(frozen=True)
@@ -110,13 +122,17 @@ class PlatoonController:
         self.params = params
         self.leader = leader
         self.state = fsm.initial_state(tuple(members), tuple(candidates))
-        veh, outer, inner = params.vehicle, params.outer, params.inner
-        self._terminal = terminal_ingredients(outer, (veh.v_x_min, veh.v_x_max))
+        veh, inner = params.vehicle, params.inner
+        self._outer = params.outer_sets
+        self._terminal = terminal_ingredients(self._outer, (veh.v_x_min, veh.v_x_max))
         self._gamma_h = gamma_h(inner, veh)
         self.trucks: dict[str, TruckController] = {}
         for vid in [*members, *(c for c, _ in candidates)]:
             self.add_truck(vid)
         self._last: dict[str, fsm.Assignment] = {}
+        # e_x^max raised by the gap a truck closes after its predecessor changed (ratchets down)
+        self._closing: dict[str, float] = {}
+        self._episodes: dict[tuple[str, str], float] = {}  # (truck, limit) -> last seen [s]
 
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
@@ -124,15 +140,18 @@ class PlatoonController:
         top = p.topology
         self.trucks[vid] = TruckController(
             Dmpc(
-                p.outer,
+                self._outer,
                 self._terminal,
                 backend=p.backend,
                 neighbour_weight=top.F if top.n_neighbours else None,
                 n_neighbours=top.n_neighbours,
+                jerk_step=None if p.envelope is None else p.envelope.jerk_max * p.outer.tau1**2,
             ),
             Nmpc(p.vehicle, p.inner, self._gamma_h),
             p.outer.tau1,
             p.inner.tau2,
+            envelope=p.envelope,
+            outer_limits=p.outer,
         )
 
     def remove_truck(self, vid: str) -> None:
@@ -175,9 +194,28 @@ class PlatoonController:
             [
                 pred.s - me.s - d_des,  # (14), centres of gravity
                 lane_offsets[a.lane] - me.d,  # e_y = centreline - vehicle (DESIGN.md §6)
-                _wrap(0.0 - me.psi),  # psi relative to the road: psi_des = 0
+                # psi relative to the road: psi_des = 0, or the heading of the steady turn
+                _wrap(self._steady_heading(me) - me.psi),
             ]
         )
+
+    def _steady_sideslip(self, me: RoadState) -> float:
+        """``v_y`` of the steady turn at ``me``'s curvature (with the envelope), else 0 [m/s]."""
+        if self.params.envelope is None or me.curvature == 0.0:
+            return 0.0
+        return steady_sideslip(self.params.vehicle, me.v_x, me.curvature)
+
+    def _steady_heading(self, me: RoadState) -> float:
+        """Heading relative to the road of the steady turn [rad]: ``-v_y / v_x``.
+
+        In a steady turn the body slips sideways (``v_y``, :func:`steady_sideslip`) and points
+        into the turn so that the centre of gravity follows the road: with
+        ``d_dot = v_x psi + v_y = 0``. Taking e_psi (12b) and u2 (16) relative to that turn keeps
+        (15b) exact on a curve, and removes the lateral bias of a truck whose sideslip the
+        kinematic model (17) does not know.
+        """
+        v_y = self._steady_sideslip(me)
+        return -v_y / me.v_x if v_y and me.v_x > 1.0 else 0.0
 
     def step(
         self,
@@ -265,6 +303,7 @@ class PlatoonController:
             self.state, obs, p.safety, e_x_s=p.outer.e_x_s, e_y_s=p.outer.e_y_s
         )
         commands, errors = {}, {}
+        extra_events: list[fsm.Event] = []
         # (38): the neighbours' assumed trajectories, all from the previous outer instant
         top, h = p.topology, p.outer.h
         assumed = (
@@ -290,6 +329,12 @@ class PlatoonController:
             if a.positions_apart > 1:  # gap-generation: e_x starts a gap short (step 4)
                 x_min = x_min.copy()
                 x_min[0] -= p.spacing.desired_distance(me.v_x, a.positions_apart - 1)
+            # a gap to close (a cut-out truck or an intruder gone): e_x starts a gap long, and
+            # the upper bound follows as the lower one does in gap-generation, shrinking with it
+            allowance = self._closing_allowance(vid, a, float(x[0]))
+            if allowance > 0:
+                x_max = x_max.copy()
+                x_max[0] += allowance
             errors[vid] = x
             # neighbours only while the platoon is steady: during a manoeuvre the members'
             # error states refer to different predecessors and centrelines
@@ -297,7 +342,11 @@ class PlatoonController:
             if top.n_neighbours and steady and a.member:
                 ids = neighbours(top.topology, self.state.members, self.leader, vid, a.predecessor)
                 nbrs = neighbour_trajectories(ids, assumed, self.leader, h)
-            commands[vid] = self.trucks[vid].step(
+            emergency = None
+            if p.envelope is not None:
+                emergency = self._collision_avoidance(vid, all_states, extra_events, t,
+                                                      decision.phase.value)  # fmt: skip
+            commands[vid] = cmd = self.trucks[vid].step(
                 TruckMeasurement(
                     x=(float(x[0]), float(x[1]), float(x[2])),
                     xhat=(me.v_x, me.v_y, me.gamma),
@@ -306,10 +355,96 @@ class PlatoonController:
                     x_min=(float(x_min[0]), float(x_min[1]), float(x_min[2])),
                     x_max=(float(x_max[0]), float(x_max[1]), float(x_max[2])),
                     neighbours=nbrs,
+                    emergency_deceleration=emergency,
+                    gap_manoeuvre=a.positions_apart > 1 or allowance > 0,
+                    v_y_steady=self._steady_sideslip(me),
                 )
             )
+            for name in cmd.limits:
+                self._episode(vid, name, t, me.v_x, decision.phase.value, extra_events)
         self._last = dict(decision.assignments)
+        if extra_events:
+            decision = replace(decision, events=(*decision.events, *extra_events))
         return StepOutput(decision=decision, commands=commands, errors=errors)
+
+    def _closing_allowance(self, vid: str, a: fsm.Assignment, e_x: float) -> float:
+        """How far above e_x^max truck ``vid`` may start after its predecessor changed [m].
+
+        Set when a new assignment starts above e_x^max (the gap of a truck that left), then only
+        shrinks with the error, so the bound tightens as the gap closes (1 m above the error).
+        """
+        e_max = self._outer.e_x_max
+        need = max(0.0, e_x + 1.0 - e_max)
+        last = self._last.get(vid)
+        if last is None or last.predecessor != a.predecessor:
+            self._closing[vid] = need
+        else:
+            self._closing[vid] = min(self._closing.get(vid, 0.0), need)
+        return self._closing[vid]
+
+    def _collision_avoidance(
+        self,
+        vid: str,
+        states: Mapping[str, RoadState],
+        events: list[fsm.Event],
+        t: float,
+        phase: str,
+    ) -> float | None:
+        """Deceleration [m/s^2] truck ``vid`` needs not to hit the vehicle ahead of it, or None.
+
+        The nearest vehicle ahead whose body overlaps the truck's laterally (any platoon vehicle
+        or intruder): at the closing speed ``dv`` and gap ``g``, stopping the closing within
+        ``g - g_0`` needs ``dv^2 / (2 (g - g_0))``, ``g_0`` = :data:`STANDSTILL_GAP`. Above the
+        envelope's ``d_max`` this is collision-avoidance braking, reported as an event at the
+        start of each episode.
+        """
+        me = states[vid]
+        ahead: RoadState | None = None
+        ahead_id = ""
+        for oid, o in states.items():
+            if oid == vid or o.s <= me.s or abs(o.d - me.d) > _OVERLAP:
+                continue
+            if ahead is None or o.s < ahead.s:
+                ahead, ahead_id = o, oid
+        if ahead is None:
+            return None
+        gap = ahead.s - me.s - 0.5 * (ahead.length + me.length)
+        closing = me.v_x - ahead.v_x
+        if closing <= 0:
+            return None
+        need = closing**2 / (2.0 * max(gap - STANDSTILL_GAP, 0.1))
+        env = self.params.envelope
+        assert env is not None
+        if need <= env.d_max:
+            return None
+        key = (vid, "emergency")
+        if t - self._episodes.get(key, -math.inf) > _EPISODE_GAP_S:
+            events.append(fsm.Event(t, vid, phase, phase, (
+                f"emergency braking: {vid} needs {need:.1f} m/s^2 (above {env.d_max:g}) behind "
+                f"{ahead_id}: gap {gap:.1f} m, closing at {closing:.1f} m/s")))  # fmt: skip
+        self._episodes[key] = t
+        return need
+
+    def _episode(
+        self, vid: str, name: str, t: float, v_x: float, phase: str, events: list[fsm.Event]
+    ) -> None:
+        """An event at the start of each episode of a binding limit (not at every step)."""
+        key = (vid, name)
+        if t - self._episodes.get(key, -math.inf) > _EPISODE_GAP_S:
+            what = {
+                "top-speed": f"held at its top speed {self.params.vehicle.v_x_max:g} m/s",
+                "drive-power": f"acceleration limited by the engine's power at {v_x:.1f} m/s",
+            }.get(name, name)
+            events.append(fsm.Event(t, vid, phase, phase, f"limit: {vid} {what}"))
+        self._episodes[key] = t
+
+
+#: Bumper-to-bumper gap collision avoidance keeps at standstill [m].
+STANDSTILL_GAP = 2.0
+#: Lateral offset below which two vehicles' bodies overlap [m] (a truck's width).
+_OVERLAP = 2.5
+#: A limit seen again within this time continues its episode (one event per episode) [s].
+_EPISODE_GAP_S = 2.0
 
 
 def _gap(rear: RoadState, front: RoadState) -> float:

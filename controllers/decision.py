@@ -30,15 +30,27 @@ Beyond the paper:
   predecessor until it leaves, with an event on each switch.
 * **One manoeuvre at a time** (Remark 2): requests queue; a request naming a non-member, or one
   that conflicts with the manoeuvre in progress or a queued one, is rejected with a reason.
+* **Supervisor: manoeuvres that cannot finish.** A manoeuvre not completed more than
+  ``SafetyParams.manoeuvre_timeout`` after it left vehicle-following, or whose lane-changing
+  phase has lasted more than ``SafetyParams.lane_change_timeout`` (UN R79: an automatic lane
+  change of a heavy vehicle within 10 s), is aborted: back to vehicle-following with the
+  assignments from before the request (a cut-in candidate follows its old slot in its own lane, a
+  cut-out member returns to the platoon's lane), with an event whose reason starts with
+  ``"abort: "`` and gives what the FSM was still waiting for, with figures. A lane changer that
+  has already crossed into its target lane (its observed lane is the target) is not sent back:
+  the manoeuvre is completed instead, with a reason starting with ``"timeout: "``. The next
+  queued request starts at the next instant, as after a completion.
 
 The state bounds: ``centreline_set`` of a member is the index d of (23)-(24) into the per-centreline
 e_y bounds of Table III ({±2, ±4, ±6} m): 0 while on its lane's centreline, 1 while changing by
-one lane (its e_y starts at a lane width from the target), 2 for two lanes.
+one lane (its e_y starts at a lane width from the target), 2 for two lanes; a truck an abort
+sends back keeps the index of the lanes it is away from its lane until it is observed there.
 """
 
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass, replace
 
 from controllers import _checks
@@ -121,7 +133,7 @@ class Observation:
 
 @dataclass(frozen=True, slots=True)
 class SafetyParams:
-    """Gating of lane changes in traffic (beyond the paper)."""
+    """Gating of lane changes in traffic and the supervisor's timeouts (beyond the paper)."""
 
     deceleration: float = 6.0  # emergency braking deceleration assumed for both vehicles [m/s^2]
     time_gap: float = 0.8  # reaction time gap kept on top of the braking distances [s]
@@ -129,12 +141,18 @@ class SafetyParams:
     # a cut-out vehicle has left the platoon's lane once it is within this distance of its
     # target centreline (|e_y|): only then does the member behind it close up [m]
     leave_tolerance: float = 0.5
+    # a manoeuvre not completed this long after it left vehicle-following is aborted [s]
+    manoeuvre_timeout: float = 60.0
+    # a lane-changing phase lasting longer than this is aborted (UN R79: < 10 s) [s]
+    lane_change_timeout: float = 10.0
 
     def __post_init__(self) -> None:
         _checks.positive("deceleration", self.deceleration)
         _checks.nonnegative("time_gap", self.time_gap)
         _checks.nonnegative("margin", self.margin)
         _checks.positive("leave_tolerance", self.leave_tolerance)
+        _checks.positive("manoeuvre_timeout", self.manoeuvre_timeout)
+        _checks.positive("lane_change_timeout", self.lane_change_timeout)
 
     def safe_distance(self, v_rear: float, v_front: float) -> float:
         """Gap [m] the rear vehicle needs behind the front one: braking distances, time gap, margin.
@@ -195,6 +213,15 @@ class FsmState:
     # cut-in candidates track their slot, a truck that cut out keeps following its old predecessor
     outsiders: tuple[tuple[str, str, int | None], ...] = ()
     intruder_of: tuple[tuple[str, str], ...] = ()  # member -> intruder id it currently follows
+    # the supervisor's memory of the active manoeuvre: when it left vehicle-following and when its
+    # lane-changing phase began [s]; the lane changer's lane then (the lane an abort returns it
+    # to); a cut-in candidate's predecessor before the request (restored on an abort)
+    started: float | None = None
+    lc_started: float | None = None
+    origin: int | None = None
+    slot: str | None = None
+    # trucks an abort sends back to a lane they are not (observed) in yet: (id, lane)
+    returning: tuple[tuple[str, int], ...] = ()
 
 
 def initial_state(
@@ -241,7 +268,7 @@ def step(
     obs
         The instant's observation (errors relative to the previous decision's assignments).
     params
-        Lane-change gating parameters.
+        Lane-change gating parameters and the supervisor's timeouts.
     e_x_s, e_y_s
         Tolerances of the switching set (20) [m].
 
@@ -249,6 +276,19 @@ def step(
     -------
     tuple
         The new state and the decision.
+
+    Notes
+    -----
+    At most one phase switch per instant. The supervisor: in gap-generation an expired manoeuvre
+    (``SafetyParams.manoeuvre_timeout`` exceeded) is aborted instead of switching to
+    lane-changing; in lane-changing the regular transitions come first, and a manoeuvre still
+    active after them that exceeds either timeout is aborted, or completed if its lane changer is
+    already in its target lane. The abort's event and the decision's reason read
+    ``"abort: <manoeuvre> not done after <t> s (<timeout parameter> <limit> s) in <phase>:
+    <what was unmet, with figures>"``; a completion's ``"timeout: ...; <V_c> already in its
+    target lane <lane>: completed, not aborted; <what was unmet>"``. ``<t>`` is the time since
+    the manoeuvre started (``manoeuvre_timeout``) or since lane-changing began
+    (``lane_change_timeout``).
     """
     params = params or SafetyParams()
     events: list[Event] = []
@@ -269,7 +309,18 @@ def step(
     reason = ""
     if st.phase is Phase.VEHICLE_FOLLOWING and st.active is None and st.queue:
         req, rest = st.queue[0], st.queue[1:]
-        st = replace(st, active=req, queue=rest, left=False)
+        veh = obs.vehicle(req.vehicle)
+        st = replace(
+            st,
+            active=req,
+            queue=rest,
+            left=False,
+            started=obs.t,
+            lc_started=None,
+            origin=(veh.lane if veh else None) if req.kind is Kind.CUT_IN else obs.platoon_lane,
+            slot=next((o[1] for o in st.outsiders if o[0] == req.vehicle), None),
+            returning=tuple(r for r in st.returning if r[0] != req.vehicle),
+        )
         if req.kind is Kind.CUT_IN:
             # the candidate tracks the slot it was asked for (behind req.behind)
             st = replace(
@@ -310,36 +361,42 @@ def step(
                 reason = why
     elif st.phase is Phase.GAP_GENERATION and st.active is not None:
         req = st.active
+        # what the switch to lane-changing waits for: the decision's reason, and with figures
+        hold = detail = ""
+        safe, why = _target_safe(obs, req.vehicle, params)
         if req.kind is Kind.CUT_IN:
             behind_c = _member_after(st.members, req.behind)
             waiting = [v for v in (req.vehicle, behind_c) if v is not None and not in_c(v)]
-            safe, why = _target_safe(obs, req.vehicle, params)
             in_gap = dict(obs.intruders).get(behind_c or "")
             followed = dict(st.intruder_of).get(behind_c or "")
             if in_gap is not None or followed is not None:
                 # the gap holds a foreign vehicle (or just did: behind_c's errors are stale)
-                reason = f"intruder {in_gap.id if in_gap else followed} in the gap"
+                hold = detail = f"intruder {in_gap.id if in_gap else followed} in the gap"
+                if in_gap is not None:
+                    detail += f" ({in_gap.gap:.1f} m ahead of {behind_c})"
             elif waiting:
-                reason = f"waiting for (20): {', '.join(waiting)}"
+                hold = f"waiting for (20): {', '.join(waiting)}"
+                detail = _outside_20(obs, waiting, e_x_s, e_y_s)
             elif not safe:
-                reason = why
-            else:
-                st, events = _switch(
-                    st,
-                    Phase.LANE_CHANGING,
-                    obs.t,
-                    req.vehicle,
-                    "gap generated, (20) holds, target lane safe",
-                    events,
-                )
+                hold = detail = why
+        elif not safe:
+            hold = detail = why
+        expired = _expired(st, obs.t, params)
+        if expired:
+            st, events, reason = _abort(st, obs, expired, detail, events)
+        elif hold:
+            reason = hold
         else:
-            safe, why = _target_safe(obs, req.vehicle, params)
-            if safe:
-                st, events = _switch(
-                    st, Phase.LANE_CHANGING, obs.t, req.vehicle, "target lane safe", events
-                )
-            else:
-                reason = why
+            st, events = _switch(
+                st,
+                Phase.LANE_CHANGING,
+                obs.t,
+                req.vehicle,
+                "gap generated, (20) holds, target lane safe"
+                if req.kind is Kind.CUT_IN
+                else "target lane safe",
+                events,
+            )
     elif st.phase is Phase.LANE_CHANGING and st.active is not None:
         req = st.active
         veh = obs.vehicle(req.vehicle)
@@ -358,7 +415,7 @@ def step(
                         f"{req.vehicle} in the platoon's lane, (20) holds",
                         events,
                     )
-                    st = replace(st, active=None)
+                    st = _done(st)
                 else:
                     reason = f"waiting for (20): {nxt}"
             else:
@@ -403,11 +460,36 @@ def step(
                         f"{req.vehicle} in its target lane, (20) holds",
                         events,
                     )
-                    st = replace(st, active=None, left=False)
+                    st = _done(st)
                 else:
                     reason = "waiting for (20)"
             else:
                 reason = f"{req.vehicle} changing lanes"
+        expired = _expired(st, obs.t, params) if st.active is not None else None
+        if expired:
+            lane_to = req.target_lane if req.kind is Kind.CUT_OUT else None
+            lane_to = obs.platoon_lane if lane_to is None else lane_to
+            # crossed: in the target lane (a merged cut-in, a cut-out that has left, or observed)
+            merged = req.vehicle in st.members if req.kind is Kind.CUT_IN else st.left
+            crossed = merged or (veh is not None and veh.lane == lane_to)
+            if crossed:
+                st, events, reason = _complete(st, obs, expired, e_x_s, e_y_s, params, events)
+            else:
+                detail = _lane_detail(obs, req.vehicle, lane_to)
+                st, events, reason = _abort(st, obs, expired, detail, events)
+    # trucks sent back by an abort: forgotten once in their lane (or gone, or manoeuvring again)
+    known = {*st.members, *(o[0] for o in st.outsiders)}
+    st = replace(
+        st,
+        returning=tuple(
+            (vid, home)
+            for vid, home in st.returning
+            if vid in known
+            and not (st.active is not None and st.active.vehicle == vid)
+            and (v := obs.vehicle(vid)) is not None
+            and v.lane != home
+        ),
+    )
     # intruders: switch predecessors, with events
     intruders = dict(obs.intruders)
     old = dict(st.intruder_of)
@@ -459,6 +541,10 @@ def assignments(st: FsmState, obs: Observation) -> dict[str, Assignment]:
             out[req.vehicle] = replace(
                 out[req.vehicle], lane=req.target_lane, centreline_set=abs(req.target_lane - lane)
             )
+    for vid, home in st.returning:  # back to the lane of before an aborted manoeuvre
+        v = obs.vehicle(vid)
+        if vid in out and v is not None:
+            out[vid] = replace(out[vid], lane=home, centreline_set=abs(v.lane - home))
     for member, intruder in st.intruder_of:
         if member in out:
             out[member] = replace(out[member], predecessor=intruder, positions_apart=1)
@@ -470,7 +556,162 @@ def _switch(
     st: FsmState, to: Phase, t: float, vehicle: str, reason: str, events: list[Event]
 ) -> tuple[FsmState, list[Event]]:
     events = [*events, Event(t, vehicle, st.phase.value, to.value, reason)]
-    return replace(st, phase=to), events
+    lc_started = t if to is Phase.LANE_CHANGING else st.lc_started
+    return replace(st, phase=to, lc_started=lc_started), events
+
+
+def _done(st: FsmState) -> FsmState:
+    """``st`` with no manoeuvre in progress (after a completion or an abort)."""
+    return replace(
+        st, active=None, left=False, started=None, lc_started=None, origin=None, slot=None
+    )
+
+
+#: Tolerance of the supervisor's time comparisons [s].
+_T_TOL = 1e-9
+
+
+def _expired(st: FsmState, t: float, params: SafetyParams) -> tuple[str, float, float] | None:
+    """The supervisor's timeout the active manoeuvre has exceeded at ``t``, if any.
+
+    Returns ``(parameter name, elapsed [s], limit [s])``: the lane-changing phase's duration
+    against ``lane_change_timeout``, else the time since the manoeuvre left vehicle-following
+    against ``manoeuvre_timeout``; ``None`` while both are within their limits (to
+    :data:`_T_TOL`, so that a time summed from steps does not expire a limit it only meets).
+    """
+    if st.phase is Phase.LANE_CHANGING and st.lc_started is not None:
+        elapsed = t - st.lc_started
+        if elapsed > params.lane_change_timeout + _T_TOL:
+            return "lane_change_timeout", elapsed, params.lane_change_timeout
+    if st.started is not None:
+        elapsed = t - st.started
+        if elapsed > params.manoeuvre_timeout + _T_TOL:
+            return "manoeuvre_timeout", elapsed, params.manoeuvre_timeout
+    return None
+
+
+def _manoeuvre(req: Request) -> str:
+    if req.kind is Kind.CUT_IN:
+        return f"cut-in of {req.vehicle} behind {req.behind}"
+    return f"cut-out of {req.vehicle} to lane {req.target_lane}"
+
+
+def _overdue(st: FsmState, expired: tuple[str, float, float]) -> str:
+    """``'<manoeuvre> not done after <elapsed> s (<parameter> <limit> s) in <phase>'``."""
+    assert st.active is not None
+    name, elapsed, limit = expired
+    return (
+        f"{_manoeuvre(st.active)} not done after {elapsed:.2f} s ({name} {limit} s) "
+        f"in {st.phase.value}"
+    )
+
+
+def _abort(
+    st: FsmState,
+    obs: Observation,
+    expired: tuple[str, float, float],
+    detail: str,
+    events: list[Event],
+) -> tuple[FsmState, list[Event], str]:
+    """Abort the active manoeuvre: vehicle-following with the assignments of before it.
+
+    Only called before the lane changer has crossed, so the members are those of the start. A
+    cut-in candidate follows its old slot again; the lane changer goes back to the lane it
+    started from (``origin``; for a cut-out the platoon's lane, where every member is kept).
+    """
+    req = st.active
+    assert req is not None
+    why = f"abort: {_overdue(st, expired)}: {detail or 'ready only at the deadline'}"
+    outsiders = st.outsiders
+    if req.kind is Kind.CUT_IN and st.slot is not None:
+        outsiders = tuple((o[0], st.slot, o[2]) if o[0] == req.vehicle else o for o in outsiders)
+    returning = st.returning
+    veh = obs.vehicle(req.vehicle)
+    if veh is not None and st.origin is not None and veh.lane != st.origin:
+        returning = (*returning, (req.vehicle, st.origin))
+    st = replace(st, outsiders=outsiders, returning=returning)
+    st, events = _switch(st, Phase.VEHICLE_FOLLOWING, obs.t, req.vehicle, why, events)
+    return _done(st), events, why
+
+
+def _complete(
+    st: FsmState,
+    obs: Observation,
+    expired: tuple[str, float, float],
+    e_x_s: float,
+    e_y_s: float,
+    params: SafetyParams,
+    events: list[Event],
+) -> tuple[FsmState, list[Event], str]:
+    """Complete the active manoeuvre on a timeout: its lane changer is already in its target lane.
+
+    A cut-in candidate becomes a member behind ``behind``; a cut-out member leaves the platoon
+    (its follower closes up). The reason says what was still unmet.
+    """
+    req = st.active
+    assert req is not None
+    veh = obs.vehicle(req.vehicle)
+    if req.kind is Kind.CUT_IN:
+        target = obs.platoon_lane
+        if req.vehicle not in st.members:
+            st = replace(
+                st,
+                members=_insert_after(st.members, req.behind, req.vehicle),
+                outsiders=tuple(o for o in st.outsiders if o[0] != req.vehicle),
+            )
+        after = _member_after(st.members, req.vehicle)
+        pending = _outside_20(obs, [v for v in (req.vehicle, after) if v], e_x_s, e_y_s)
+    elif not st.left:  # crossed, not yet near the target centreline: it leaves now
+        target = req.target_lane if req.target_lane is not None else obs.platoon_lane
+        e_y = veh.e_y if veh is not None else math.nan
+        pending = (
+            f"lateral error of {req.vehicle} {e_y:.2f} m, |e_y| > leave_tolerance "
+            f"{params.leave_tolerance} m"
+        )
+        pred = _member_before(st.members, req.vehicle, obs.leader)
+        st = replace(
+            st,
+            members=tuple(m for m in st.members if m != req.vehicle),
+            outsiders=(*st.outsiders, (req.vehicle, pred, target)),
+        )
+    else:
+        target = req.target_lane if req.target_lane is not None else obs.platoon_lane
+        pred = next(o[1] for o in st.outsiders if o[0] == req.vehicle)
+        after = _member_after(st.members, pred)
+        pending = _outside_20(obs, [v for v in (req.vehicle, after) if v], e_x_s, e_y_s)
+    why = (
+        f"timeout: {_overdue(st, expired)}; {req.vehicle} already in its target lane {target}: "
+        f"completed, not aborted; {pending or '(20) not confirmed yet'}"
+    )
+    st, events = _switch(st, Phase.VEHICLE_FOLLOWING, obs.t, req.vehicle, why, events)
+    return _done(st), events, why
+
+
+def _outside_20(obs: Observation, vids: list[str], e_x_s: float, e_y_s: float) -> str:
+    """Which errors of ``vids`` are outside the switching set (20), with figures ('' if none)."""
+    out = []
+    for vid in vids:
+        v = obs.vehicle(vid)
+        if v is None:
+            out.append(f"{vid} not observed")
+            continue
+        for name, what, e, tol in (
+            ("e_x", "spacing", v.e_x, e_x_s),
+            ("e_y", "lateral", v.e_y, e_y_s),
+        ):
+            if e > tol:
+                out.append(f"{what} error of {vid} {e:.2f} m > {name}^s {tol} m")
+            elif e < -tol:
+                out.append(f"{what} error of {vid} {e:.2f} m < -{name}^s -{tol} m")
+    return "; ".join(out)
+
+
+def _lane_detail(obs: Observation, vid: str, target: int) -> str:
+    """Where a lane changer that has not crossed into lane ``target`` is."""
+    v = obs.vehicle(vid)
+    if v is None:
+        return f"{vid} not observed"
+    return f"{vid} still in lane {v.lane}, {abs(v.e_y):.2f} m from the centreline of lane {target}"
 
 
 def _member_after(members: tuple[str, ...], vid: str | None) -> str | None:

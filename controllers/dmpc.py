@@ -13,11 +13,18 @@ Per truck and per outer step ``k`` (every tau1), with the LPV model (17) frozen 
 
 Infeasibility is a first-class case (DESIGN.md §6): Case 2 of Section V.A starts outside
 ``X`` and cannot enter it in one step. The state constraints (29d) get one slack per state
-component over the horizon, and the terminal conditions (29g), (29h) one shared slack, each with an
-exact (linear) penalty plus a small quadratic term, so that whenever the hard problem is feasible
-its solution is returned unchanged. Inputs and the increments of the applied sequence stay hard.
-If the backend still fails, the shifted previous sequence with ``K x(h)`` appended (69) is used
-and counted.
+component *and per side*, each shared over the horizon,
+
+    x_min - s_lo <= x(t|k) <= x_max + s_up,  t = 1..h,  s_up, s_lo >= 0 (three entries each),
+
+and the terminal conditions (29g), (29h) one shared slack ``s_T``; each of the seven has the
+exact (linear) penalty ``slack_weight`` plus the small quadratic term ``slack_weight_quadratic``,
+so that whenever the hard problem is feasible its solution is returned unchanged. The two sides
+are separate so that relaxing an upper bound never relaxes the lower one: a start far behind
+(e_x above e_x^max) does not open the collision bound e_x^min (22), and the reverse. Inputs and
+the increments of the applied sequence stay hard. ``OuterResult.slack`` reports the seven in the
+order of :data:`SLACK_NAMES`. If the backend still fails, the shifted previous sequence with
+``K x(h)`` appended (69) is used and counted.
 
 ``(29f)`` is written for ``t = 0..h-1``: the first increment is taken against ``u(k-1)``, as in
 the first rows of (59), which is what makes phase switches bumpless.
@@ -70,6 +77,20 @@ FloatArray = NDArray[np.float64]
 
 _SLACK_TOL = 1e-6  # a slack above this counts as a softened step
 
+#: The slacks of the softened Problem 4, in the order of ``OuterResult.slack`` (and of the
+#: variables after ``U``): upper bounds of (29d), lower bounds of (29d), terminal (29g)-(29h).
+SLACK_NAMES = (
+    "e_x_max",
+    "e_y_max",
+    "e_psi_max",
+    "e_x_min",
+    "e_y_min",
+    "e_psi_min",
+    "terminal",
+)
+N_SLACKS = len(SLACK_NAMES)
+_UPPER, _LOWER, _TERMINAL = slice(0, 3), slice(3, 6), 6  # positions in SLACK_NAMES
+
 
 class OuterStatus(enum.Enum):
     """How an outer-loop input sequence was obtained."""
@@ -88,7 +109,10 @@ class OuterResult:
     status: OuterStatus
     solve_time_s: float  # build + solve wall time [s]
     iterations: int  # backend iterations
-    slack: FloatArray  # [e_x, e_y, e_psi, terminal] constraint relaxation used
+    # Constraint relaxation used, shape (7,) in the order of SLACK_NAMES: the upper bounds of
+    # (29d) [e_x, e_y, e_psi], the lower bounds [e_x, e_y, e_psi], the terminal (29g)-(29h);
+    # zero when the hard problem was solved, NaN for the fallback (69).
+    slack: FloatArray
     cost: float  # value of (30) for the returned sequence (without slack penalties)
     message: str = ""
 
@@ -96,6 +120,21 @@ class OuterResult:
     def u0(self) -> FloatArray:
         """The input applied now, ``u(0|k)``."""
         return self.u[0]
+
+    @property
+    def slack_upper(self) -> FloatArray:
+        """Relaxation of ``x_max`` in (29d), ``[e_x, e_y, e_psi]``."""
+        return self.slack[_UPPER]
+
+    @property
+    def slack_lower(self) -> FloatArray:
+        """Relaxation of ``x_min`` in (29d), ``[e_x, e_y, e_psi]`` (lowered by this much)."""
+        return self.slack[_LOWER]
+
+    @property
+    def slack_terminal(self) -> float:
+        """Relaxation of the terminal conditions (29g), (29h)."""
+        return float(self.slack[_TERMINAL])
 
 
 class OuterController(Protocol):
@@ -246,9 +285,11 @@ class _QpTemplate:
         x_max_rows: slice,
         x_min_rows: slice,
         u_prev_rows: slice | None,
+        n_inputs: int,
     ) -> None:
         self.n = H[0].shape[0]
         self.m = C[0].shape[0]
+        self._n_inputs = n_inputs  # 3h: the entries of z that are inputs (the rest: slacks)
         self.H0 = H[0]
         self.C0 = C[0]
         self._H = np.column_stack([Hk.ravel() for Hk in H])  # (n*n, 3)
@@ -265,7 +306,14 @@ class _QpTemplate:
         self._u_prev_rows = (
             None if u_prev_rows is None else slice(n + u_prev_rows.start, n + u_prev_rows.stop)
         )
+        # the increment rows (29f), t = 0..h-1 (three per step, the first three against u(k-1))
+        self._increment_rows = (
+            None
+            if u_prev_rows is None
+            else slice(n + u_prev_rows.start, n + u_prev_rows.start + self._n_inputs)
+        )
         self._bounds_of: tuple[FloatArray, FloatArray] | None = None
+        self.jerk_rows: int | None = None  # first row (DAQP layout) of the jerk bound, if any
         self._lo_b, self._hi_b = lo_c, hi_c
 
     def _with_state_bounds(self, x_min_t: FloatArray, x_max_t: FloatArray) -> None:
@@ -285,8 +333,16 @@ class _QpTemplate:
         x_min_t: FloatArray,
         x_max_t: FloatArray,
         lin: FloatArray | None = None,
+        inputs: tuple[FloatArray, ...] | None = None,
+        u_prev2: FloatArray | None = None,
     ) -> tuple[FloatArray, ...]:
-        """Evaluate the QP at speed ``v``; ``x_min_t``, ``x_max_t`` are the tiled state bounds."""
+        """Evaluate the QP at speed ``v``; ``x_min_t``, ``x_max_t`` are the tiled state bounds.
+
+        ``u_prev2``: ``u(k-2)``, for the first row of the jerk bound (none without it).
+
+        ``inputs``: ``(u_min, u_max, du_min, du_max)`` of this step, replacing the sets (26)
+        and (27) of the parameters for t = 0..h-1 (the terminal increment (29g) keeps them).
+        """
         self._with_state_bounds(x_min_t, x_max_t)
         w = np.array([1.0, v, v * v])
         xw = np.concatenate([x0, v * x0, (v * v) * x0])
@@ -298,11 +354,30 @@ class _QpTemplate:
         shift = self._M.dot(xw[:6])
         lower = self._lo_b.copy()
         upper = self._hi_b.copy()
+        if inputs is not None:
+            u_min, u_max, du_min, du_max = inputs
+            reps = self._n_inputs // 3
+            lower[: self._n_inputs], upper[: self._n_inputs] = (
+                np.tile(u_min, reps),
+                np.tile(u_max, reps),
+            )
+            if self._increment_rows is not None:
+                lower[self._increment_rows] = np.tile(du_min, reps)
+                upper[self._increment_rows] = np.tile(du_max, reps)
         lower[self.n :] += shift
         upper[self.n :] += shift
         if self._u_prev_rows is not None:
             lower[self._u_prev_rows] += u_prev
             upper[self._u_prev_rows] += u_prev
+        if self.jerk_rows is not None:  # rows 0, 1 against u1(k-1), u1(k-2)
+            r = self.jerk_rows
+            if u_prev2 is None:
+                lower[r], upper[r] = -INF, INF
+            else:
+                lower[r] += 2.0 * u_prev[0] - u_prev2[0]
+                upper[r] += 2.0 * u_prev[0] - u_prev2[0]
+            lower[r + 1] -= u_prev[0]
+            upper[r + 1] -= u_prev[0]
         return H, g, C, lower, upper
 
 
@@ -310,9 +385,10 @@ class Dmpc:
     """The proposed DMPC (Problem 1 / Problem 4) of one truck.
 
     Each step first solves the hard problem (every constraint of (29) hard, 3h variables). Only if
-    the backend reports it infeasible is the softened problem solved (3h + 4 variables: the slacks
-    of (29d) per state component and of (29g)-(29h)); with an exact penalty, both give the same
-    solution whenever the hard problem is feasible, and the hard one is several times cheaper.
+    the backend reports it infeasible is the softened problem solved (3h + 7 variables: the slacks
+    of the upper and of the lower bounds of (29d) per state component, and of (29g)-(29h); see
+    :data:`SLACK_NAMES`); with an exact penalty, both give the same solution whenever the hard
+    problem is feasible, and the hard one is several times cheaper.
 
     Parameters
     ----------
@@ -332,6 +408,10 @@ class Dmpc:
         predecessor-following (the paper's problem, unchanged), 1 for PLF, 2 for TPF
         (``controllers.topology.Topology.n_neighbours``). Checked with
         :func:`controllers.topology.check_weights`: ``Q >= n_neighbours * F`` componentwise.
+    jerk_step
+        Beyond the paper: a bound on the second difference of ``u1`` per step [m/s], i.e. the
+        change of the planned acceleration within one ``tau1`` (``jerk tau1^2``), so that the
+        plan has the jerk the inner loop can follow (``controllers.envelope``). ``None``: none.
     """
 
     def __init__(
@@ -343,7 +423,11 @@ class Dmpc:
         increments: bool = True,
         neighbour_weight: tuple[float, float, float] | None = None,
         n_neighbours: int = 0,
+        jerk_step: float | None = None,
     ) -> None:
+        if jerk_step is not None and not (math.isfinite(jerk_step) and jerk_step > 0):
+            raise ParameterError("jerk_step", f"expected a positive number, got {jerk_step!r}")
+        self.jerk_step = jerk_step
         if isinstance(n_neighbours, bool) or not isinstance(n_neighbours, int) or n_neighbours < 0:
             raise ParameterError(
                 "n_neighbours", f"expected a whole number >= 0, got {n_neighbours!r}"
@@ -381,7 +465,7 @@ class Dmpc:
         self._soft = self._template(soft=True)
         self.backend: QpBackend = make_backend(backend, self._nu, self._hard.m)
         self.soft_backend: QpBackend = make_backend(
-            backend, self._nu + 4, self._soft.m, feasible=True
+            backend, self._nu + N_SLACKS, self._soft.m, feasible=True
         )
         self._bounds_key: tuple[float, ...] | None = None
         self._tiled: tuple[FloatArray, FloatArray] = (np.empty(0), np.empty(0))
@@ -395,7 +479,7 @@ class Dmpc:
     def _template(self, *, soft: bool) -> _QpTemplate:
         """Assemble the coefficient form of Problem 4 (54)-(68), hard or softened."""
         p, lpv, h, nu = self.params, self._lpv, self.params.h, self._nu
-        ns = 4 if soft else 0  # slacks [s_ex, s_ey, s_epsi, s_terminal]
+        ns = N_SLACKS if soft else 0  # slacks in the order of SLACK_NAMES
         n = nu + ns
         K, omega, P = self.terminal.K, self.terminal.omega, self.terminal.P
         Q, R = np.diag(p.Q), np.diag(p.R)
@@ -449,19 +533,31 @@ class Dmpc:
                 np.tile(du_min, h),
                 np.tile(du_max, h),
             )
-        # (29d): x_min <= Sx x0 + Su U <= x_max, softened by one slack per component.
-        E = np.zeros((nu, 4))
-        E[:, :3] = np.tile(np.eye(3), (h, 1))
+        if self.jerk_step is not None:  # beyond the paper: |second difference of u1| <= J
+            L2 = np.zeros((h, nu))
+            for t in range(h):
+                for lag, c in ((0, 1.0), (1, -2.0), (2, 1.0)):
+                    if t - lag >= 0:
+                        L2[t, 3 * (t - lag)] = c
+            zh = np.zeros((h, 3))
+            J = np.full(h, self.jerk_step)
+            add("jerk", cols(L2), cols(np.zeros((h, nu))), zh, zh, -J, J)
+        # (29d): x_min - s_lo <= Sx x0 + Su U <= x_max + s_up, one slack per component and per
+        # side (never the same one for both: relaxing x_max must not relax x_min).
+        E_up = np.zeros((nu, N_SLACKS))
+        E_up[:, _UPPER] = np.tile(np.eye(3), (h, 1))
+        E_lo = np.zeros((nu, N_SLACKS))
+        E_lo[:, _LOWER] = np.tile(np.eye(3), (h, 1))
         if soft:
-            add("state_upper", cols(Su0, -E), cols(Su1), -Sx0, -Sx1, -big, np.zeros(nu))
-            add("state_lower", cols(Su0, E), cols(Su1), -Sx0, -Sx1, np.zeros(nu), big)
+            add("state_upper", cols(Su0, -E_up), cols(Su1), -Sx0, -Sx1, -big, np.zeros(nu))
+            add("state_lower", cols(Su0, E_lo), cols(Su1), -Sx0, -Sx1, np.zeros(nu), big)
         else:
             add("state_upper", cols(Su0), cols(Su1), -Sx0, -Sx1, np.zeros(nu), np.zeros(nu))
             start["state_lower"] = start["state_upper"]
         # (29h): Omega_A x(h) <= Omega_b, softened by the terminal slack.
         nO = omega.A.shape[0]
-        eT = np.zeros((1, 4))
-        eT[0, 3] = 1.0
+        eT = np.zeros((1, N_SLACKS))
+        eT[0, _TERMINAL] = 1.0
         OD = omega.A @ D
         add(
             "terminal_set",
@@ -509,7 +605,7 @@ class Dmpc:
         u_min, u_max = p.input_bounds()
         lb = np.concatenate([np.tile(u_min, h), np.zeros(ns)])  # (29e); slacks >= 0
         ub = np.concatenate([np.tile(u_max, h), np.full(ns, INF)])
-        return _QpTemplate(
+        template = _QpTemplate(
             H=Hs,
             G=Gs,
             g_c=g_c,
@@ -521,10 +617,14 @@ class Dmpc:
             ub=ub,
             x_max_rows=slice(start["state_upper"], start["state_upper"] + nu),
             x_min_rows=slice(start["state_lower"], start["state_lower"] + nu),
+            n_inputs=nu,
             u_prev_rows=slice(start["increment"], start["increment"] + 3)
             if self.increments
             else None,
         )
+        if "jerk" in start:
+            template.jerk_rows = n + start["jerk"]
+        return template
 
     def _tiled_bounds(
         self, x_bounds: tuple[FloatArray, FloatArray] | None
@@ -582,6 +682,8 @@ class Dmpc:
         x_bounds: tuple[FloatArray, FloatArray] | None,
         soft: bool,
         lin: FloatArray | None,
+        inputs: tuple[FloatArray, ...] | None = None,
+        u_prev2: FloatArray | None = None,
     ) -> tuple[FloatArray, ...]:
         x_min_t, x_max_t = self._tiled_bounds(x_bounds)
         template = self._soft if soft else self._hard
@@ -592,6 +694,8 @@ class Dmpc:
             x_min_t,
             x_max_t,
             lin,
+            inputs,
+            u_prev2,
         )
 
     def assumed_trajectory(self) -> FloatArray | None:
@@ -688,6 +792,8 @@ class Dmpc:
         x_bounds: tuple[FloatArray, FloatArray] | None = None,
         *,
         neighbours: Sequence[FloatArray] = (),
+        input_bounds: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None,
+        u_prev2: FloatArray | None = None,
     ) -> OuterResult:
         """Solve Problem 1 at one outer step, with (38) if ``n_neighbours > 0``; never raises.
 
@@ -704,13 +810,23 @@ class Dmpc:
             the module docstring); missing ones are completed by :meth:`neighbour_set`. Must be
             empty when ``n_neighbours = 0`` (the paper's predecessor-following problem, whose
             QP and cost are then exactly those without this feature).
+        input_bounds
+            ``(u_min, u_max, du_min, du_max)`` of this step (the physical envelope at the current
+            speed, ``controllers.envelope.outer_bounds``), replacing (26) and (27) over the
+            horizon; they must contain the parameters' sets, with which the terminal ingredients
+            were computed (the terminal increment (29g) keeps those). ``None``: the parameters'.
+        u_prev2
+            ``u(k-2)``: with ``jerk_step``, the first second difference of ``u1`` is bounded
+            against ``u(k-1)`` and it (without it, only those inside the horizon).
 
         Returns
         -------
         OuterResult
             Status ``OPTIMAL`` (hard problem solved), ``SOFTENED`` (slack used, reported in
-            ``slack``) or ``FALLBACK`` (the backend failed; the shifted sequence (69)). ``cost``
-            includes the neighbour term over ``t = 1..h`` with the trajectories actually used.
+            ``slack`` per bound and side in the order of :data:`SLACK_NAMES`, and named in
+            ``message``) or ``FALLBACK`` (the backend failed; the shifted sequence (69)).
+            ``cost`` includes the neighbour term over ``t = 1..h`` with the trajectories actually
+            used.
         """
         t0 = time.perf_counter()
         u_prev = np.asarray(u_prev, dtype=float)
@@ -720,22 +836,27 @@ class Dmpc:
         lin = None
         if self.n_neighbours or len(neighbours):
             trajs, lin = self._prepare(neighbours, float(v_x))
-        sol = self.backend.solve(*self._data(x0, v_x, u_prev, x_bounds, False, lin))
+        inputs = input_bounds
+        u2 = None if u_prev2 is None else np.asarray(u_prev2, dtype=float)
+        sol = self.backend.solve(*self._data(x0, v_x, u_prev, x_bounds, False, lin, inputs, u2))
         iterations = sol.iterations
-        slack = np.zeros(4)
+        slack = np.zeros(N_SLACKS)
         status, message = OuterStatus.OPTIMAL, ""
         if not sol.ok:
-            sol = self.soft_backend.solve(*self._data(x0, v_x, u_prev, x_bounds, True, lin))
+            sol = self.soft_backend.solve(
+                *self._data(x0, v_x, u_prev, x_bounds, True, lin, inputs, u2)
+            )
             iterations += sol.iterations
             if sol.ok:
                 slack = np.maximum(sol.z[nu:], 0.0)
-                status = OuterStatus.SOFTENED if slack.max() > _SLACK_TOL else OuterStatus.OPTIMAL
-                message = "state/terminal constraints softened" if slack.max() > _SLACK_TOL else ""
+                if slack.max() > _SLACK_TOL:
+                    status = OuterStatus.SOFTENED
+                    message = _softened_message(slack)
         if sol.ok:
             u_seq = sol.z[:nu].reshape(h, 3)
         else:
             u_seq = self._shifted_previous(u_prev)
-            slack = np.full(4, np.nan)
+            slack = np.full(N_SLACKS, np.nan)
             status = OuterStatus.FALLBACK
             message = f"QP backend {self.backend.name} failed ({sol.status}); shifted sequence (69)"
         xs = np.empty((h + 1, 3))
@@ -836,6 +957,16 @@ class Dmpc:
         self.soft_backend.reset()
         self._prev = None
         self._prev_v = 0.0
+
+
+def _softened_message(slack: FloatArray) -> str:
+    """``"state/terminal constraints softened: e_x_max by 8.65"``: the slacks used, by name."""
+    used = ", ".join(
+        f"{name} by {value:.3g}"
+        for name, value in zip(SLACK_NAMES, slack, strict=True)
+        if value > _SLACK_TOL
+    )
+    return f"state/terminal constraints softened: {used}"
 
 
 def interpolate_inputs(u_seq: FloatArray, tau1: float, tau2: float) -> FloatArray:

@@ -37,8 +37,9 @@ from controllers.dmpc import (
     interpolate_inputs,
     shifted_prediction,
 )
+from controllers.envelope import EnvelopeParams, InnerLimits, inner_limits, outer_bounds
 from controllers.errors import ParameterError
-from controllers.kinematics import kinematic_input
+from controllers.kinematics import OuterLoopParams, kinematic_input
 from controllers.nmpc import InnerResult, Nmpc
 
 FloatArray = NDArray[np.float64]
@@ -59,6 +60,12 @@ class TruckMeasurement:
     # previous outer solve (the leader's: zeros); () under predecessor-following. Read only at
     # outer instants. Not compared nor hashed (arrays).
     neighbours: tuple[NDArray[np.float64], ...] = field(default=(), compare=False)
+    # deceleration [m/s^2] collision avoidance needs now (above the envelope's d_max), else None
+    emergency_deceleration: float | None = None
+    gap_manoeuvre: bool = False  # a gap is being opened or closed (gap-generation, a cut-out)
+    # lateral speed of the steady turn the road asks for [m/s] (vehicle.steady_sideslip): the
+    # reference (33) is v_y^r = v_y_steady + u2, and e_psi is taken from the heading of that turn
+    v_y_steady: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -70,6 +77,8 @@ class TruckCommand:
     zeta: FloatArray  # reference used by the inner loop, shape (h~ + 1, 3)
     inner: InnerResult
     outer: OuterResult | None  # the outer result if the outer loop ran at this step
+    limits: tuple[str, ...] = ()  # envelope limits that bound the command ("top-speed", ...)
+    emergency: bool = False  # braking for collision avoidance beyond the envelope's d_max
 
 
 #: Signs of the outer input ``u = [v_x_pred - v_x^r, v_y^r, gamma_des - gamma^r]`` in (33).
@@ -89,11 +98,26 @@ class TruckController:
         Outer and inner sampling periods [s]; ``tau1 / tau2`` must be a whole number.
     """
 
-    def __init__(self, outer: OuterController, inner: Nmpc, tau1: float, tau2: float) -> None:
+    def __init__(
+        self,
+        outer: OuterController,
+        inner: Nmpc,
+        tau1: float,
+        tau2: float,
+        *,
+        envelope: EnvelopeParams | None = None,
+        outer_limits: OuterLoopParams | None = None,
+    ) -> None:
         ratio = tau1 / tau2
         if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-9:
             raise ParameterError("tau1", f"tau1 / tau2 must be a whole number, got {tau1} / {tau2}")
         self.outer, self.inner = outer, inner
+        self.envelope = envelope
+        # the sets the outer loop's per-step bounds may widen to (the scenario's own)
+        self.outer_limits = outer_limits
+        self._u_inner: tuple[float, float] | None = None  # previous inner command (net force)
+        self._u_prev2: FloatArray | None = None  # u(k-2), for the outer loop's jerk bound
+        self._emergency = False
         self.tau1, self.tau2 = tau1, tau2
         self.ratio = round(ratio)
         self._step = 0
@@ -113,38 +137,92 @@ class TruckController:
         self.u_prev = None
         self._last_outer = None
         self._last_v = 0.0
+        self._u_inner = None
+        self._u_prev2 = None
+        self._emergency = False
 
     def step(self, m: TruckMeasurement) -> TruckCommand:
-        """One inner step; runs the outer loop first when ``t`` is an outer instant."""
+        """One inner step; runs the outer loop first when ``t`` is an outer instant.
+
+        With an envelope (``controllers.envelope``), the outer loop's input and increment sets
+        are those at the current speed, the inner loop's force bounds and rate limits those of
+        the truck at this step, and the command adds the resistance the truck expects to the
+        net force the NMPC plans (its model (2a) has none). When ``m.emergency_deceleration``
+        exceeds the envelope's ``d_max``, the speed reference becomes a braking ramp at that
+        deceleration (at most ``d_emergency``) and the outer loop restarts bumplessly from the
+        realised input once the emergency is over.
+        """
         outer_result = None
-        if self._step % self.ratio == 0 or self._u_fine is None:
+        env = self.envelope
+        v_now = float(m.xhat[0])
+        emergency = (
+            env is not None
+            and m.emergency_deceleration is not None
+            and m.emergency_deceleration > env.d_max
+        )
+        if self._emergency and not emergency:  # over: restart from what the truck does
+            self.u_prev = None
+        self._emergency = emergency
+        if self._step % self.ratio == 0 or self._u_fine is None or self.u_prev is None:
             x = np.asarray(m.x, dtype=float)
             v_x = float(m.xhat[0])
             if self.u_prev is None:  # start bumplessly from the input the state realises (16)
+                self._u_prev2 = None
                 self.u_prev = kinematic_input(m.v_x_pred, v_x, m.xhat[1], m.gamma_des, m.xhat[2])
             bounds = None
             if m.x_min is not None and m.x_max is not None:
                 bounds = (np.asarray(m.x_min, dtype=float), np.asarray(m.x_max, dtype=float))
-            if m.neighbours:
+            if env is not None and isinstance(self.outer, Dmpc):
+                sets = outer_bounds(self.outer.params, env, v_x,
+                                    self.outer_limits or self.outer.params,
+                                    self.inner.vehicle, m.v_x_pred,
+                                    gap_manoeuvre=m.gap_manoeuvre)  # fmt: skip
+                outer_result = self.outer.solve(
+                    x, v_x, self.u_prev, bounds, neighbours=m.neighbours, input_bounds=sets,
+                    u_prev2=self._u_prev2,
+                )  # fmt: skip
+            elif m.neighbours:
                 outer_result = self.outer.solve(
                     x, v_x, self.u_prev, bounds, neighbours=m.neighbours
                 )
             else:  # the paper's predecessor-following call, unchanged
                 outer_result = self.outer.solve(x, v_x, self.u_prev, bounds)
+            self._u_prev2 = self.u_prev
             self.u_prev = outer_result.u0.copy()
             self._last_outer, self._last_v = outer_result, v_x
             self._u_fine = interpolate_inputs(outer_result.u, self.tau1, self.tau2)
             self._offset = 0
         zeta = self.reference(m.v_x_pred, m.gamma_des)
-        inner_result = self.inner.solve(m.xhat, zeta)
+        if m.v_y_steady:
+            zeta[:, 1] += m.v_y_steady
+        limits = None
+        feedforward = 0.0  # the resistance the model (2a) leaves out [N]
+        if env is not None:
+            vehicle = self.inner.vehicle
+            feedforward = vehicle.resistance(v_now)
+            a_e = m.emergency_deceleration if emergency else None
+            limits = inner_limits(vehicle, env, v_now, emergency_deceleration=a_e,
+                                  u_prev=self._u_inner)  # fmt: skip
+            if emergency and a_e is not None:  # brake along a ramp at the needed deceleration
+                a = min(a_e, env.d_emergency)
+                ramp = v_now - a * self.tau2 * np.arange(zeta.shape[0])
+                zeta[:, 0] = np.minimum(zeta[:, 0], np.maximum(ramp, 0.0))
+        if limits is None:  # the paper's inner loop: the input set (7) alone
+            inner_result = self.inner.solve(m.xhat, zeta)
+        else:
+            inner_result = self.inner.solve(m.xhat, zeta, limits)
         self._step += 1
         self._offset += 1
+        F_net, delta = float(inner_result.u0[0]), float(inner_result.u0[1])
+        self._u_inner = (F_net, delta)
         return TruckCommand(
-            F_x=float(inner_result.u0[0]),
-            delta_f=float(inner_result.u0[1]),
+            F_x=F_net + feedforward,
+            delta_f=delta,
             zeta=zeta,
             inner=inner_result,
             outer=outer_result,
+            limits=_binding(limits, F_net, self.inner.vehicle.m) if limits is not None else (),
+            emergency=emergency,
         )
 
     def assumed_trajectory(self) -> FloatArray | None:
@@ -192,3 +270,8 @@ class TruckController:
         zeta[:, 0] += v_x_pred
         zeta[:, 2] += gamma_des
         return zeta
+
+
+def _binding(limits: InnerLimits, F_net: float, m: float) -> tuple[str, ...]:
+    """The limits on the drive force that the command is at (within 0.01 m/s^2)."""
+    return limits.active if F_net >= limits.F_max - 0.01 * m else ()

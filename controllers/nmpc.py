@@ -49,6 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from controllers import _checks, codegen
 from controllers.codegen import InterpretedFunction
+from controllers.envelope import InnerLimits
 from controllers.errors import ParameterError
 from controllers.vehicle import VehicleParams, dynamics, peak_slip_angle, rk4_step, slip_angles
 
@@ -200,6 +201,10 @@ class Nmpc:
         self._xs_lo, self._xs_hi = np.tile(self._x_min, h), np.tile(self._x_max, h)
         self._xs = np.empty((h + 1, 3))
         self._U: FloatArray | None = None  # previous solution (scaled)
+        self._U_lo0, self._U_hi0 = self._U_lo, self._U_hi  # (7) alone
+        # rate limits per step (scaled) of the envelope, None without; the rows D U, t = 1..h-1
+        self._rate_step: FloatArray | None = None
+        self._D = (np.eye(2 * h) - np.eye(2 * h, k=-2))[2:]
         self._ipopt: Any = None
         self._ipopt_lam: tuple[Any, Any] | None = None
 
@@ -295,7 +300,32 @@ class Nmpc:
         return np.concatenate([self._U[2:], self._U[-2:]])  # shift by one step
 
     # -- solve -------------------------------------------------------------------------------
-    def solve(self, xhat0: ArrayLike, zeta: ArrayLike) -> InnerResult:
+    def _limits(self, limits: InnerLimits) -> None:
+        """Per-step input bounds and rate rows (scaled units) from the envelope's limits."""
+        h, tau2 = self.params.h, self.params.tau2
+        m = self.vehicle.m
+        lo = np.array([max(limits.F_min, self.vehicle.F_x_min) / m, self.vehicle.delta_f_min])
+        hi = np.array([min(limits.F_max, self.vehicle.F_x_max) / m, self.vehicle.delta_f_max])
+        hi = np.maximum(hi, lo)
+        step = np.array([limits.F_rate / m, limits.delta_rate]) * tau2
+        U_lo, U_hi = np.tile(lo, h), np.tile(hi, h)
+        if limits.u_prev is not None:
+            # u(t) within (t + 1) steps of the previous command; out of [lo, hi] (a bound that
+            # moved) it heads back into it at the full rate.
+            prev = np.array(limits.u_prev) / self._scale
+            reach = np.outer(np.arange(1, h + 1), step).ravel()
+            p = np.tile(prev, h)
+            U_lo, U_hi = np.maximum(U_lo, p - reach), np.minimum(U_hi, p + reach)
+            stuck = U_lo > U_hi
+            U_lo[stuck] = U_hi[stuck] = np.where(p > U_hi, p - reach, p + reach)[stuck]
+        self._bounds_lo[: 2 * h] = U_lo
+        self._bounds_hi[: 2 * h] = U_hi
+        self._U_lo, self._U_hi = U_lo, U_hi
+        self._rate_step = np.tile(step, h - 1)
+
+    def solve(
+        self, xhat0: ArrayLike, zeta: ArrayLike, limits: InnerLimits | None = None
+    ) -> InnerResult:
         """Solve Problem 3 at one inner step; never raises on solver failure.
 
         Parameters
@@ -304,6 +334,10 @@ class Nmpc:
             Measured ``[v_x, v_y, gamma]`` (44a).
         zeta
             Reference ``zeta(0..h)``, shape (h + 1, 3), on the inner grid (33).
+        limits
+            The envelope at this step (``controllers.envelope.inner_limits``): bounds of the
+            force (within (7)) and rate limits on both inputs, the first step against the
+            previous command. ``None``: the input set (7) alone, as in the paper.
 
         Returns
         -------
@@ -315,6 +349,12 @@ class Nmpc:
         Z = np.asarray(zeta, dtype=float).reshape(-1)
         if Z.size != 3 * (h + 1):
             raise ParameterError("zeta", f"expected shape ({h + 1}, 3), got {np.shape(zeta)}")
+        if limits is not None:
+            self._limits(limits)
+        elif self._rate_step is not None:  # back to (7) alone
+            self._bounds_lo[: 2 * h], self._bounds_hi[: 2 * h] = self._U_lo0, self._U_hi0
+            self._U_lo, self._U_hi = self._U_lo0, self._U_hi0
+            self._rate_step = None
         guess = self._initial_guess()
         try:
             if self.params.solver == "ipopt":
@@ -351,13 +391,25 @@ class Nmpc:
 
         n_u = U.size
         status = InnerStatus.OPTIMAL
+        rate = self._rate_step
         for iteration in range(1, self.params.max_iterations + 1):
             H, g, A, lower, upper, Uc, c = self._lin(x0, U, Z, self._bounds_lo, self._bounds_hi)
             U, cost = Uc.ravel().copy(), float(c[0, 0])
             g = g.ravel()
-            d, _, flag, _ = daqp.solve(H, g, A, upper.ravel(), lower.ravel())
+            upper, lower = upper.ravel(), lower.ravel()
+            rows = self._no_rows
+            if rate is not None:  # |u(t) - u(t-1)| <= rate, t = 1..h-1, on the step d
+                DU = self._D @ U
+                A = np.vstack([A, self._D])
+                upper = np.concatenate([upper, rate - DU])
+                lower = np.concatenate([lower, -rate - DU])
+                rows = self._D
+            d, _, flag, _ = daqp.solve(H, g, A, upper, lower)
             if flag < 1:  # state bounds (8) infeasible from here: solve without them
-                d, _, flag, _ = daqp.solve(H, g, self._no_rows, upper[:n_u, 0], lower[:n_u, 0])
+                n_r = rows.shape[0]
+                lo_s = np.concatenate([lower[:n_u], lower[lower.size - n_r :]])
+                hi_s = np.concatenate([upper[:n_u], upper[upper.size - n_r :]])
+                d, _, flag, _ = daqp.solve(H, g, rows, hi_s, lo_s)
                 status = InnerStatus.STATE_SOFTENED
                 if flag < 1:
                     return None, iteration, InnerStatus.FALLBACK

@@ -313,8 +313,8 @@ def compute_terminal(
 ) -> TerminalIngredients:
     """Compute P, K (Problem 2) and Omega (37) from scratch (no cache)."""
     v_min, v_max = v_range
-    if not 0 < v_min < v_max:
-        raise ParameterError("v_range", f"expected 0 < v_x_min < v_x_max, got {v_range!r}")
+    if not 0 <= v_min < v_max:  # A(0) = I: standstill is a vertex like any other (17)
+        raise ParameterError("v_range", f"expected 0 <= v_x_min < v_x_max, got {v_range!r}")
     A0, A1, B = lpv_coefficients(params.tau1)
     vertices = [A0 + v_min * A1, A0 + v_max * A1]
     P, K = solve_problem2(np.diag(params.Q), np.diag(params.R), vertices, B)

@@ -45,10 +45,12 @@ from typing import Any, TypeAlias
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from controllers._checks import finite, ordered, positive, positive_int
+from controllers._checks import finite, nonnegative, ordered, positive, positive_int
 from controllers.errors import ParameterError
 
 __all__ = [
+    "GRAVITY",
+    "PRESETS",
     "VehicleParams",
     "casadi_discrete",
     "casadi_dynamics",
@@ -62,6 +64,7 @@ __all__ = [
     "pose_rates",
     "rk4_step",
     "slip_angles",
+    "steady_sideslip",
 ]
 
 Expr: TypeAlias = Any
@@ -127,16 +130,50 @@ class VehicleParams:
     v_y_max: float = 2.0  # lateral speed upper bound [m/s] (8), Table III
     gamma_min: float = -0.5  # yaw rate lower bound [rad/s] (8), Table III
     gamma_max: float = 0.5  # yaw rate upper bound [rad/s] (8), Table III
+    # -- beyond the paper: what a real truck has (the plant applies them; the defaults are the
+    # paper's ideal actuators, no resistance, no friction coupling: Table II as printed) --
+    engine_power: float = math.inf  # peak drive power at the wheels [W]
+    F_x_rate_max: float = math.inf  # rate limit of the delivered longitudinal force [N/s]
+    drive_time_constant: float = 0.0  # first-order lag of the drive force [s]
+    brake_time_constant: float = 0.0  # first-order lag of the brake force [s]
+    delta_f_rate_max: float = math.inf  # steering rate limit [rad/s]
+    steer_time_constant: float = 0.0  # first-order lag of the steering actuator [s]
+    c_rr: float = 0.0  # rolling resistance coefficient [-]
+    c_d_A: float = 0.0  # drag coefficient times frontal area [m^2]
+    rho_air: float = 1.2  # air density [kg/m^3]
+    # tyre forces inside the friction ellipse of each axle (radius: its peak D) [-]
+    friction_ellipse: bool = False
+    # below 2 v_blend the single-track model (2) is blended into the kinematic one, fully
+    # kinematic below v_blend, so that the model holds down to standstill [m/s]; 0 = (2) as
+    # printed, which needs v_x > 0
+    v_blend: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("m", "l_f", "l_r", "I_z", "B_f", "C_f", "D_f", "B_r", "C_r", "D_r"):
             positive(name, getattr(self, name))
         finite("E_f", self.E_f)
         finite("E_r", self.E_r)
-        # v_x: the slip angles (5) divide by v_x, so the whole interval must be > 0.
-        positive("v_x_min", self.v_x_min)
+        # v_x: the slip angles (5) divide by v_x, so the whole interval must be > 0 unless the
+        # kinematic blend (v_blend > 0) carries the model through low speeds.
+        nonnegative("v_blend", self.v_blend)
+        if self.v_blend > 0:
+            nonnegative("v_x_min", self.v_x_min)
+        else:
+            positive("v_x_min", self.v_x_min)
         positive("v_x_max", self.v_x_max)
         ordered("v_x_min", self.v_x_min, "v_x_max", self.v_x_max, contains_zero=False)
+        for name in ("engine_power", "F_x_rate_max", "delta_f_rate_max"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and not isinstance(value, bool) and value > 0):
+                raise ParameterError(name, f"expected a positive number (or inf), got {value!r}")
+        for name in ("drive_time_constant", "brake_time_constant", "steer_time_constant",
+                     "c_rr", "c_d_A"):  # fmt: skip
+            nonnegative(name, getattr(self, name))
+        positive("rho_air", self.rho_air)
+        if not isinstance(self.friction_ellipse, bool):
+            raise ParameterError(
+                "friction_ellipse", f"expected true or false, got {self.friction_ellipse!r}"
+            )
         # The equilibrium (straight driving, no force) must be admissible: 0 strictly inside.
         for lo_name, hi_name in (
             ("F_x_min", "F_x_max"),
@@ -162,6 +199,106 @@ class VehicleParams:
             Table II/III values with ``m = 18000.0`` kg.
         """
         return cls(m=18000.0)
+
+    @classmethod
+    def preset(cls, name: str) -> VehicleParams:
+        """A named parameter set: one of :data:`PRESETS`.
+
+        * ``"paper-table-ii"``: Tables II and III as printed (``m = 1800 kg``, ideal actuators,
+          no resistance); kept for ``reproduce`` and for comparison.
+        * ``"default"``: :meth:`default_truck`, a truck whose parameters fit each other.
+
+        Raises
+        ------
+        ParameterError
+            For an unknown name (``.field`` is ``"preset"``).
+        """
+        if name == "paper-table-ii":
+            return cls()
+        if name == "default":
+            return cls.default_truck()
+        raise ParameterError("preset", f"expected one of {', '.join(PRESETS)}, got {name!r}")
+
+    @classmethod
+    def default_truck(cls) -> VehicleParams:
+        """An 18 t two-axle truck whose mass, tyres, drive, brakes and actuators fit together.
+
+        * Mass 18 t: the mass Table II's inertia (130,422 kg m^2) and tyre peaks fit
+          (D_f + D_r = 144 kN = 0.82 g; DESIGN.md section 6). Axles, inertia and Magic Formula
+          factors are Table II's; each axle's peak D is its friction limit (friction ellipse).
+        * Drive: 240 kW at the wheels (a 320 hp engine less driveline losses), at most 45 kN of
+          tractive force (2.5 m/s^2), lag 0.3 s. Brakes: 115 kN (6.4 m/s^2, above UN R13's
+          5 m/s^2 for heavy vehicles), lag 0.25 s; the delivered force changes by at most
+          200 kN/s (pneumatic brakes reach full force in about 0.6 s).
+        * Steering: road-wheel angle within +-0.6 rad (about 34 degrees), at most 0.35 rad/s
+          (a steering wheel turned at 400 degrees/s through a 20:1 ratio), lag 0.05 s.
+        * Resistances: rolling c_rr = 0.006, air drag c_d A = 5.4 m^2 (c_d 0.6 on 9 m^2).
+        * Speed range: standstill to 35 m/s (Table III's v_max); below 3 m/s the single-track
+          model blends into the kinematic one (fully kinematic below 1.5 m/s).
+
+        Returns
+        -------
+        VehicleParams
+        """
+        return cls(
+            m=18000.0,
+            F_x_min=-115000.0,
+            F_x_max=45000.0,
+            delta_f_min=-0.6,
+            delta_f_max=0.6,
+            v_x_min=0.0,
+            v_x_max=35.0,
+            engine_power=240000.0,
+            F_x_rate_max=200000.0,
+            drive_time_constant=0.3,
+            brake_time_constant=0.25,
+            delta_f_rate_max=0.35,
+            steer_time_constant=0.05,
+            c_rr=0.006,
+            c_d_A=5.4,
+            friction_ellipse=True,
+            v_blend=1.5,
+        )
+
+    def resistance(self, v_x: float) -> float:
+        """Rolling resistance and air drag at ``v_x`` [N] (>= 0 for ``v_x >= 0``).
+
+        ``c_rr m g tanh(v_x / 0.1) + rho c_d A v_x |v_x| / 2``: the rolling term fades out below
+        about 0.1 m/s, so that a standing truck is not pushed backwards.
+        """
+        return self.c_rr * self.m * GRAVITY * math.tanh(v_x / _V_STICTION) + (
+            0.5 * self.rho_air * self.c_d_A * v_x * abs(v_x)
+        )
+
+    def drive_force_limit(self, v_x: float) -> float:
+        """Largest drive force the engine delivers at ``v_x`` [N]: ``min(F_x_max, P / v_x)``."""
+        if math.isinf(self.engine_power) or v_x <= 0:
+            return self.F_x_max
+        return min(self.F_x_max, self.engine_power / v_x)
+
+
+def steady_sideslip(p: VehicleParams, v_x: float, curvature: float) -> float:
+    """Lateral speed ``v_y`` [m/s] of a steady turn of ``curvature`` [1/m] at ``v_x`` [m/s].
+
+    The linear single-track model (2) with the Magic Formula's slope at zero slip
+    ``C_r = B_r C_r D_r`` as the rear cornering stiffness: in a steady turn
+    ``gamma = v_x kappa``, the rear axle carries ``m a_y l_f / (l_f + l_r)`` of the centripetal
+    force (``a_y = v_x^2 kappa``) at the slip angle ``alpha_r = (l_r gamma - v_y) / v_x`` (5b),
+    so ``v_y = l_r gamma - v_x m a_y l_f / ((l_f + l_r) C_r)``. An 18 t truck at 25 m/s on a
+    500 m curve slips sideways at about 0.4 m/s: its body points into the curve.
+    """
+    gamma = v_x * curvature
+    a_y = v_x * gamma
+    stiffness = p.B_r * p.C_r * p.D_r
+    return p.l_r * gamma - v_x * p.m * a_y * p.l_f / ((p.l_f + p.l_r) * stiffness)
+
+
+#: Names accepted by :meth:`VehicleParams.preset` (``[vehicle] preset`` in a scenario).
+PRESETS = ("default", "paper-table-ii")
+#: Standard gravity [m/s^2].
+GRAVITY = 9.81
+#: Speed scale below which rolling resistance and brakes fade out at standstill [m/s].
+_V_STICTION = 0.1
 
 
 def _contains_zero(lo_name: str, lo: float, hi_name: str, hi: float) -> None:
@@ -282,10 +419,84 @@ def _body_rates(
     sin: Any,
     atan: Any,
 ) -> tuple[Expr, Expr, Expr]:
+    if p.v_blend > 0:  # the low-speed blend needs min/max/tan of the same backend
+        return _blended_rates(v_x, v_y, gamma, F_x, delta_f, p, _full_ops(sin))
     F_yf, F_yr = _forces(v_x, v_y, gamma, delta_f, p, sin, atan)
     v_x_dot = v_y * gamma + F_x / p.m  # (2a)
     v_y_dot = -v_x * gamma + (F_yf + F_yr) / p.m  # (2b)
     gamma_dot = (p.l_f * F_yf - p.l_r * F_yr) / p.I_z  # (2c)
+    return v_x_dot, v_y_dot, gamma_dot
+
+
+@dataclass(frozen=True, slots=True)
+class _Ops:
+    """The elementary functions of one backend (math, numpy or casadi)."""
+
+    sin: Any
+    cos: Any
+    atan: Any
+    tan: Any
+    fmin: Any
+    fmax: Any
+    sqrt: Any
+
+
+def _full_ops(sin: Any) -> _Ops:
+    """The backend whose ``sin`` is ``sin``."""
+    if sin is math.sin:
+        return _Ops(math.sin, math.cos, math.atan, math.tan, min, max, math.sqrt)
+    if sin is np.sin:
+        return _Ops(np.sin, np.cos, np.arctan, np.tan, np.minimum, np.maximum, np.sqrt)
+    import casadi
+
+    return _Ops(casadi.sin, casadi.cos, casadi.atan, casadi.tan, casadi.fmin, casadi.fmax,
+                casadi.sqrt)  # fmt: skip
+
+
+#: Time constant with which v_y and gamma follow the kinematic model at low speed [s].
+KINEMATIC_TIME_CONSTANT = 0.1
+
+
+def _blended_rates(
+    v_x: Expr,
+    v_y: Expr,
+    gamma: Expr,
+    F_x: Expr,
+    delta_f: Expr,
+    p: VehicleParams,
+    k: _Ops,
+    lateral_scale: tuple[Expr, Expr] = (1.0, 1.0),
+) -> tuple[Expr, Expr, Expr]:
+    """(2) blended into the kinematic single-track model below ``2 v_blend`` (beyond the paper).
+
+    Above ``2 v_blend`` this is (2a)-(2c) exactly. Below ``v_blend`` the truck rolls without
+    slip: ``gamma -> v_x tan(delta_f) / (l_f + l_r)`` and ``v_y -> l_r gamma`` with the time
+    constant :data:`KINEMATIC_TIME_CONSTANT`, and ``v_x_dot = F_x / m``; in between the two
+    right-hand sides are blended by a smoothstep in ``v_x``. The slip angles (5) divide by
+    ``max(v_x, v_blend / 2)``, so the model is finite at standstill (as in the CommonRoad
+    vehicle models, which switch to the kinematic model at low speed). ``lateral_scale``
+    multiplies the front and rear lateral forces (the plant's friction ellipse).
+    """
+    v_s = k.fmax(v_x, 0.5 * p.v_blend) if p.v_blend > 0 else v_x
+    alpha_f, alpha_r = _slip(v_s, v_y, gamma, delta_f, p)  # (5) on the bounded speed
+    F_yf = lateral_scale[0] * _mf(alpha_f, p.B_f, p.C_f, p.D_f, p.E_f, k.sin, k.atan)  # (3)
+    F_yr = lateral_scale[1] * _mf(alpha_r, p.B_r, p.C_r, p.D_r, p.E_r, k.sin, k.atan)  # (4)
+    if p.v_blend <= 0:  # (2) as printed
+        return (v_y * gamma + F_x / p.m, -v_x * gamma + (F_yf + F_yr) / p.m,
+                (p.l_f * F_yf - p.l_r * F_yr) / p.I_z)  # fmt: skip
+    w = k.fmin(k.fmax((v_x - p.v_blend) / p.v_blend, 0.0), 1.0)
+    w = w * w * (3.0 - 2.0 * w)  # smoothstep: 0 below v_blend, 1 above 2 v_blend
+    gamma_kin = v_x * k.tan(delta_f) / (p.l_f + p.l_r)
+    v_y_kin = p.l_r * gamma_kin
+    v_x_dot = w * v_y * gamma + F_x / p.m  # (2a)
+    v_y_dot = (
+        w * (-v_x * gamma + (F_yf + F_yr) / p.m)
+        + (1.0 - w) * (v_y_kin - v_y) / KINEMATIC_TIME_CONSTANT
+    )  # (2b)
+    gamma_dot = (
+        w * (p.l_f * F_yf - p.l_r * F_yr) / p.I_z
+        + (1.0 - w) * (gamma_kin - gamma) / KINEMATIC_TIME_CONSTANT
+    )  # (2c)
     return v_x_dot, v_y_dot, gamma_dot
 
 

@@ -17,25 +17,49 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TypeVar
 
+from controllers.envelope import EnvelopeParams
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams
 from controllers.nmpc import InnerLoopParams
-from controllers.vehicle import VehicleParams
+from controllers.vehicle import PRESETS, VehicleParams
 from platoon_cosim.errors import ScenarioError
 
 T = TypeVar("T")
 
 #: The parameter tables of a parameters file (and of ``platoon.toml``).
-TABLES = ("vehicle", "outer_loop", "inner_loop")
+TABLES = ("vehicle", "outer_loop", "inner_loop", "envelope")
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """Parameters of the controllers of one truck type."""
+    """Parameters of the controllers of one truck type.
+
+    The defaults are the paper's (Tables II, III, no envelope): what ``reproduce`` and
+    ``offline`` use. A scenario's defaults are :meth:`truck`'s.
+    """
 
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     outer_loop: OuterLoopParams = field(default_factory=OuterLoopParams)
     inner_loop: InnerLoopParams = field(default_factory=InnerLoopParams)
+    envelope: EnvelopeParams | None = None  # the physical envelope (controllers.envelope)
+
+    @classmethod
+    def truck(cls) -> ControllerConfig:
+        """The defaults of a scenario: the default truck inside the envelope.
+
+        The 18 t truck needs Gauss-Newton to convergence in the inner loop (README, "The 18 t
+        truck"): ``max_iterations = 3``. With the jerk limit on F_x, the inner loop's short
+        horizon (0.25 s) cannot see that a deceleration must be unwound a second before the
+        speed is reached; weighting the acceleration part of the generalised input (47) like the
+        speed (``Gamma_u[0] = Gamma_x[0] = 3e5``, Table III: 1e-10) makes it track the
+        reference's acceleration too, and removes the overshoot (1.4 m/s -> 0.1 m/s in the
+        default scenario).
+        """
+        return cls(
+            vehicle=VehicleParams.default_truck(),
+            inner_loop=InnerLoopParams(max_iterations=3, Gamma_u=(3.0e5, 1.0e-2, 1.1e-6)),
+            envelope=EnvelopeParams(),
+        )
 
     @property
     def v_range(self) -> tuple[float, float]:
@@ -61,8 +85,10 @@ def _convert(value: Any) -> Any:
     return tuple(value) if isinstance(value, list) else value
 
 
-def from_table(cls: type[T], table: Any, path: Path, section: str) -> T:
+def from_table(cls: type[T], table: Any, path: Path, section: str, base: T | None = None) -> T:
     """Build the frozen dataclass ``cls`` from the TOML table ``[section]`` of ``path``.
+
+    Keys the table does not set keep ``base``'s values (the dataclass' defaults without one).
 
     Raises
     ------
@@ -82,6 +108,8 @@ def from_table(cls: type[T], table: Any, path: Path, section: str) -> T:
         )
     kwargs = {k: _convert(v) for k, v in table.items()}
     try:
+        if base is not None:
+            return dataclasses.replace(base, **kwargs)  # type: ignore[type-var]
         return cls(**kwargs)
     except ParameterError as e:
         raise ScenarioError(path, f"{section}.{e.field}", e.message) from e
@@ -89,21 +117,46 @@ def from_table(cls: type[T], table: Any, path: Path, section: str) -> T:
         raise ScenarioError(path, section, f"invalid value: {e}") from e
 
 
+def _vehicle(table: Any, path: Path, default: VehicleParams) -> VehicleParams:
+    """``[vehicle]``: a ``preset`` (:data:`controllers.vehicle.PRESETS`) and overrides on it."""
+    if not isinstance(table, Mapping):
+        raise ScenarioError(path, "vehicle", f"expected a table [vehicle], got {table!r}")
+    rest = dict(table)
+    base = default
+    if "preset" in rest:
+        name = rest.pop("preset")
+        if not isinstance(name, str) or name not in PRESETS:
+            raise ScenarioError(
+                path, "vehicle.preset", f"expected one of {', '.join(PRESETS)}, got {name!r}"
+            )
+        base = VehicleParams.preset(name)
+    return from_table(VehicleParams, rest, path, "vehicle", base)
+
+
 def load_controller_config(
-    path: Path | None, data: Mapping[str, Any] | None = None
+    path: Path | None,
+    data: Mapping[str, Any] | None = None,
+    *,
+    defaults: ControllerConfig | None = None,
 ) -> ControllerConfig:
-    """Load ``[vehicle]``, ``[outer_loop]``, ``[inner_loop]`` from a file (defaults if ``None``).
+    """Load ``[vehicle]``, ``[outer_loop]``, ``[inner_loop]``, ``[envelope]`` from a file.
 
     Parameters
     ----------
     path
-        The TOML file, or ``None`` for the paper's defaults.
+        The TOML file, or ``None`` for the defaults.
     data
         Already parsed contents of ``path`` (the scenario loader passes its own), in which case
         only the known tables are read and the other top-level keys are left to the caller.
+    defaults
+        What the tables override: the paper's (``ControllerConfig()``) unless given (a scenario
+        passes :meth:`ControllerConfig.truck`). ``[vehicle] preset`` replaces the vehicle's
+        defaults by a named set; ``[envelope]`` sets the envelope's limits (with the paper's
+        defaults, a table ``[envelope]`` turns it on).
     """
+    base = defaults if defaults is not None else ControllerConfig()
     if path is None:
-        return ControllerConfig()
+        return base
     if data is None:
         data = read_toml(path)
         unknown = sorted(set(data) - set(TABLES))
@@ -111,7 +164,18 @@ def load_controller_config(
             raise ScenarioError(
                 path, unknown[0], f"unknown table; expected some of {', '.join(TABLES)}"
             )
-    vehicle = from_table(VehicleParams, data.get("vehicle", {}), path, "vehicle")
-    outer = from_table(OuterLoopParams, data.get("outer_loop", {}), path, "outer_loop")
-    inner = from_table(InnerLoopParams, data.get("inner_loop", {}), path, "inner_loop")
-    return ControllerConfig(vehicle=vehicle, outer_loop=outer, inner_loop=inner)
+    vehicle = _vehicle(data.get("vehicle", {}), path, base.vehicle)
+    outer = from_table(OuterLoopParams, data.get("outer_loop", {}), path, "outer_loop",
+                       base.outer_loop)  # fmt: skip
+    inner = from_table(InnerLoopParams, data.get("inner_loop", {}), path, "inner_loop",
+                       base.inner_loop)  # fmt: skip
+    envelope = base.envelope
+    if "envelope" in data:
+        envelope = from_table(EnvelopeParams, data["envelope"], path, "envelope",
+                              envelope or EnvelopeParams())  # fmt: skip
+    if envelope is not None:
+        try:
+            envelope.check_vehicle(vehicle)
+        except ParameterError as e:
+            raise ScenarioError(path, f"envelope.{e.field}", e.message) from e
+    return ControllerConfig(vehicle=vehicle, outer_loop=outer, inner_loop=inner, envelope=envelope)

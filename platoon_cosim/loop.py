@@ -36,7 +36,7 @@ from controllers.coordinator import (
     find_intruders,
     nearest_lane,
 )
-from controllers.vehicle import plant_step
+from controllers.plant import TruckPlant
 from platoon_cosim.errors import SimulationError
 from platoon_cosim.recorder import Recorder
 from platoon_cosim.road import Road
@@ -57,7 +57,9 @@ SUMO_ARGS = ("--no-warnings", "true")
 class LoopState:
     """What the loop keeps between SUMO steps."""
 
-    plants: dict[str, FloatArray] = field(default_factory=dict)  # [x, y, psi, v_x, v_y, gamma]
+    # [x, y, psi, v_x, v_y, gamma, F_x_applied, delta_f_applied] (controllers.plant)
+    plants: dict[str, FloatArray] = field(default_factory=dict)
+    plant: TruckPlant | None = None
     lengths: dict[str, float] = field(default_factory=dict)
     widths: dict[str, float] = field(default_factory=dict)
     controller: PlatoonController | None = None
@@ -111,7 +113,7 @@ def run_loop(
     c = scenario.controller
     params = CoordinatorParams(
         vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, spacing=scenario.spacing,
-        safety=scenario.safety, topology=scenario.topology,
+        safety=scenario.safety, topology=scenario.topology, envelope=c.envelope,
     )  # fmt: skip
     road = Road.from_net(scenario.net_file, scenario.routes[scenario.leader])
     lanes = road.lane_offsets()
@@ -130,6 +132,7 @@ def run_loop(
                 f"{scenario.step_length} s"
             )
         dt = sumo.step_length
+        plant = st.plant = TruckPlant(c.vehicle, dt, PLANT_SUBSTEPS)
         rec.seed = sumo.seed_used
         while True:
             t_sumo0 = time.perf_counter()
@@ -164,10 +167,7 @@ def run_loop(
                 out, states = _control_step(scenario, st, step, road, lanes, sumo, t)
                 rec.record(t, out, states, st.plants, step)  # the plant states at t
                 for vid, cmd in out.commands.items():
-                    st.plants[vid] = nx = plant_step(
-                        st.plants[vid], np.array([cmd.F_x, cmd.delta_f]), dt, c.vehicle,
-                        PLANT_SUBSTEPS,
-                    )  # fmt: skip
+                    st.plants[vid] = nx = plant.step(st.plants[vid], (cmd.F_x, cmd.delta_f))
                     sumo.push_pose(
                         vid, nx[0], nx[1], nx[2], nx[3], cog_to_front(scenario, st.lengths[vid])
                     )
@@ -194,7 +194,8 @@ def _sync_plant(st: LoopState, scenario: Scenario, step: SumoStep, vid: str) -> 
     if v is None:
         return
     x, y, psi = sumo_to_cog(v.x, v.y, v.angle, cog_to_front(scenario, v.length))
-    st.plants[vid] = np.array([x, y, psi, v.speed, 0.0, 0.0])
+    assert st.plant is not None
+    st.plants[vid] = st.plant.initial_state(x, y, psi, v.speed)
 
 
 def _handle_arrivals(step: SumoStep, st: LoopState, rec: Recorder, scenario: Scenario) -> None:

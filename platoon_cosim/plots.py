@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
+from platoon_cosim import metrics
 from platoon_cosim.config import ControllerConfig
 
 if TYPE_CHECKING:
@@ -109,28 +110,89 @@ def _phase_spans(ts: pd.DataFrame) -> list[tuple[float, float, str]]:
     return spans
 
 
+def _acceleration_panel(ax: Any, ts: pd.DataFrame, colours: dict[str, str]) -> None:
+    """a_x (solid) and a_y (dotted) of each truck (:func:`metrics.accelerations`), limits dashed.
+
+    The lateral limit is drawn around what the curve needs (``v_x^2 kappa``, the median over
+    the trucks at each step): on a straight road, +-1 m/s^2.
+    """
+    from matplotlib.ticker import FormatStrFormatter, NullLocator
+
+    lim = metrics.EnvelopeLimits()
+    acc = metrics.accelerations(ts)
+    for vid, g in acc.groupby("vehicle", sort=True):
+        c = colours.get(str(vid))
+        for _seg, s in g.groupby("segment", sort=True):  # a break stays a gap in the curve
+            t = s["t"].to_numpy()
+            ax.plot(t, s["a_x"], color=c, linewidth=1.0)
+            ax.plot(t, s["a_y"], color=c, linewidth=1.0, linestyle=":")
+    kw = {"linestyle": "--", "linewidth": 1.0}
+    ax.axhline(lim.acceleration_max, color="tab:red", **kw)
+    ax.axhline(-lim.deceleration_max, color="darkred", **kw)
+    if not acc.empty:
+        need = (acc["a_y"] - acc["a_y_excess"]).groupby(acc["t"].round(6)).median()
+        t = need.index.to_numpy(float)
+        for sign in (1.0, -1.0):
+            ax.plot(t, need.to_numpy() + sign * lim.lateral_excess_max, color="tab:purple", **kw)
+    handles = [
+        ax.plot([], [], color="0.2", linewidth=1.0)[0],
+        ax.plot([], [], color="0.2", linewidth=1.0, linestyle=":")[0],
+        ax.plot([], [], color="tab:red", **kw)[0],
+        ax.plot([], [], color="darkred", **kw)[0],
+        ax.plot([], [], color="tab:purple", **kw)[0],
+    ]
+    labels = [
+        "$a_x$",
+        "$a_y$",
+        f"ISO 15622: $a_x$ <= {lim.acceleration_max:g}",
+        f"ISO 15622: $a_x$ >= -{lim.deceleration_max:g} ({lim.deceleration_window_s:g} s mean)",
+        rf"UN R79 lane change: $|a_y - v_x^2\kappa|$ <= {lim.lateral_excess_max:g}",
+    ]
+    # above the axes, never over a curve
+    ax.legend(handles, labels, loc="lower left", bbox_to_anchor=(0.0, 1.0), fontsize=7, ncol=5,
+              frameon=False, borderaxespad=0.1)  # fmt: skip
+    linear = 2.0 * max(lim.acceleration_max, lim.deceleration_max)  # [m/s^2]
+    peak = float(np.nanmax(np.abs(acc[["a_x", "a_y"]].to_numpy()))) if not acc.empty else 0.0
+    if peak > 2.0 * linear:  # far outside the envelope: linear near the limits, log beyond
+        ax.set_yscale("symlog", linthresh=linear, linscale=3.0)
+        decades = [10.0**k for k in range(1, 6) if linear < 10.0**k < 10.0 * peak]
+        ticks = [0.0, lim.lateral_excess_max, -lim.lateral_excess_max, lim.acceleration_max,
+                 -lim.deceleration_max]  # fmt: skip
+        ax.set_yticks(sorted([*ticks, *decades, *(-d for d in decades)]))
+        ax.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+        ax.yaxis.set_minor_locator(NullLocator())
+        ax.set_ylabel(f"$a_x$, $a_y$ [m/s$^2$] (log beyond $\\pm${linear:g})")
+    else:
+        ax.set_ylabel("$a_x$, $a_y$ [m/s$^2$]")
+
+
 def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
     """Figs. 9-14 in the paper's style.
 
-    ``run.png``: speeds, positions, lateral positions and spacing errors with the phases shaded;
+    ``run.png``: speeds, positions, lateral positions, spacing errors and the accelerations
+    (:func:`metrics.accelerations`, the envelope's limits dashed) with the phases shaded;
     ``timing.png``: the computation time per step.
     """
     plt = _pyplot()
     paths = []
-    fig, axes = plt.subplots(4, 1, figsize=(11, 12), sharex=True)
+    fig, axes = plt.subplots(5, 1, figsize=(11, 15), sharex=True)
     spans = _phase_spans(ts) if not ts.empty else []
     for ax in axes:
         for start, end, ph in spans:
             if ph != "vehicle-following":
                 ax.axvspan(start, end, color=PHASE_COLOURS.get(ph, "#eeeeee"), zorder=0)
+    colours: dict[str, str] = {}
     for vid, g in ts.groupby("vehicle", sort=True):
         t = g["t"].to_numpy()
-        axes[0].plot(t, g["v_x"], label=str(vid))
-        axes[1].plot(t, g["x"], label=str(vid))
-        axes[2].plot(t, g["y"], label=str(vid))
-        axes[3].plot(t, g["e_x"], label=str(vid))
-    for ax, label in zip(axes, ["$v_x$ [m/s]", "x [m]", "y [m]", "$e_x$ [m]"], strict=True):
+        (line,) = axes[0].plot(t, g["v_x"], label=str(vid))
+        colours[str(vid)] = line.get_color()
+        axes[1].plot(t, g["x"], label=str(vid), color=line.get_color())
+        axes[2].plot(t, g["y"], label=str(vid), color=line.get_color())
+        axes[3].plot(t, g["e_x"], label=str(vid), color=line.get_color())
+    _acceleration_panel(axes[4], ts, colours)
+    for ax, label in zip(axes[:4], ["$v_x$ [m/s]", "x [m]", "y [m]", "$e_x$ [m]"], strict=True):
         ax.set_ylabel(label)
+    for ax in axes:
         ax.grid(alpha=0.3)
     axes[0].legend(loc="best", fontsize=8, ncol=4)
     axes[-1].set_xlabel("t [s]")

@@ -17,6 +17,7 @@ import pandas as pd
 from controllers import decision as fsm
 from controllers.dmpc import OuterStatus
 from controllers.nmpc import InnerStatus
+from platoon_cosim import metrics
 from platoon_cosim.outputs import atomic_write_text
 
 if TYPE_CHECKING:
@@ -28,7 +29,7 @@ if TYPE_CHECKING:
 TIMESERIES_COLUMNS = [
     "t", "vehicle", "phase", "predecessor", "lane_target", "x", "y", "psi", "v_x", "v_y",
     "gamma", "F_x", "delta_f", "e_x", "e_y", "e_psi", "v_x_ref", "v_y_ref", "gamma_ref", "gap",
-    "outer_solve_s", "inner_solve_s", "fallback",
+    "outer_solve_s", "inner_solve_s", "fallback", "F_x_applied", "delta_f_applied", "kappa",
 ]  # fmt: skip
 #: Columns of ``events.csv``.
 EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason"]
@@ -114,11 +115,14 @@ class Recorder:
                 self.outer_u.setdefault(vid, []).append((t, outer.u0.copy()))
                 self.softened += outer.status is OuterStatus.SOFTENED
             z = cmd.zeta[0]
+            # what the actuators deliver: the plant's states 6, 7 when it models them, else the
+            # commands (ideal actuators)
+            f_x, delta = (p[6], p[7]) if len(p) >= 8 else (cmd.F_x, cmd.delta_f)
             self.rows.append((
                 t, vid, d.phase.value, a.predecessor, a.lane, p[0], p[1], p[2], p[3], p[4], p[5],
                 cmd.F_x, cmd.delta_f, e[0], e[1], e[2], z[0], z[1], z[2], gap,
                 outer.solve_time_s if outer is not None else math.nan,
-                cmd.inner.solve_time_s, fallback,
+                cmd.inner.solve_time_s, fallback, f_x, delta, me.curvature,
             ))  # fmt: skip
 
     def finish(self, wall_s: float) -> None:
@@ -206,6 +210,12 @@ class Recorder:
             "max_increment_ratio": worst,
             "background_vehicles": len(self.background),
             "background_mean_speed_mps": float(np.mean(bg_speeds)) if bg_speeds else None,
+            "envelope": metrics.envelope(
+                ts,
+                self.events_frame(),
+                self.scenario.controller.vehicle,
+                dt=self.scenario.step_length,
+            ),
         }
 
     def write(self, folder: Path, *, csv: bool = False) -> dict[str, Any]:

@@ -123,7 +123,7 @@ class Scenario:
     spacing: Spacing
     leader_profile: SpeedProfile | None
     manoeuvres: tuple[Manoeuvre, ...]
-    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig.truck)
     safety: fsm.SafetyParams = field(default_factory=fsm.SafetyParams)
     truck: TruckGeometry = field(default_factory=TruckGeometry)
     routes: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # edges by vehicle id
@@ -245,7 +245,9 @@ def load_scenario(sumocfg: Path) -> Scenario:
         raise ScenarioError(
             toml_path, unknown[0], f"unknown table; expected some of {', '.join(sorted(known))}"
         )
-    controller = load_controller_config(toml_path, {k: data[k] for k in TABLES if k in data})
+    controller = load_controller_config(
+        toml_path, {k: data[k] for k in TABLES if k in data}, defaults=ControllerConfig.truck()
+    )
     tau1, tau2 = controller.outer_loop.tau1, controller.inner_loop.tau2
     if abs(step_length - tau2) > 1e-9:
         raise ScenarioError(

@@ -109,7 +109,7 @@ def platoon_toml(s: dict) -> str:
 
 CONSTANT = ([0.0], [20.0])
 VARYING = ([0.0, 20.0, 30.0, 60.0, 70.0, 100.0, 110.0], [20.0, 20.0, 24.0, 24.0, 18.0, 18.0, 22.0])
-CURVE_PROFILE = ([0.0, 20.0, 30.0, 60.0, 70.0], [20.0, 20.0, 25.0, 25.0, 20.0])
+CURVE_PROFILE = ([0.0, 20.0, 40.0, 70.0, 90.0], [20.0, 20.0, 25.0, 25.0, 20.0])
 CUT_IN = {"kind": '"cut-in"', "vehicle": '"V2"', "behind": '"V1"', "trigger": "{ time = 40.0 }"}
 CUT_OUT = {"kind": '"cut-out"', "vehicle": '"V2"', "target_lane": "1", "trigger": "{ time = 40.0 }"}
 

@@ -157,15 +157,15 @@ def test_an_interrupted_run_leaves_nothing(tmp_path):
     out = tmp_path / "out"
     code = f"""
 import sys
-import platoon_cosim.loop as loop
-real = loop.plant_step
+from controllers.plant import TruckPlant
+real = TruckPlant.step
 calls = [0]
 def interrupted(*args, **kwargs):
     calls[0] += 1
     if calls[0] > 100:
         raise KeyboardInterrupt
     return real(*args, **kwargs)
-loop.plant_step = interrupted
+TruckPlant.step = interrupted
 from platoon_cosim.cli import main
 sys.exit(main(["run", "--out", {str(out)!r}, "--end", "20", "--quiet"]))
 """

@@ -48,7 +48,7 @@ CASES = {
     "cut_in_varying_speed": (100.0, [[VF, GG, LC, VF]], (90.0, 100.0)),
     "cut_out_constant_speed": (70.0, [[VF, LC, VF], [VF, GG, LC, VF]], (62.0, 70.0)),
     "cut_out_varying_speed": (100.0, [[VF, LC, VF], [VF, GG, LC, VF]], (90.0, 100.0)),
-    "following_curved": (70.0, [[VF]], (40.0, 60.0)),
+    "following_curved": (70.0, [[VF]], (55.0, 70.0)),
 }
 
 
@@ -234,3 +234,20 @@ def test_gui_runs_the_same_co_simulation(tmp_path):
     for key in ("sim_time_s", "collisions_platoon", "collisions_total", "min_gap_m",
                 "background_vehicles", "increment_violations", "fallbacks"):  # fmt: skip
         assert summaries[0][key] == summaries[1][key], key
+
+
+def test_envelope_holds(run):
+    """ISO 15622 and UN R79 figures (DESIGN.md section 8) in every bundled scenario, from the plant."""
+    name, _, _, summary = run
+    env = summary["envelope"]
+    overall = env["overall"]
+    assert overall["a_x_max_mps2"] <= 2.0, name
+    assert overall["a_x_2s_min_mps2"] >= -3.5, name
+    assert overall["jerk_1s_max_mps3"] <= 2.5 + 1e-6, name
+    assert overall["lateral_jerk_05s_max_mps3"] <= 5.0, name
+    for lc in env["lane_changes"]:
+        assert lc["finished"] and lc["duration_s"] < 10.0, lc
+        assert lc["lateral_excess_05s_max_mps2"] <= 1.0, lc
+        assert lc["lateral_jerk_05s_max_mps3"] <= 5.0, lc
+    assert env["events"]["emergency_braking"] == 0, name  # normal driving needs none
+    assert env["peak_slip_fraction"]["front"] < 1.0 and env["peak_slip_fraction"]["rear"] < 1.0

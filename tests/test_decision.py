@@ -4,9 +4,12 @@ Covered: every transition of Fig. 4 for cut-in and cut-out with the manoeuvring 
 front (right behind V0), in the middle and at the back of the platoon; the communication matrix
 (predecessor, positions apart, lane, centreline set, membership) in each phase; the switching set
 (20) at its boundary; gating of lane changes by the target lane's gaps (``safe_distance``);
-intruders; request queueing and rejection (Remark 2); and hypothesis properties over random
-observation sequences (one predecessor each, no cycles, predecessors ahead, the cut-in vehicle
-nobody's predecessor before lane-changing, no VF -> LC for a cut-in, events match phase changes).
+intruders; request queueing and rejection (Remark 2); the supervisor (manoeuvre and lane-change
+timeouts: abort with a reason back to the assignments of before, or completion once the lane
+changer has crossed); and hypothesis properties over random observation sequences, with short
+timeouts among them (one predecessor each, no cycles, predecessors ahead, the cut-in vehicle
+nobody's predecessor before lane-changing, no VF -> LC for a cut-in, events match phase changes,
+no manoeuvre outlives its timeouts, aborts restore the assignments of before).
 
 Errors e_x, e_y in an observation are measured against the previous decision's assignment (the
 caller computes them); here they are written directly into the observation.
@@ -17,7 +20,7 @@ Bumpless transfer is the control layer's job, not the FSM's: not tested here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -760,6 +763,284 @@ def test_cut_in_behind_the_truck_that_just_cut_in() -> None:
     assert d.rejected == () and d.phase is GG
 
 
+# --- the supervisor: manoeuvres that cannot finish ---------------------------------------------
+
+#: Short timeouts for the supervisor's tests (0.05 s per step).
+QUICK = replace(CLASSIC, manoeuvre_timeout=1.0, lane_change_timeout=0.5)
+
+
+def run_until_phase_change(sim: Sim, limit: int = 100, **kw: object) -> Decision:
+    """Step ``sim`` with the same inputs until the phase changes; that step's decision."""
+    for _ in range(limit):
+        before = sim.state.phase
+        d = sim.step(**kw)
+        if d.phase is not before:
+            return d
+    raise AssertionError(f"no phase change in {limit} steps")
+
+
+def test_safety_params_timeout_defaults() -> None:
+    p = SafetyParams()
+    assert p.manoeuvre_timeout == 60.0
+    assert p.lane_change_timeout == 10.0  # UN R79
+
+
+@pytest.mark.parametrize("name", ["manoeuvre_timeout", "lane_change_timeout"])
+@pytest.mark.parametrize("value", [0.0, -1.0, math.nan, math.inf])
+def test_safety_params_refuse_a_non_positive_timeout(name: str, value: float) -> None:
+    with pytest.raises(ParameterError) as err:
+        SafetyParams(**{name: value})
+    assert err.value.field == name
+
+
+def test_cut_in_whose_gap_never_closes_aborts_after_the_default_timeout() -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=SafetyParams(deceleration=3.0, time_gap=1.0))
+    sim.errors["V2"] = EX_OUT  # V2 never reaches twice the spacing
+    assert sim.step(cut_in("C", "V1")).phase is GG
+    sim.t = 60.0  # exactly the timeout after the start: not yet
+    d = sim.step()
+    assert d.phase is GG and d.events == () and d.reason == "waiting for (20): V2"
+    d = sim.step()  # t = 60.05
+    assert d.phase is VF
+    why = (
+        "abort: cut-in of C behind V1 not done after 60.05 s (manoeuvre_timeout 60.0 s) in "
+        "gap-generation: spacing error of V2 3.00 m > e_x^s 0.5 m"
+    )
+    assert [(e.vehicle, e.from_phase, e.to_phase, e.reason) for e in d.events] == [
+        ("C", "gap-generation", "vehicle-following", why)
+    ]
+    assert d.reason == why
+    # back to vehicle-following as before the request: C outside, following its slot, own lane
+    assert d.assignments == chain(MEMBERS) | {"C": Assignment("V1", 1, SIDE, 0, False)}
+    assert sim.state.members == MEMBERS and sim.state.active is None
+    assert sim.state.outsiders == (("C", "V1", None),)
+    d = sim.step()
+    assert d.phase is VF and d.events == () and d.reason == "vehicle-following"
+
+
+@pytest.mark.parametrize(
+    ("errors", "kw", "detail"),
+    [
+        ({"C": (0.0, -0.3)}, {}, "lateral error of C -0.30 m < -e_y^s -0.05 m"),
+        (
+            {"C": (-1.25, 0.0), "V2": (0.0, 0.07)},
+            {},
+            "spacing error of C -1.25 m < -e_x^s -0.5 m; lateral error of V2 0.07 m > e_y^s 0.05 m",
+        ),
+        (
+            {},
+            {"target_follower": Neighbour("car7", 12.3, SPEED)},
+            "target lane not safe: gap 12.3 m to car7 behind < 25.0 m",
+        ),
+        (
+            {"V2": EX_OUT},
+            {"intruders": (("V2", Neighbour("car9", 8.0, SPEED)),)},
+            "intruder car9 in the gap (8.0 m ahead of V2)",
+        ),
+    ],
+)
+def test_cut_in_abort_reason_says_what_gap_generation_waited_for(
+    errors: dict, kw: dict, detail: str
+) -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=QUICK)
+    sim.errors |= errors
+    sim.step(cut_in("C", "V1"), **kw)
+    d = run_until_phase_change(sim, **kw)
+    assert d.phase is VF
+    assert d.reason.startswith("abort: cut-in of C behind V1 not done after 1.05 s")
+    assert d.reason.endswith(f"(manoeuvre_timeout 1.0 s) in gap-generation: {detail}")
+    assert sim.t == pytest.approx(1.1)  # the first step more than 1 s after the start
+
+
+def test_aborted_cut_in_candidate_follows_its_old_slot_again() -> None:
+    sim = Sim(candidates=(("C", "V3"),), params=QUICK)  # slot: behind V3
+    d = sim.step(cut_in("C", "V1"), errors={"V2": EX_OUT})
+    assert d.assignments["C"].predecessor == "V1"
+    d = run_until_phase_change(sim)
+    assert d.phase is VF and d.reason.startswith("abort: ")
+    assert d.assignments == chain(MEMBERS) | {"C": Assignment("V3", 1, SIDE, 0, False)}
+
+
+@pytest.mark.parametrize(("vc", "prev", "nxt"), CUT_OUT_SLOTS)
+def test_cut_out_blocked_by_target_lane_traffic_aborts(vc: str, prev: str, nxt: str | None) -> None:
+    sim = Sim(params=QUICK)
+    blocked = {"target_follower": Neighbour("car7", 12.3, SPEED)}
+    assert sim.step(cut_out(vc), **blocked).phase is GG
+    d = run_until_phase_change(sim, **blocked)
+    assert d.phase is VF
+    assert phase_events(d) == [(vc, "gap-generation", "vehicle-following")]
+    assert d.reason == (
+        f"abort: cut-out of {vc} to lane {SIDE} not done after 1.05 s (manoeuvre_timeout 1.0 s) "
+        "in gap-generation: target lane not safe: gap 12.3 m to car7 behind < 25.0 m"
+    )
+    assert d.assignments == chain(MEMBERS)  # still a member, on the platoon's lane
+    assert sim.state.members == MEMBERS and sim.state.outsiders == ()
+
+
+def test_cut_in_lane_change_exceeding_its_timeout_before_crossing_aborts() -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=QUICK)
+    sim.step(cut_in("C", "V1"))
+    assert sim.step().phase is LC  # t = 0.05
+    # C stays nearest to its own lane's centreline, 1.6 m from the platoon's
+    d = run_until_phase_change(sim, errors={"C": (0.0, 1.6)})
+    assert d.phase is VF
+    assert sim.t == pytest.approx(0.65)  # the first step more than 0.5 s into lane-changing
+    assert d.reason == (
+        "abort: cut-in of C behind V1 not done after 0.55 s (lane_change_timeout 0.5 s) in "
+        "lane-changing: C still in lane 0, 1.60 m from the centreline of lane 1"
+    )
+    assert phase_events(d) == [("C", "lane-changing", "vehicle-following")]
+    # back to its lane, following V1 from there; V2 follows V1 again
+    assert d.assignments == chain(MEMBERS) | {"C": Assignment("V1", 1, SIDE, 0, False)}
+    assert "C" not in sim.state.members
+
+
+@pytest.mark.parametrize(("vc", "prev", "nxt"), CUT_OUT_SLOTS)
+def test_cut_out_lane_change_exceeding_its_timeout_before_crossing_aborts(
+    vc: str, prev: str, nxt: str | None
+) -> None:
+    sim = Sim(params=QUICK)
+    assert sim.step(cut_out(vc)).phase is LC  # t = 0
+    d = run_until_phase_change(sim, errors={vc: (0.0, -2.0)})  # still nearest to the platoon's
+    assert d.phase is VF
+    assert d.reason == (
+        f"abort: cut-out of {vc} to lane {SIDE} not done after 0.55 s (lane_change_timeout 0.5 s) "
+        f"in lane-changing: {vc} still in lane {PL}, 2.00 m from the centreline of lane {SIDE}"
+    )
+    # a member again, back on the platoon's centreline
+    assert d.assignments == chain(MEMBERS)
+    assert sim.state.members == MEMBERS and sim.state.returning == ()
+
+
+def test_two_lane_cut_out_aborted_in_between_returns_with_the_centreline_set() -> None:
+    sim = Sim(platoon_lane=0, params=QUICK)
+    sim.lanes |= dict.fromkeys(MEMBERS, 0)
+    sim.step(cut_out("V2", target_lane=2))
+    d = run_until_phase_change(sim, lanes={"V2": 1}, errors={"V2": (0.0, 3.5)})  # lane between
+    assert d.phase is VF and d.reason.startswith("abort: ")
+    assert "V2 still in lane 1, 3.50 m from the centreline of lane 2" in d.reason
+    # back to lane 0, one lane away: the e_y bounds of one lane change
+    assert d.assignments["V2"] == Assignment("V1", 1, 0, 1, True)
+    assert sim.state.returning == (("V2", 0),)
+    d = sim.step()
+    assert d.assignments["V2"] == Assignment("V1", 1, 0, 1, True)
+    d = sim.step(lanes={"V2": 0})  # back in its lane
+    assert d.assignments == chain(MEMBERS, lane=0)
+    assert sim.state.returning == ()
+
+
+def test_two_lane_cut_in_aborted_in_between_returns_to_its_lane() -> None:
+    sim = Sim(candidates=(("C", "V1"),), platoon_lane=2, params=QUICK)
+    sim.lanes |= dict.fromkeys(MEMBERS, 2)  # C in lane 0
+    sim.step(cut_in())
+    assert sim.step().phase is LC
+    d = run_until_phase_change(sim, lanes={"C": 1}, errors={"C": (0.0, 3.0)})
+    assert d.phase is VF and d.reason.startswith("abort: ")
+    assert d.assignments["C"] == Assignment("V1", 1, 0, 1, False)  # lane 0, one lane away
+    d = sim.step(lanes={"C": 0})
+    assert d.assignments["C"] == Assignment("V1", 1, 0, 0, False)
+    assert sim.state.returning == ()
+    assert sim.step(cut_in()).phase is GG  # it may try again
+
+
+def test_cut_in_lane_change_exceeding_its_timeout_after_crossing_completes() -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=QUICK)
+    sim.step(cut_in("C", "V1"))
+    sim.step()
+    # in the platoon's lane, but not yet on its centreline: (20) does not hold, no merge
+    d = run_until_phase_change(sim, lanes={"C": PL}, errors={"C": (0.0, 0.8)})
+    assert d.phase is VF
+    assert d.reason == (
+        "timeout: cut-in of C behind V1 not done after 0.55 s (lane_change_timeout 0.5 s) in "
+        "lane-changing; C already in its target lane 1: completed, not aborted; "
+        "lateral error of C 0.80 m > e_y^s 0.05 m"
+    )
+    assert phase_events(d) == [("C", "lane-changing", "vehicle-following")]
+    assert sim.state.members == ("V1", "C", "V2", "V3")
+    assert d.assignments == chain(("V1", "C", "V2", "V3"))
+    assert sim.state.outsiders == () and sim.state.active is None
+
+
+def test_merged_cut_in_waiting_for_its_follower_completes_on_the_timeout() -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=QUICK)
+    sim.step(cut_in("C", "V1"))
+    sim.step()
+    d = sim.step(lanes={"C": PL}, errors={"V2": EX_OUT})  # merged, V2 not in (20)
+    assert "C" in sim.state.members and d.phase is LC
+    d = run_until_phase_change(sim)
+    assert d.reason.startswith("timeout: ") and d.reason.endswith(
+        "spacing error of V2 3.00 m > e_x^s 0.5 m"
+    )
+    assert d.assignments == chain(("V1", "C", "V2", "V3"))
+
+
+@pytest.mark.parametrize(("vc", "prev", "nxt"), CUT_OUT_SLOTS)
+def test_cut_out_lane_change_exceeding_its_timeout_after_crossing_completes(
+    vc: str, prev: str, nxt: str | None
+) -> None:
+    sim = Sim(params=QUICK)
+    sim.step(cut_out(vc))
+    # nearest to the target centreline, but not within leave_tolerance: not left yet
+    d = run_until_phase_change(sim, lanes={vc: SIDE}, errors={vc: (0.0, 0.9)})
+    assert d.phase is VF
+    assert d.reason == (
+        f"timeout: cut-out of {vc} to lane {SIDE} not done after 0.55 s (lane_change_timeout "
+        f"0.5 s) in lane-changing; {vc} already in its target lane {SIDE}: completed, not "
+        f"aborted; lateral error of {vc} 0.90 m, |e_y| > leave_tolerance 0.5 m"
+    )
+    rest = tuple(m for m in MEMBERS if m != vc)
+    assert sim.state.members == rest
+    assert d.assignments == chain(rest) | {vc: Assignment(prev, 1, SIDE, 0, False)}
+
+
+def test_lane_change_within_its_timeout_is_left_alone() -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=QUICK)
+    sim.step(cut_in("C", "V1"))
+    assert sim.step().phase is LC  # t = 0.05
+    sim.t = 0.55  # exactly lane_change_timeout into lane-changing
+    d = sim.step(errors={"C": (0.0, 1.6)})
+    assert d.phase is LC and d.events == () and d.reason == "C changing lanes"
+    d = sim.step(lanes={"C": PL}, errors={"C": IN_20})  # t = 0.6: done in time, as usual
+    assert d.phase is VF and d.reason == "vehicle-following"
+    assert phase_events(d) == [("C", "lane-changing", "vehicle-following")]
+    assert d.events[0].reason == "C in the platoon's lane, (20) holds"
+
+
+def test_manoeuvre_timeout_also_bounds_lane_changing() -> None:
+    sim = Sim(
+        candidates=(("C", "V1"),),
+        params=replace(CLASSIC, manoeuvre_timeout=1.0, lane_change_timeout=10.0),
+    )
+    sim.step(cut_in("C", "V1"), errors={"V2": EX_OUT})  # t = 0
+    sim.t = 0.9
+    assert sim.step(errors={"V2": IN_20}).phase is LC  # t = 0.9: lane-changing begins
+    d = run_until_phase_change(sim, errors={"C": (0.0, 1.6)})
+    assert d.reason == (
+        "abort: cut-in of C behind V1 not done after 1.05 s (manoeuvre_timeout 1.0 s) in "
+        "lane-changing: C still in lane 0, 1.60 m from the centreline of lane 1"
+    )
+    assert d.assignments == chain(MEMBERS) | {"C": Assignment("V1", 1, SIDE, 0, False)}
+
+
+def test_a_queued_request_starts_after_an_abort() -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=QUICK)
+    d = sim.step(cut_in("C", "V1"), cut_out("V3"), errors={"V2": EX_OUT})
+    assert sim.state.queue == (cut_out("V3"),)
+    d = run_until_phase_change(sim)
+    assert d.phase is VF and d.reason.startswith("abort: cut-in of C")
+    assert sim.state.queue == (cut_out("V3"),)  # starts at the next instant
+    d = sim.step()
+    assert phase_events(d) == [("V3", "vehicle-following", "lane-changing")]
+    assert sim.state.active == cut_out("V3") and sim.state.queue == ()
+    assert sim.state.started == pytest.approx(sim.t - 0.05)  # its own clock
+    # it completes as usual
+    sim.step(lanes={"V3": SIDE}, errors={"V3": (0.0, 0.3)})
+    d = sim.step(errors={"V3": IN_20, "V2": IN_20})
+    assert d.phase is VF and sim.state.members == ("V1", "V2")
+    # and the aborted candidate can ask again
+    assert sim.step(cut_in("C", "V1")).phase is GG
+
+
 # --- hypothesis: invariants over random observation sequences ----------------------------------
 
 H_MEMBERS = ("V1", "V2", "V3", "V4")
@@ -858,7 +1139,9 @@ def _observation(t: float, spec: dict) -> Observation:
     )
 
 
-def _check_step(before: FsmState, obs: Observation, after: FsmState, d: Decision) -> None:
+def _check_step(
+    before: FsmState, obs: Observation, after: FsmState, d: Decision, params: SafetyParams = CLASSIC
+) -> None:
     trucks = set(H_TRUCKS)
     outsiders = {o[0]: o for o in after.outsiders}
     intruder_ids = {n.id for _, n in obs.intruders}
@@ -868,6 +1151,8 @@ def _check_step(before: FsmState, obs: Observation, after: FsmState, d: Decision
     assert not set(after.members) & set(outsiders)
     assert set(after.members) | set(outsiders) == trucks  # no truck lost or duplicated
     assert (after.phase is VF) == (after.active is None)
+    if after.active is None:
+        assert after.started is None and after.lc_started is None
     busy = [r.vehicle for r in ((after.active,) if after.active else ()) + after.queue]
     assert len(busy) == len(set(busy))  # one manoeuvre per vehicle, active or queued
     assert d.phase is after.phase
@@ -932,15 +1217,41 @@ def _check_step(before: FsmState, obs: Observation, after: FsmState, d: Decision
         assert d.assignments[req.vehicle].member
     if req is not None and req.kind is Kind.CUT_OUT and after.phase is GG:
         assert d.assignments[req.vehicle].lane == H_PL
+    returning = dict(after.returning)
     for m in after.members:
-        if not (req is not None and req.vehicle == m and after.phase is LC):
+        if m in returning:  # sent back to the platoon's lane by an abort, not there yet
+            lanes_away = abs(obs.vehicle(m).lane - H_PL)
+            assert returning[m] == H_PL and lanes_away > 0
+            assert d.assignments[m].lane == H_PL and d.assignments[m].centreline_set == lanes_away
+        elif not (req is not None and req.vehicle == m and after.phase is LC):
             assert d.assignments[m].lane == H_PL and d.assignments[m].centreline_set == 0
 
-    # never VF -> LC for a cut-in (GG is never skipped); GG is left only for LC
+    # the supervisor: no manoeuvre outlives its timeouts; aborts and timeout completions only
+    # once one has expired
+    if after.active is not None:
+        tol = 1e-9  # the FSM's tolerance on times summed from steps
+        assert after.started is not None
+        assert obs.t - after.started <= params.manoeuvre_timeout + tol
+        if after.phase is LC:
+            assert after.lc_started is not None
+            assert obs.t - after.lc_started <= params.lane_change_timeout + tol
+    phase_change = [e for e in d.events if e.from_phase != e.to_phase]
+    why = phase_change[0].reason if phase_change else ""
+    aborted, timed_out = why.startswith("abort: "), why.startswith("timeout: ")
+    if aborted or timed_out:
+        assert before.active is not None and after.phase is VF and d.reason == why
+        expired = obs.t - before.started > params.manoeuvre_timeout + 1e-9 or (
+            before.phase is LC and obs.t - before.lc_started > params.lane_change_timeout + 1e-9
+        )
+        assert expired, (why, obs.t, before)
+    for e in d.events:  # only the phase change's reason can start with these
+        assert e in phase_change or not e.reason.startswith(("abort: ", "timeout: "))
+
+    # never VF -> LC for a cut-in (GG is never skipped); GG is left only for LC or by an abort
     if before.phase is VF and after.phase is LC:
         assert after.active is not None and after.active.kind is Kind.CUT_OUT
     if before.phase is GG:
-        assert after.phase in (GG, LC)
+        assert after.phase in (GG, LC) or (after.phase is VF and aborted)
     if before.phase is LC:
         assert after.phase in (LC, VF)
 
@@ -970,21 +1281,37 @@ def _check_step(before: FsmState, obs: Observation, after: FsmState, d: Decision
             assert in_20(act.vehicle) and all(in_20(m) for m in nxt)
     if before.phase is VF and after.phase is LC:
         assert safe(after.active.vehicle)
-    if act is not None and before.phase is LC and after.phase is VF:
+    if act is not None and aborted:  # back to the assignments of before the request
+        assert after.members == before.members
+        a = d.assignments[act.vehicle]
+        if act.kind is Kind.CUT_IN:  # outside, following its slot, in its lane of the start
+            assert not a.member and a.predecessor == H_SLOT[act.vehicle]
+            assert before.origin is None or a.lane == before.origin
+        else:  # a member on the platoon's lane
+            assert a.member and a.lane == H_PL
+        if before.phase is LC:  # it had not crossed into its target lane
+            v = obs.vehicle(act.vehicle)
+            target = H_PL if act.kind is Kind.CUT_IN else act.target_lane
+            assert v is None or v.lane != target
+            assert act.kind is Kind.CUT_OUT or act.vehicle not in before.members
+    elif act is not None and before.phase is LC and after.phase is VF:
         v = obs.vehicle(act.vehicle)
-        assert v is not None and in_20(act.vehicle)
+        assert v is not None and (timed_out or in_20(act.vehicle))
         if act.kind is Kind.CUT_IN:  # a member, right behind the member it cut in behind
-            assert v.lane == H_PL
+            assert v.lane == H_PL or (timed_out and act.vehicle in before.members)
             i = after.members.index(act.vehicle)
             assert (after.members[i - 1] if i else LEADER) == act.behind
-            assert in_20(after.members[i + 1] if i + 1 < len(after.members) else None)
+            assert timed_out or in_20(after.members[i + 1] if i + 1 < len(after.members) else None)
         else:
             assert act.vehicle not in after.members
+            if timed_out and not before.left:  # completed: it had crossed
+                assert v.lane == act.target_lane
     for m in set(before.members) - set(after.members):  # a cut-out truck leaves the platoon...
         v = obs.vehicle(m)
         assert act is not None and act.kind is Kind.CUT_OUT and act.vehicle == m
         assert before.phase is LC and v is not None  # ...only in its target lane, near its line
-        assert v.lane == act.target_lane and abs(v.e_y) <= CLASSIC.leave_tolerance
+        assert v.lane == act.target_lane
+        assert abs(v.e_y) <= CLASSIC.leave_tolerance or timed_out  # (a timeout: not near it)
 
     # events are consistent with the phase changes
     changes = [e for e in d.events if e.from_phase != e.to_phase]
@@ -1011,14 +1338,25 @@ def _check_step(before: FsmState, obs: Observation, after: FsmState, d: Decision
     assert d.reason
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(_observation_spec(), min_size=10, max_size=50))
-def test_fsm_invariants_over_random_observation_sequences(specs: list[dict]) -> None:
+#: The supervisor's timeouts of the random sequences (0.05 s per step, up to 50 steps): short
+#: ones that expire often, and the defaults, which never do.
+_timeouts = st.builds(
+    lambda m, lc: replace(CLASSIC, manoeuvre_timeout=m, lane_change_timeout=lc),
+    st.sampled_from((0.3, 0.5, 1.0, 60.0)),
+    st.sampled_from((0.1, 0.25, 10.0)),
+)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.lists(_observation_spec(), min_size=10, max_size=50), _timeouts)
+def test_fsm_invariants_over_random_observation_sequences(
+    specs: list[dict], params: SafetyParams
+) -> None:
     state = initial_state(H_MEMBERS, H_CANDIDATES)
     for k, spec in enumerate(specs):
         obs = _observation(0.05 * k, spec)
-        new, d = step(state, obs, CLASSIC)
-        _check_step(state, obs, new, d)
+        new, d = step(state, obs, params)
+        _check_step(state, obs, new, d, params)
         assert assignments(new, obs) == d.assignments
-        assert step(state, obs, CLASSIC) == (new, d)  # pure: same inputs, same outputs
+        assert step(state, obs, params) == (new, d)  # pure: same inputs, same outputs
         state = new

@@ -3,7 +3,8 @@
 Known answers: Problem 1 written directly in cvxpy (states as variables, no condensing) and solved
 by Clarabel; properties: hard input and increment constraints always hold, recursive feasibility
 and a non-increasing cost along the closed loop (Theorem 1); the infeasible Case 2 of Section V.A
-is softened, never crashes, and converges.
+is softened, never crashes, and converges; the softened problem (one slack per bound and side,
+checked against its own cvxpy formulation) never relaxes a lower bound for an upper one.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from controllers.dmpc import (
+    N_SLACKS,
+    SLACK_NAMES,
     Dmpc,
     OuterResult,
     OuterStatus,
@@ -202,6 +205,11 @@ def _check_hard_constraints_whatever_the_status(
     r = d.solve(x0, v, u_prev)
     _assert_hard_constraints(d.params, r.u, u_prev)
     np.testing.assert_allclose(r.x, simulate_lpv(x0, v, r.u, d.params.tau1), atol=1e-9)
+    assert r.slack.shape == (N_SLACKS,)
+    if r.status is not OuterStatus.FALLBACK:  # relaxed bounds hold (up to solver accuracy)
+        x_min, x_max = d.params.state_bounds(0)
+        assert np.all(r.x[1:] <= x_max + r.slack_upper + 1e-6)
+        assert np.all(r.x[1:] >= x_min - r.slack_lower - 1e-6)
     if r.status is OuterStatus.OPTIMAL:
         assert np.all(r.slack <= 1e-6)
     elif r.status is OuterStatus.SOFTENED:
@@ -357,7 +365,9 @@ def test_varying_speed_is_outside_theorem_1(dmpc: Dmpc) -> None:
     results, _ = _closed_loop(dmpc, x0, u_prev, 3)
     assert results[0].status is OuterStatus.OPTIMAL
     assert results[1].status is OuterStatus.SOFTENED
-    assert 0 < results[1].slack[1] < 0.02
+    assert 0 < results[1].slack_upper[1] < 0.02
+    assert results[1].slack[SLACK_NAMES.index("e_y_max")] == results[1].slack_upper[1]
+    np.testing.assert_array_equal(np.delete(results[1].slack, 1), 0.0)
     dmpc.reset()
     r = dmpc.solve(x0, 14.0, u_prev)
     x = x0
@@ -380,9 +390,12 @@ def test_case_2_is_softened_and_converges(
     x0, u_prev = CASE_2
     first = d.solve(x0, 25.0, u_prev)
     assert first.status is OuterStatus.SOFTENED
-    assert first.slack[0] > 0  # e_x cannot get below e_x_max = 20.1 m in one step
+    assert first.slack_upper[0] > 0  # e_x cannot get below e_x_max = 20.1 m in one step
     # 35 + tau1 * u1 with u1 >= u_prev - 2.5 = -12.5: e_x(1) >= 28.75 m.
-    assert first.slack[0] >= 28.75 - params.e_x_max - 1e-6
+    assert first.slack_upper[0] >= 28.75 - params.e_x_max - 1e-6
+    # The collision bound e_x_min (22) is not relaxed with it.
+    np.testing.assert_allclose(first.slack_lower, 0.0, atol=1e-7)
+    assert first.x[1:, 0].min() >= params.e_x_min - 1e-7
     _assert_hard_constraints(params, first.u, u_prev)
     assert "soft" in first.message
     d.reset()
@@ -395,6 +408,195 @@ def test_case_2_is_softened_and_converges(
     assert d.softened > softened
 
 
+# --- The softened problem: one slack per bound and per side ---------------------------------
+
+
+def problem1_soft_cvxpy(
+    params: OuterLoopParams,
+    T: TerminalIngredients,
+    x0: np.ndarray,
+    v: float,
+    u_prev: np.ndarray,
+    x_bounds: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The softened Problem 1 written out: states as variables, ``(U, slack)`` in SLACK_NAMES order.
+
+    x_min - s_lo <= x(t) <= x_max + s_up (t = 1..h), the terminal set and the terminal increment
+    relaxed by s_T; each slack >= 0 costs slack_weight s + slack_weight_quadratic s^2. Inputs
+    and increments (29e), (29f) stay hard.
+    """
+    h = params.h
+    A, B = A_matrix(v, params.tau1), B_matrix(params.tau1)
+    Q, R = np.diag(params.Q), np.diag(params.R)
+    P = 0.5 * (T.P + T.P.T)
+    x_min, x_max = params.state_bounds(0) if x_bounds is None else x_bounds
+    u_min, u_max = params.input_bounds()
+    du_min, du_max = params.increment_bounds()
+    X = cp.Variable((h + 1, 3))
+    U = cp.Variable((h, 3))
+    s_up, s_lo, s_t = (cp.Variable(k, nonneg=True) for k in (3, 3, 1))
+    cons = [X[0] == x0]
+    cons += [X[t + 1] == A @ X[t] + B @ U[t] for t in range(h)]
+    cons += [X[t] <= x_max + s_up for t in range(1, h + 1)]
+    cons += [X[t] >= x_min - s_lo for t in range(1, h + 1)]
+    cons += [U[t] >= u_min for t in range(h)] + [U[t] <= u_max for t in range(h)]
+    for t in range(h):
+        du = U[t] - (u_prev if t == 0 else U[t - 1])
+        cons += [du >= du_min, du <= du_max]
+    terminal_increment = T.K @ X[h] - U[h - 1]
+    cons += [terminal_increment >= du_min - s_t, terminal_increment <= du_max + s_t]
+    cons += [T.omega.A @ X[h] <= T.omega.b + s_t]
+    slack = cp.hstack([s_up, s_lo, s_t])
+    cost = cp.quad_form(X[h], P)
+    for t in range(h):
+        cost += cp.quad_form(X[t], Q) + cp.quad_form(U[t], R)
+    cost += params.slack_weight * cp.sum(slack) + params.slack_weight_quadratic * cp.sum_squares(
+        slack
+    )
+    problem = cp.Problem(cp.Minimize(cost), cons)
+    problem.solve(solver=cp.CLARABEL, tol_gap_abs=1e-11, tol_gap_rel=1e-11, tol_feas=1e-11)
+    assert problem.status == cp.OPTIMAL, problem.status
+    return np.asarray(U.value), np.asarray(slack.value)
+
+
+def _tighter_e_x_min(params: OuterLoopParams, e_x_min: float) -> tuple[np.ndarray, np.ndarray]:
+    """The first centreline's X(k) with a tighter lower bound on e_x (still containing 0)."""
+    x_min, x_max = params.state_bounds(0)
+    return np.array([e_x_min, *x_min[1:]]), x_max
+
+
+#: Starts where the hard problem is infeasible: (x0, u_prev, v, e_x_min of X(k) or None).
+SOFT_STARTS = {
+    "case-2": (*CASE_2, 25.0, None),
+    "case-2-full-braking-tight-e_x_min": (
+        CASE_2[0],
+        np.array([-25.0, -0.8, -0.02]),
+        25.0,
+        -1.0,
+    ),
+    "below-e_x_min": (np.array([-20.0, -0.7, -0.02]), np.array([0.0, -0.8, -0.02]), 15.0, None),
+    "heading-error-drives-e_y-below": (np.array([3.0, 2.6, -0.7]), np.zeros(3), 20.0, None),
+}
+
+
+@pytest.mark.parametrize("start", list(SOFT_STARTS))
+def test_softened_problem_matches_its_cvxpy_formulation(
+    start: str, dmpc: Dmpc, params: OuterLoopParams, terminal: TerminalIngredients
+) -> None:
+    """Known answer: the softened Problem 4 is the softened Problem 1 with separate slacks."""
+    x0, u_prev, v, e_x_min = SOFT_STARTS[start]
+    x_bounds = None if e_x_min is None else _tighter_e_x_min(params, e_x_min)
+    r = dmpc.solve(x0, v, u_prev, x_bounds)
+    assert r.status is OuterStatus.SOFTENED
+    U, slack = problem1_soft_cvxpy(params, terminal, x0, v, u_prev, x_bounds)
+    np.testing.assert_allclose(r.u, U, atol=1e-4)
+    np.testing.assert_allclose(r.slack, slack, atol=1e-5)
+
+
+def test_softened_qp_has_one_slack_per_bound_and_side(dmpc: Dmpc, params: OuterLoopParams) -> None:
+    """Structure of the softened QP: 3h + 7 variables; each slack enters its own rows only."""
+    h, nu = params.h, 3 * params.h
+    H, g, C, lower, upper = dmpc.qp_data(CASE_2[0], 25.0, CASE_2[1], soft=True)
+    n = nu + N_SLACKS
+    assert len(SLACK_NAMES) == N_SLACKS == 7
+    assert H.shape == (n, n) and C.shape[1] == n and lower.shape == upper.shape == (n + len(C),)
+    assert dmpc.soft_backend is not dmpc.backend
+    # Exact linear penalty plus the small quadratic term, the same for all seven.
+    np.testing.assert_array_equal(g[nu:], params.slack_weight)
+    np.testing.assert_array_equal(H[nu:, nu:], 2.0 * params.slack_weight_quadratic * np.eye(7))
+    np.testing.assert_array_equal(H[:nu, nu:], 0.0)
+    # Rows: increments (29f), x_max of (29d), x_min of (29d), then the terminal rows.
+    S = C[:, nu:]
+    tiled = np.tile(np.eye(3), (h, 1))
+    np.testing.assert_array_equal(S[:nu], 0.0)  # increments stay hard
+    np.testing.assert_array_equal(S[nu : 2 * nu, :3], -tiled)  # C x <= x_max + s_up
+    np.testing.assert_array_equal(S[nu : 2 * nu, 3:], 0.0)
+    np.testing.assert_array_equal(S[2 * nu : 3 * nu, 3:6], tiled)  # C x + s_lo >= x_min
+    np.testing.assert_array_equal(S[2 * nu : 3 * nu, :3], 0.0)
+    np.testing.assert_array_equal(S[2 * nu : 3 * nu, 6], 0.0)
+    np.testing.assert_array_equal(S[3 * nu :, :6], 0.0)  # terminal rows: the terminal slack only
+    assert np.all(np.abs(S[3 * nu :, 6]) == 1.0)
+    # Slacks >= 0 (simple bounds of z, DAQP's layout), inputs (29e) hard.
+    np.testing.assert_array_equal(lower[nu:n], 0.0)
+    u_min, u_max = params.input_bounds()
+    np.testing.assert_array_equal(lower[:nu], np.tile(u_min, h))
+    np.testing.assert_array_equal(upper[:nu], np.tile(u_max, h))
+
+
+def test_softening_e_x_max_never_relaxes_e_x_min(dmpc: Dmpc, params: OuterLoopParams) -> None:
+    """Far behind (e_x above e_x_max): the collision bound e_x_min (22) stays hard.
+
+    Case 2 (e_x = 35 m): only e_x_max is relaxed, and the predicted e_x stays above e_x_min.
+    The same start at full braking, u1(k-1) = -25 m/s, with an X(k) whose e_x_min is -1 m: the
+    increment bound (+5 m/s per step) makes e_x(1) = 22.5 m and then e_x = -2.5 m unavoidable
+    unless u1(0) brakes less. With one slack shared by both sides (the former formulation) the
+    relaxation e_x_max + 2.4 m let e_x reach -2.5 m = e_x_min - 1.5 m at no extra cost; now the
+    lower side stays at -1 m and the upper one is relaxed further (2.7 m) instead.
+    """
+    x_min = params.state_bounds(0)[0]
+    r = dmpc.solve(CASE_2[0], 25.0, CASE_2[1])
+    assert r.status is OuterStatus.SOFTENED
+    assert r.slack_upper[0] == pytest.approx(28.75 - params.e_x_max, abs=1e-6)
+    np.testing.assert_allclose(r.slack_lower, 0.0, atol=1e-7)
+    assert r.slack_terminal == pytest.approx(0.0, abs=1e-7)
+    assert r.x[1:, 0].min() >= params.e_x_min
+    assert np.all(r.x[1:] >= x_min - 1e-7)
+    assert "e_x_max" in r.message and "e_x_min" not in r.message
+
+    tight = _tighter_e_x_min(params, -1.0)
+    r = dmpc.solve(CASE_2[0], 25.0, np.array([-25.0, -0.8, -0.02]), tight)
+    assert r.status is OuterStatus.SOFTENED
+    np.testing.assert_allclose(r.slack_lower, 0.0, atol=1e-7)
+    assert r.x[1:, 0].min() == pytest.approx(-1.0, abs=1e-6)  # active, not crossed
+    assert np.all(r.x[1:] >= tight[0] - 1e-7)
+    assert r.slack_upper[0] == pytest.approx(2.7, abs=1e-6)  # > 2.4: e_x(1) = 22.8 m
+    assert r.x[1, 0] == pytest.approx(params.e_x_max + r.slack_upper[0], abs=1e-6)
+
+
+def test_a_start_below_e_x_min_relaxes_only_the_lower_side(
+    dmpc: Dmpc, params: OuterLoopParams
+) -> None:
+    """Too close (e_x = -20 m < e_x_min): only e_x_min is relaxed, by what the increments force.
+
+    u1(0) <= u1(k-1) + 5 m/s = 5 m/s gives e_x(1) <= -17.5 m, 12.5 m below e_x_min; e_x_max is
+    not relaxed, and along the closed loop no upper slack is ever used.
+    """
+    x0, u_prev, v, _ = SOFT_STARTS["below-e_x_min"]
+    r = dmpc.solve(x0, v, u_prev)
+    assert r.status is OuterStatus.SOFTENED
+    assert r.slack_lower[0] == pytest.approx(params.e_x_min + 17.5, rel=1e-6)
+    np.testing.assert_allclose(r.slack_upper, 0.0, atol=1e-7)
+    np.testing.assert_allclose(r.slack_lower[1:], 0.0, atol=1e-7)
+    x_max = params.state_bounds(0)[1]
+    assert np.all(r.x[1:] <= x_max + 1e-7)
+    assert "e_x_min" in r.message and "e_x_max" not in r.message
+    dmpc.reset()
+    results, states = _closed_loop(dmpc, x0, u_prev, steps=60)
+    assert all(r.status is not OuterStatus.FALLBACK for r in results)
+    assert sum(r.status is OuterStatus.SOFTENED for r in results) >= 1
+    assert max(float(r.slack_upper.max()) for r in results) <= 1e-7
+    assert np.all(np.array(states)[1:] <= x_max + 1e-7)
+    assert np.abs(states[-1]).max() < 1e-2
+
+
+def test_softened_problem_is_exact_when_the_hard_one_is_feasible(
+    dmpcs: dict[str, Dmpc],
+    reference_problems: list[tuple[np.ndarray, float, np.ndarray, np.ndarray, np.ndarray, float]],
+) -> None:
+    """The softened QP itself, on the feasible starts: the hard solution, all seven slacks 0."""
+    d = dmpcs["daqp"]
+    d.reset()
+    nu = 3 * d.params.h
+    for x0, v, u_prev, U, _, _ in reference_problems:
+        sol = d.soft_backend.solve(*d.qp_data(x0, v, u_prev, soft=True))
+        assert sol.ok, sol.status
+        assert sol.z.shape == (nu + N_SLACKS,)
+        np.testing.assert_allclose(sol.z[nu:], 0.0, atol=1e-9)
+        np.testing.assert_allclose(sol.z[:nu], U.ravel(), atol=1e-4)
+        hard = d.backend.solve(*d.qp_data(x0, v, u_prev))
+        np.testing.assert_allclose(sol.z[:nu], hard.z, atol=1e-8)
+
+
 # --- The fallback (69) ---------------------------------------------------------------------
 
 
@@ -405,7 +607,7 @@ def test_fallback_on_an_infeasible_hard_input_set(dmpc: Dmpc, params: OuterLoopP
     r = dmpc.solve(np.zeros(3), 15.0, u_prev)
     assert r.status is OuterStatus.FALLBACK
     assert dmpc.fallbacks == before + 1
-    assert np.all(np.isnan(r.slack))
+    assert r.slack.shape == (N_SLACKS,) and np.all(np.isnan(r.slack))
     assert "(69)" in r.message
     # No previous solution: u(k-1) held, clipped to U and then to the increment bounds, which
     # take precedence, so u1 comes down at du_min per step until it is inside U.
@@ -555,7 +757,7 @@ def test_softened_qp_data_always_use_the_current_state_bounds(
     """
     d = Dmpc(params, terminal)
     h, nu = params.h, 3 * params.h
-    n_soft = nu + 4
+    n_soft = nu + N_SLACKS
     rows = slice(n_soft + nu, n_soft + 2 * nu)  # after the increment rows: state_upper
     kept: list[tuple[np.ndarray, ...]] = []
     e_y = 0.5
@@ -583,7 +785,7 @@ def test_softened_qp_data_always_use_the_current_state_bounds(
 # its knot sits at the interval centre (t + 1/2) tau1; the first value is held before the first
 # centre, the last after the last; the result has n r rows, the values at j tau2.
 
-sequences = st.lists(
+sequences: st.SearchStrategy[np.ndarray] = st.lists(
     st.tuples(*(st.floats(-30.0, 30.0) for _ in range(3))), min_size=1, max_size=15
 ).map(np.array)
 

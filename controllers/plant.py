@@ -1,0 +1,195 @@
+"""The truck plant: the model equations (2)-(5) plus what a real truck has and the NMPC lacks.
+
+The paper's plant was TruckSim; the controllers then work against a vehicle that differs from
+their model. This plant is :mod:`controllers.vehicle`'s equations (one source: the same
+``_blended_rates`` the NMPC's model evaluates) with, on top:
+
+* **actuators**: the commanded force ``F_x`` is clipped to the brakes ``F_x_min`` and to the
+  drive's limit ``min(F_x_max, P / v_x)`` (engine power), then delivered through a first-order
+  lag (``drive_time_constant`` or ``brake_time_constant``) whose rate is at most
+  ``F_x_rate_max``; the steering angle follows its command through a lag
+  ``steer_time_constant`` at most at ``delta_f_rate_max``, within ``[delta_f_min, delta_f_max]``;
+* **resistances**: rolling resistance ``c_rr m g`` and air drag ``rho c_d A v_x^2 / 2``;
+* **friction**: braking is split over the axles in proportion to their peaks ``D_f``, ``D_r``,
+  the drive acts on the rear axle; each axle's longitudinal force is at most its peak, and its
+  lateral force is scaled into the friction ellipse, ``F_y sqrt(1 - (F_x / D)^2)``;
+* **standstill**: below ``2 v_blend`` the single-track model blends into the kinematic one
+  (:func:`controllers.vehicle._blended_rates`), brakes and rolling resistance fade out below
+  about 0.1 m/s and ``v_x`` never becomes negative (a truck that stops stays stopped).
+
+The state is ``[x, y, psi, v_x, v_y, gamma, F_x_applied, delta_f_applied]`` (the last two: what
+the actuators deliver [N, rad]), the command ``[F_x, delta_f]``. With the ``"paper-table-ii"``
+preset (ideal actuators, no resistance, no ellipse) a step equals
+:func:`controllers.vehicle.plant_step` to rounding (tested).
+
+One step is a casadi function compiled to C (:func:`controllers.codegen.fast_function`), built
+once per ``(parameters, dt, sub-steps)`` and process.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from controllers import codegen
+from controllers._checks import positive, positive_int
+from controllers.vehicle import (
+    _V_STICTION,
+    GRAVITY,
+    VehicleParams,
+    _blended_rates,
+    _full_ops,
+    _pose,
+)
+
+FloatArray = NDArray[np.float64]
+
+#: Names of the plant state's components, in order.
+STATE_NAMES = ("x", "y", "psi", "v_x", "v_y", "gamma", "F_x_applied", "delta_f_applied")
+#: Largest share of an axle's peak force its longitudinal force may take (keeps sqrt(.) > 0).
+_MAX_LONGITUDINAL_SHARE = 0.995
+
+_STEPS: dict[tuple[VehicleParams, float, int], Any] = {}
+
+
+def _actuator_rate(target: Any, now: Any, tau: float, rate: float, h: float, ca: Any) -> Any:
+    """Rate of a first-order actuator with a rate limit (``tau = 0``: as fast as a sub-step)."""
+    tau_eff = max(tau, h)
+    r = (target - now) / tau_eff
+    return r if math.isinf(rate) else ca.fmin(ca.fmax(r, -rate), rate)
+
+
+def _ideal_drive(p: VehicleParams) -> bool:
+    """No lag and no rate limit on the longitudinal force: it is the command."""
+    return p.drive_time_constant == 0 and p.brake_time_constant == 0 and math.isinf(p.F_x_rate_max)
+
+
+def _ideal_steering(p: VehicleParams) -> bool:
+    """No lag and no rate limit on the steering: the angle is the command."""
+    return p.steer_time_constant == 0 and math.isinf(p.delta_f_rate_max)
+
+
+def plant_rates(state: Any, command: Any, p: VehicleParams, h: float) -> Any:
+    """Right-hand side of the 8-state plant, on casadi symbols.
+
+    Parameters
+    ----------
+    state
+        ``[x, y, psi, v_x, v_y, gamma, F_x_applied, delta_f_applied]`` (casadi column).
+    command
+        ``[F_x, delta_f]`` commanded [N, rad].
+    p
+        The truck.
+    h
+        The integration sub-step [s] (an actuator without lag follows within one sub-step).
+
+    Returns
+    -------
+    casadi.SX
+        The state's time derivative.
+    """
+    import casadi as ca
+
+    k = _full_ops(ca.sin)
+    _, _, psi, v_x, v_y, gamma, F_a, d_a = (state[j] for j in range(8))
+    # actuator targets: the command within what the brakes and the engine deliver
+    drive_limit = p.F_x_max
+    if not math.isinf(p.engine_power):
+        drive_limit = ca.fmin(p.F_x_max, p.engine_power / ca.fmax(v_x, 1e-3))
+    F_t = ca.fmin(ca.fmax(command[0], p.F_x_min), drive_limit)
+    d_t = ca.fmin(ca.fmax(command[1], p.delta_f_min), p.delta_f_max)
+    if _ideal_drive(p):  # the paper's actuators: the command itself acts
+        F_a, F_dot = F_t, 0.0 * F_a
+    else:
+        tau_F = ca.if_else(F_t < 0, p.brake_time_constant, p.drive_time_constant)
+        F_dot = (F_t - F_a) / ca.fmax(tau_F, h)
+        if not math.isinf(p.F_x_rate_max):
+            F_dot = ca.fmin(ca.fmax(F_dot, -p.F_x_rate_max), p.F_x_rate_max)
+    if _ideal_steering(p):
+        d_a, d_dot = d_t, 0.0 * d_a
+    else:
+        d_dot = _actuator_rate(d_t, d_a, p.steer_time_constant, p.delta_f_rate_max, h, ca)
+    # tyre forces: brakes over both axles by their peaks, drive on the rear axle
+    fade = ca.tanh(v_x / _V_STICTION)  # brakes hold a standing truck, they do not reverse it
+    F_b = ca.fmin(F_a, 0.0) * fade
+    F_d = ca.fmax(F_a, 0.0)
+    share_f = p.D_f / (p.D_f + p.D_r)
+    F_xf = F_b * share_f
+    F_xr = F_b * (1.0 - share_f) + F_d
+    scale: tuple[Any, Any] = (1.0, 1.0)
+    if p.friction_ellipse:
+        lim_f, lim_r = _MAX_LONGITUDINAL_SHARE * p.D_f, _MAX_LONGITUDINAL_SHARE * p.D_r
+        F_xf = ca.fmin(ca.fmax(F_xf, -lim_f), lim_f)
+        F_xr = ca.fmin(ca.fmax(F_xr, -lim_r), lim_r)
+        scale = (ca.sqrt(1.0 - (F_xf / p.D_f) ** 2), ca.sqrt(1.0 - (F_xr / p.D_r) ** 2))
+    resistance = p.c_rr * p.m * GRAVITY * ca.tanh(v_x / _V_STICTION) + (
+        0.5 * p.rho_air * p.c_d_A * v_x * ca.fabs(v_x)
+    )
+    F_long = F_xf + F_xr - resistance
+    body = _blended_rates(v_x, v_y, gamma, F_long, d_a, p, k, scale)
+    pose = _pose(psi, v_x, v_y, gamma, k.sin, k.cos)
+    return ca.vertcat(*pose, *body, F_dot, d_dot)
+
+
+def _step_function(p: VehicleParams, dt: float, n_substeps: int) -> Any:
+    """The compiled casadi function of one plant step (cached per process)."""
+    key = (p, dt, n_substeps)
+    fun = _STEPS.get(key)
+    if fun is None:
+        import casadi as ca
+
+        X = ca.SX.sym("state", 8)
+        U = ca.SX.sym("command", 2)
+        h = dt / n_substeps
+        x = X
+        for _ in range(n_substeps):  # classical RK4, the command held over dt
+            k1 = plant_rates(x, U, p, h)
+            k2 = plant_rates(x + 0.5 * h * k1, U, p, h)
+            k3 = plant_rates(x + 0.5 * h * k2, U, p, h)
+            k4 = plant_rates(x + h * k3, U, p, h)
+            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+            x = ca.vertcat(x[:3], ca.fmax(x[3], 0.0), x[4:])  # no reversing
+        if _ideal_drive(p):  # report what acted: the command within the force bounds
+            x[6] = ca.fmin(ca.fmax(U[0], p.F_x_min), p.F_x_max)
+        if _ideal_steering(p):
+            x[7] = ca.fmin(ca.fmax(U[1], p.delta_f_min), p.delta_f_max)
+        fun = codegen.fast_function(
+            ca.Function("truck_plant_step", [X, U], [ca.densify(x)], ["state", "command"],
+                        ["state_next"])
+        )  # fmt: skip
+        _STEPS[key] = fun
+    return fun
+
+
+class TruckPlant:
+    """The plant of one truck type: :meth:`step` advances a state by ``dt``.
+
+    Parameters
+    ----------
+    params
+        The truck.
+    dt
+        Step length [s] (the SUMO step, tau2).
+    n_substeps
+        RK4 sub-steps per step.
+    """
+
+    def __init__(self, params: VehicleParams, dt: float, n_substeps: int = 4) -> None:
+        positive("dt", dt)
+        positive_int("n_substeps", n_substeps)
+        self.params, self.dt, self.n_substeps = params, dt, n_substeps
+        self._fun = _step_function(params, dt, n_substeps)
+
+    def initial_state(self, x: float, y: float, psi: float, v_x: float) -> FloatArray:
+        """A truck driving straight at ``v_x``, its drive balancing the resistances."""
+        return np.array([x, y, psi, v_x, 0.0, 0.0, self.params.resistance(v_x), 0.0])
+
+    def step(self, state: ArrayLike, command: ArrayLike) -> FloatArray:
+        """Advance ``state`` (8 numbers) by ``dt`` with ``command = [F_x, delta_f]`` held."""
+        s = np.asarray(state, dtype=float)
+        u = np.asarray(command, dtype=float)
+        out: FloatArray = self._fun(s, u)[0][:, 0].copy()
+        return out

@@ -1,0 +1,112 @@
+"""The physical envelope as bounds of both loops (controllers.envelope), and its configuration."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controllers.envelope import EnvelopeParams, inner_limits, outer_bounds, outer_params
+from controllers.errors import ParameterError
+from controllers.kinematics import OuterLoopParams
+from controllers.vehicle import VehicleParams
+from platoon_cosim.config import ControllerConfig, load_controller_config
+from platoon_cosim.errors import ScenarioError
+
+ENV = EnvelopeParams()
+TRUCK = VehicleParams.default_truck()
+TABLE_III = OuterLoopParams()
+
+
+def test_outer_sets_follow_the_envelope():
+    base = outer_params(TABLE_III, ENV, TRUCK.v_x_max)
+    t1 = TABLE_III.tau1
+    assert base.du_min[0] == pytest.approx(-ENV.a_max * t1)  # acceleration, u1 = v_pred - v_x
+    assert base.du_max[0] == pytest.approx(ENV.d_max * t1)  # deceleration
+    assert base.u_max[2] * TRUCK.v_x_max <= ENV.a_lat_max  # yaw-rate input within the budget
+    for v in (0.5, 5.0, 20.0, 35.0):
+        u_min, u_max, du_min, du_max = outer_bounds(base, ENV, v, TABLE_III)
+        # they contain the sets of the terminal ingredients (A2, A3 stay valid)
+        assert np.all(u_min <= np.array(base.u_min) + 1e-12)
+        assert np.all(u_max >= np.array(base.u_max) - 1e-12)
+        assert np.all(du_min <= np.array(base.du_min) + 1e-12)
+        assert np.all(du_max >= np.array(base.du_max) - 1e-12)
+        assert u_max[2] <= TABLE_III.u_max[2]
+        assert u_max[2] * v <= ENV.a_lat_max + 1e-12 or u_max[2] == TABLE_III.u_max[2]
+
+
+def test_outer_bounds_know_the_engine_and_the_speed_range():
+    base = outer_params(TABLE_III, ENV, TRUCK.v_x_max)
+    _, _, du_min, _ = outer_bounds(base, ENV, 25.0, TABLE_III, TRUCK, 25.0)
+    a_drive = (TRUCK.engine_power / 25.0 - TRUCK.resistance(25.0)) / TRUCK.m
+    assert -du_min[0] / TABLE_III.tau1 == pytest.approx(a_drive)
+    u_min, u_max, _, _ = outer_bounds(base, ENV, 2.0, TABLE_III, TRUCK, 1.0)
+    assert u_max[0] == pytest.approx(1.0)  # v_x = v_pred - u1 >= 0: no reversing
+    u_min, _, _, _ = outer_bounds(base, ENV, 30.0, TABLE_III, TRUCK, 34.0)
+    assert u_min[0] == pytest.approx(34.0 - TRUCK.v_x_max)  # no plan beyond the top speed
+    _, u_max, _, _ = outer_bounds(base, ENV, 20.0, TABLE_III, TRUCK, 20.0, gap_manoeuvre=True)
+    assert 1.0 <= u_max[0] < 5.0
+
+
+def test_inner_limits():
+    lim = inner_limits(TRUCK, ENV, 20.0)
+    R = TRUCK.resistance(20.0)
+    assert lim.F_min == pytest.approx(-ENV.d_max * TRUCK.m)
+    assert lim.F_max == pytest.approx(TRUCK.engine_power / 20.0 - R)  # the engine binds
+    assert "drive-power" in lim.active
+    assert lim.F_rate == pytest.approx(ENV.jerk_max * TRUCK.m)
+    assert lim.delta_rate == TRUCK.delta_f_rate_max
+    hard = inner_limits(TRUCK, ENV, 20.0, emergency_deceleration=9.0)
+    assert hard.F_min == pytest.approx(-ENV.d_emergency * TRUCK.m)
+    assert hard.F_rate == pytest.approx(min(ENV.jerk_emergency * TRUCK.m, TRUCK.F_x_rate_max))
+    top = inner_limits(TRUCK, ENV, TRUCK.v_x_max + 0.5)
+    assert top.F_max <= 0 and "top-speed" in top.active
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "field"),
+    [
+        ({"a_max": 0.0}, "a_max"),
+        ({"d_emergency": 3.0}, "d_emergency"),
+        ({"jerk_emergency": 1.0}, "jerk_emergency"),
+        ({"jerk_lat_max": float("nan")}, "jerk_lat_max"),
+    ],
+)
+def test_envelope_refuses(kwargs, field):
+    with pytest.raises(ParameterError) as e:
+        EnvelopeParams(**kwargs)
+    assert e.value.field == field
+
+
+def test_emergency_braking_within_the_truck():
+    with pytest.raises(ParameterError, match="brakes"):
+        EnvelopeParams(d_emergency=7.5).check_vehicle(TRUCK)
+    EnvelopeParams().check_vehicle(TRUCK)
+
+
+def test_presets_in_a_scenario(tmp_path):
+    toml = tmp_path / "p.toml"
+    toml.write_text('[vehicle]\npreset = "paper-table-ii"\n')
+    c = load_controller_config(toml, defaults=ControllerConfig.truck())
+    assert c.vehicle == VehicleParams()
+    toml.write_text('[vehicle]\npreset = "default"\nm = 20000.0\n')
+    c = load_controller_config(toml, defaults=ControllerConfig())
+    assert c.vehicle.m == 20000.0 and c.vehicle.engine_power == TRUCK.engine_power
+    toml.write_text('[vehicle]\npreset = "sports-car"\n')
+    with pytest.raises(ScenarioError, match=r"vehicle\.preset.*paper-table-ii"):
+        load_controller_config(toml)
+    toml.write_text("[envelope]\nd_emergency = 9.0\n")
+    with pytest.raises(ScenarioError, match=r"envelope\.d_emergency"):
+        load_controller_config(toml, defaults=ControllerConfig.truck())
+    toml.write_text("[envelope]\nbrake = 1.0\n")
+    with pytest.raises(ScenarioError, match=r"envelope\.brake: unknown key"):
+        load_controller_config(toml, defaults=ControllerConfig.truck())
+
+
+def test_default_truck_is_consistent():
+    p = TRUCK
+    friction = (p.D_f + p.D_r) / p.m
+    assert 0.7 * 9.81 < friction < 0.9 * 9.81  # Table II's tyres on 18 t: 0.82 g
+    assert -p.F_x_min / p.m <= friction  # the brakes do not exceed the tyres
+    assert -p.F_x_min / p.m >= 5.0  # UN R13: heavy vehicles brake at >= 5 m/s^2
+    assert p.F_x_max <= p.D_r  # the drive (rear) axle transmits the tractive force
+    assert p.v_x_min == 0.0 and p.v_blend > 0
