@@ -18,7 +18,7 @@ import bisect
 import itertools
 import math
 import operator
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -361,7 +361,7 @@ class PlatoonController:
                 )
             )
             for name in cmd.limits:
-                self._episode(vid, name, t, me.v_x, decision.phase.value, extra_events)
+                self._limit(vid, name, t, me.v_x, decision.phase.value, extra_events)
         self._last = dict(decision.assignments)
         if extra_events:
             decision = replace(decision, events=(*decision.events, *extra_events))
@@ -417,25 +417,37 @@ class PlatoonController:
         assert env is not None
         if need <= env.d_max:
             return None
-        key = (vid, "emergency")
-        if t - self._episodes.get(key, -math.inf) > _EPISODE_GAP_S:
-            events.append(fsm.Event(t, vid, phase, phase, (
-                f"emergency braking: {vid} needs {need:.1f} m/s^2 (above {env.d_max:g}) behind "
-                f"{ahead_id}: gap {gap:.1f} m, closing at {closing:.1f} m/s")))  # fmt: skip
-        self._episodes[key] = t
+        self._episode(vid, "emergency", t, phase, events, lambda: (
+            f"emergency braking: {vid} needs {need:.1f} m/s^2 (above {env.d_max:g}) behind "
+            f"{ahead_id}: gap {gap:.1f} m, closing at {closing:.1f} m/s"))  # fmt: skip
         return need
 
-    def _episode(
+    def _limit(
         self, vid: str, name: str, t: float, v_x: float, phase: str, events: list[fsm.Event]
     ) -> None:
-        """An event at the start of each episode of a binding limit (not at every step)."""
+        """Report a binding limit of the envelope (``TruckCommand.limits``) per episode."""
+        what = {
+            "top-speed": f"held at its top speed {self.params.vehicle.v_x_max:g} m/s",
+            "drive-power": f"acceleration limited by the engine's power at {v_x:.1f} m/s",
+        }
+        self._episode(vid, name, t, phase, events, lambda: f"limit: {vid} {what.get(name, name)}")
+
+    def _episode(
+        self,
+        vid: str,
+        name: str,
+        t: float,
+        phase: str,
+        events: list[fsm.Event],
+        reason: Callable[[], str],
+    ) -> None:
+        """An event at the start of each episode of ``name`` for ``vid``, not at every step.
+
+        An episode goes on while it is seen again within :data:`_EPISODE_GAP_S`.
+        """
         key = (vid, name)
         if t - self._episodes.get(key, -math.inf) > _EPISODE_GAP_S:
-            what = {
-                "top-speed": f"held at its top speed {self.params.vehicle.v_x_max:g} m/s",
-                "drive-power": f"acceleration limited by the engine's power at {v_x:.1f} m/s",
-            }.get(name, name)
-            events.append(fsm.Event(t, vid, phase, phase, f"limit: {vid} {what}"))
+            events.append(fsm.Event(t, vid, phase, phase, reason()))
         self._episodes[key] = t
 
 

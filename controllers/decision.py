@@ -402,10 +402,8 @@ def step(
         veh = obs.vehicle(req.vehicle)
         if req.kind is Kind.CUT_IN:
             if veh is not None and veh.lane == obs.platoon_lane and in_c(req.vehicle):
-                members = _insert_after(st.members, req.behind, req.vehicle)
-                outsiders = tuple(o for o in st.outsiders if o[0] != req.vehicle)  # now a member
-                st = replace(st, members=members, outsiders=outsiders)
-                nxt = _member_after(members, req.vehicle)
+                st = _merge(st, req)
+                nxt = _member_after(st.members, req.vehicle)
                 if nxt is None or in_c(nxt):
                     st, events = _switch(
                         st,
@@ -421,7 +419,7 @@ def step(
             else:
                 reason = f"{req.vehicle} changing lanes"
         else:
-            target = req.target_lane if req.target_lane is not None else obs.platoon_lane
+            target = _target_lane(req, obs)
             just_left = (
                 not st.left
                 and veh is not None
@@ -429,13 +427,7 @@ def step(
                 and abs(veh.e_y) <= params.leave_tolerance
             )
             if just_left:
-                pred = _member_before(st.members, req.vehicle, obs.leader)
-                st = replace(
-                    st,
-                    left=True,
-                    members=tuple(m for m in st.members if m != req.vehicle),
-                    outsiders=(*st.outsiders, (req.vehicle, pred, target)),
-                )
+                st = replace(_leave(st, req, obs), left=True)
                 events.append(
                     Event(
                         obs.t,
@@ -467,8 +459,7 @@ def step(
                 reason = f"{req.vehicle} changing lanes"
         expired = _expired(st, obs.t, params) if st.active is not None else None
         if expired:
-            lane_to = req.target_lane if req.kind is Kind.CUT_OUT else None
-            lane_to = obs.platoon_lane if lane_to is None else lane_to
+            lane_to = _target_lane(req, obs)
             # crossed: in the target lane (a merged cut-in, a cut-out that has left, or observed)
             merged = req.vehicle in st.members if req.kind is Kind.CUT_IN else st.left
             crossed = merged or (veh is not None and veh.lane == lane_to)
@@ -651,31 +642,20 @@ def _complete(
     req = st.active
     assert req is not None
     veh = obs.vehicle(req.vehicle)
+    target = _target_lane(req, obs)
     if req.kind is Kind.CUT_IN:
-        target = obs.platoon_lane
         if req.vehicle not in st.members:
-            st = replace(
-                st,
-                members=_insert_after(st.members, req.behind, req.vehicle),
-                outsiders=tuple(o for o in st.outsiders if o[0] != req.vehicle),
-            )
+            st = _merge(st, req)
         after = _member_after(st.members, req.vehicle)
         pending = _outside_20(obs, [v for v in (req.vehicle, after) if v], e_x_s, e_y_s)
     elif not st.left:  # crossed, not yet near the target centreline: it leaves now
-        target = req.target_lane if req.target_lane is not None else obs.platoon_lane
         e_y = veh.e_y if veh is not None else math.nan
         pending = (
             f"lateral error of {req.vehicle} {e_y:.2f} m, |e_y| > leave_tolerance "
             f"{params.leave_tolerance} m"
         )
-        pred = _member_before(st.members, req.vehicle, obs.leader)
-        st = replace(
-            st,
-            members=tuple(m for m in st.members if m != req.vehicle),
-            outsiders=(*st.outsiders, (req.vehicle, pred, target)),
-        )
+        st = _leave(st, req, obs)
     else:
-        target = req.target_lane if req.target_lane is not None else obs.platoon_lane
         pred = next(o[1] for o in st.outsiders if o[0] == req.vehicle)
         after = _member_after(st.members, pred)
         pending = _outside_20(obs, [v for v in (req.vehicle, after) if v], e_x_s, e_y_s)
@@ -685,6 +665,32 @@ def _complete(
     )
     st, events = _switch(st, Phase.VEHICLE_FOLLOWING, obs.t, req.vehicle, why, events)
     return _done(st), events, why
+
+
+def _target_lane(req: Request, obs: Observation) -> int:
+    """The lane the manoeuvre's truck changes to: the platoon's for a cut-in."""
+    if req.kind is Kind.CUT_OUT and req.target_lane is not None:
+        return req.target_lane
+    return obs.platoon_lane
+
+
+def _merge(st: FsmState, req: Request) -> FsmState:
+    """A cut-in candidate becomes a member, behind ``req.behind``."""
+    return replace(
+        st,
+        members=_insert_after(st.members, req.behind, req.vehicle),
+        outsiders=tuple(o for o in st.outsiders if o[0] != req.vehicle),
+    )
+
+
+def _leave(st: FsmState, req: Request, obs: Observation) -> FsmState:
+    """A cut-out member leaves: an outsider that keeps following its old predecessor."""
+    pred = _member_before(st.members, req.vehicle, obs.leader)
+    return replace(
+        st,
+        members=tuple(m for m in st.members if m != req.vehicle),
+        outsiders=(*st.outsiders, (req.vehicle, pred, _target_lane(req, obs))),
+    )
 
 
 def _outside_20(obs: Observation, vids: list[str], e_x_s: float, e_y_s: float) -> str:

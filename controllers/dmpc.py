@@ -286,6 +286,7 @@ class _QpTemplate:
         x_min_rows: slice,
         u_prev_rows: slice | None,
         n_inputs: int,
+        jerk_rows: int | None = None,
     ) -> None:
         self.n = H[0].shape[0]
         self.m = C[0].shape[0]
@@ -313,7 +314,8 @@ class _QpTemplate:
             else slice(n + u_prev_rows.start, n + u_prev_rows.start + self._n_inputs)
         )
         self._bounds_of: tuple[FloatArray, FloatArray] | None = None
-        self.jerk_rows: int | None = None  # first row (DAQP layout) of the jerk bound, if any
+        # first row (DAQP layout) of the jerk bound, if any
+        self.jerk_rows = None if jerk_rows is None else n + jerk_rows
         self._lo_b, self._hi_b = lo_c, hi_c
 
     def _with_state_bounds(self, x_min_t: FloatArray, x_max_t: FloatArray) -> None:
@@ -605,7 +607,7 @@ class Dmpc:
         u_min, u_max = p.input_bounds()
         lb = np.concatenate([np.tile(u_min, h), np.zeros(ns)])  # (29e); slacks >= 0
         ub = np.concatenate([np.tile(u_max, h), np.full(ns, INF)])
-        template = _QpTemplate(
+        return _QpTemplate(
             H=Hs,
             G=Gs,
             g_c=g_c,
@@ -621,10 +623,8 @@ class Dmpc:
             u_prev_rows=slice(start["increment"], start["increment"] + 3)
             if self.increments
             else None,
+            jerk_rows=start.get("jerk"),
         )
-        if "jerk" in start:
-            template.jerk_rows = n + start["jerk"]
-        return template
 
     def _tiled_bounds(
         self, x_bounds: tuple[FloatArray, FloatArray] | None
@@ -836,15 +836,16 @@ class Dmpc:
         lin = None
         if self.n_neighbours or len(neighbours):
             trajs, lin = self._prepare(neighbours, float(v_x))
-        inputs = input_bounds
         u2 = None if u_prev2 is None else np.asarray(u_prev2, dtype=float)
-        sol = self.backend.solve(*self._data(x0, v_x, u_prev, x_bounds, False, lin, inputs, u2))
+        sol = self.backend.solve(
+            *self._data(x0, v_x, u_prev, x_bounds, False, lin, input_bounds, u2)
+        )
         iterations = sol.iterations
         slack = np.zeros(N_SLACKS)
         status, message = OuterStatus.OPTIMAL, ""
         if not sol.ok:
             sol = self.soft_backend.solve(
-                *self._data(x0, v_x, u_prev, x_bounds, True, lin, inputs, u2)
+                *self._data(x0, v_x, u_prev, x_bounds, True, lin, input_bounds, u2)
             )
             iterations += sol.iterations
             if sol.ok:

@@ -122,7 +122,7 @@ def outer_params(outer: OuterLoopParams, env: EnvelopeParams, v_x_max: float) ->
 
     * ``du1`` in ``[-a_max tau1, d_max tau1]`` (``u1 = v_pred - v_x``: a deceleration raises it);
     * ``|u3| <= 0.8 a_lat / v_x_max``, ``|du3| <= 0.5 j_lat tau1 / v_x_max``;
-    * ``|u2| <= 0.5 m/s``, ``|du2| <= 0.2 a_lat tau1``.
+    * ``|u2| <= 0.1 m/s`` (:data:`_V_Y_MAX`), ``|du2| <= 0.2 a_lat tau1``.
     """
     t1 = outer.tau1
     u3 = _yaw_bound(env, v_x_max)
@@ -171,7 +171,7 @@ def outer_bounds(
     u_min[2], u_max[2] = min(u_min[2], -u3), max(u_max[2], u3)
     du_min[2], du_max[2] = min(du_min[2], -du3), max(du_max[2], du3)
     if vehicle is not None:
-        a_drive = (vehicle.drive_force_limit(v_x) - vehicle.resistance(v_x)) / vehicle.m
+        a_drive = vehicle.net_drive_force(v_x) / vehicle.m
         du_min[0] = max(du_min[0], -max(a_drive, 0.05) * base.tau1)
         if v_pred is not None:
             u_min[0] = min(max(u_min[0], v_pred - vehicle.v_x_max), 0.0)

@@ -78,7 +78,6 @@ class TruckCommand:
     inner: InnerResult
     outer: OuterResult | None  # the outer result if the outer loop ran at this step
     limits: tuple[str, ...] = ()  # envelope limits that bound the command ("top-speed", ...)
-    emergency: bool = False  # braking for collision avoidance beyond the envelope's d_max
 
 
 #: Signs of the outer input ``u = [v_x_pred - v_x^r, v_y^r, gamma_des - gamma^r]`` in (33).
@@ -147,49 +146,45 @@ class TruckController:
         With an envelope (``controllers.envelope``), the outer loop's input and increment sets
         are those at the current speed, the inner loop's force bounds and rate limits those of
         the truck at this step, and the command adds the resistance the truck expects to the
-        net force the NMPC plans (its model (2a) has none). When ``m.emergency_deceleration``
-        exceeds the envelope's ``d_max``, the speed reference becomes a braking ramp at that
-        deceleration (at most ``d_emergency``) and the outer loop restarts bumplessly from the
-        realised input once the emergency is over.
+        net force the NMPC plans (its model (2a) has none). When ``m.emergency_deceleration`` is
+        given (the coordinator's collision avoidance: above the envelope's ``d_max``), the speed
+        reference becomes a braking ramp at that deceleration (at most ``d_emergency``) and the
+        outer loop restarts bumplessly from the realised input once the emergency is over.
         """
         outer_result = None
         env = self.envelope
         v_now = float(m.xhat[0])
-        emergency = (
-            env is not None
-            and m.emergency_deceleration is not None
-            and m.emergency_deceleration > env.d_max
-        )
+        a_e = m.emergency_deceleration if env is not None else None
+        emergency = a_e is not None
         if self._emergency and not emergency:  # over: restart from what the truck does
             self.u_prev = None
         self._emergency = emergency
         if self._step % self.ratio == 0 or self._u_fine is None or self.u_prev is None:
             x = np.asarray(m.x, dtype=float)
-            v_x = float(m.xhat[0])
             if self.u_prev is None:  # start bumplessly from the input the state realises (16)
                 self._u_prev2 = None
-                self.u_prev = kinematic_input(m.v_x_pred, v_x, m.xhat[1], m.gamma_des, m.xhat[2])
+                self.u_prev = kinematic_input(m.v_x_pred, v_now, m.xhat[1], m.gamma_des, m.xhat[2])
             bounds = None
             if m.x_min is not None and m.x_max is not None:
                 bounds = (np.asarray(m.x_min, dtype=float), np.asarray(m.x_max, dtype=float))
             if env is not None and isinstance(self.outer, Dmpc):
-                sets = outer_bounds(self.outer.params, env, v_x,
+                sets = outer_bounds(self.outer.params, env, v_now,
                                     self.outer_limits or self.outer.params,
                                     self.inner.vehicle, m.v_x_pred,
                                     gap_manoeuvre=m.gap_manoeuvre)  # fmt: skip
                 outer_result = self.outer.solve(
-                    x, v_x, self.u_prev, bounds, neighbours=m.neighbours, input_bounds=sets,
+                    x, v_now, self.u_prev, bounds, neighbours=m.neighbours, input_bounds=sets,
                     u_prev2=self._u_prev2,
                 )  # fmt: skip
             elif m.neighbours:
                 outer_result = self.outer.solve(
-                    x, v_x, self.u_prev, bounds, neighbours=m.neighbours
+                    x, v_now, self.u_prev, bounds, neighbours=m.neighbours
                 )
             else:  # the paper's predecessor-following call, unchanged
-                outer_result = self.outer.solve(x, v_x, self.u_prev, bounds)
+                outer_result = self.outer.solve(x, v_now, self.u_prev, bounds)
             self._u_prev2 = self.u_prev
             self.u_prev = outer_result.u0.copy()
-            self._last_outer, self._last_v = outer_result, v_x
+            self._last_outer, self._last_v = outer_result, v_now
             self._u_fine = interpolate_inputs(outer_result.u, self.tau1, self.tau2)
             self._offset = 0
         zeta = self.reference(m.v_x_pred, m.gamma_des)
@@ -200,10 +195,9 @@ class TruckController:
         if env is not None:
             vehicle = self.inner.vehicle
             feedforward = vehicle.resistance(v_now)
-            a_e = m.emergency_deceleration if emergency else None
             limits = inner_limits(vehicle, env, v_now, emergency_deceleration=a_e,
                                   u_prev=self._u_inner)  # fmt: skip
-            if emergency and a_e is not None:  # brake along a ramp at the needed deceleration
+            if a_e is not None:  # brake along a ramp at the needed deceleration
                 a = min(a_e, env.d_emergency)
                 ramp = v_now - a * self.tau2 * np.arange(zeta.shape[0])
                 zeta[:, 0] = np.minimum(zeta[:, 0], np.maximum(ramp, 0.0))
@@ -222,7 +216,6 @@ class TruckController:
             inner=inner_result,
             outer=outer_result,
             limits=_binding(limits, F_net, self.inner.vehicle.m) if limits is not None else (),
-            emergency=emergency,
         )
 
     def assumed_trajectory(self) -> FloatArray | None:

@@ -60,6 +60,13 @@ SOLVERS = ("gauss-newton", "ipopt")
 
 #: Gauss-Newton functions by (model, weights, Gamma_h, compiled): see ``Nmpc.__init__``.
 _FUNCTIONS: dict[tuple[Any, ...], tuple[Any, Any]] = {}
+#: A bound that does not bind (DAQP's infinity).
+_UNBOUNDED = 1e30
+
+
+def _changes(U: Any) -> Any:
+    """``u(t) - u(t-1)``, t = 1..h-1, of the stacked inputs ``U = [u(0); ...; u(h-1)]``."""
+    return U[2:] - U[:-2]
 
 
 @dataclass(frozen=True, slots=True)
@@ -175,14 +182,16 @@ class Nmpc:
                 peak_slip_angle(vehicle.B_r, vehicle.C_r, vehicle.D_r, vehicle.E_r),
             ]
         )
-        # Constrained outputs: the predicted states xhat(1..h) (8), then the slip angles
-        # [alpha_f, alpha_r](0..h-1) (5).
-        self._X_lo = np.concatenate([np.tile(self._x_min, h), -np.tile(alpha, h)])
-        self._X_hi = np.concatenate([np.tile(self._x_max, h), np.tile(alpha, h)])
+        # Constrained outputs: the predicted states xhat(1..h) (8), the slip angles
+        # [alpha_f, alpha_r](0..h-1) (5), then the input changes u(t) - u(t-1), t = 1..h-1, whose
+        # bounds are the envelope's rate limits (unbounded without an envelope).
+        self._n_rate = 2 * (h - 1)
+        unbounded = np.full(self._n_rate, _UNBOUNDED)
+        self._X_lo = np.concatenate([np.tile(self._x_min, h), -np.tile(alpha, h), -unbounded])
+        self._X_hi = np.concatenate([np.tile(self._x_max, h), np.tile(alpha, h), unbounded])
         # alpha_r(0) depends on the measured state only: not a constraint on the inputs.
-        self._X_lo[3 * h + 1], self._X_hi[3 * h + 1] = -1e30, 1e30
+        self._X_lo[3 * h + 1], self._X_hi[3 * h + 1] = -_UNBOUNDED, _UNBOUNDED
         self._reg = 1e-9 * np.eye(2 * h)  # keeps the Gauss-Newton Hessian positive definite
-        self._no_rows = np.zeros((0, 2 * h))
         # The cost is divided by the largest weight: same minimiser, numbers of order 1.
         self._cost_scale = float(max(max(params.Gamma_x), np.max(np.abs(self.gamma_h))))
         # The functions depend only on the model, the weights and Gamma_h: built once per process
@@ -194,17 +203,17 @@ class Nmpc:
         if key not in _FUNCTIONS:
             _FUNCTIONS[key] = self._build_functions(compiled)
         self._lin, self._eval = _FUNCTIONS[key]
-        # bounds of the stacked constrained quantities [U; xhat(1..h); alpha(0..h-1)], and of
-        # xhat(1..h) alone for the reported violation: inputs of the two functions
+        # bounds of the stacked constrained quantities [U; xhat(1..h); alpha(0..h-1); changes of
+        # U], and of xhat(1..h) alone for the reported violation: inputs of the two functions
         self._bounds_lo = np.concatenate([self._U_lo, self._X_lo])
         self._bounds_hi = np.concatenate([self._U_hi, self._X_hi])
         self._xs_lo, self._xs_hi = np.tile(self._x_min, h), np.tile(self._x_max, h)
         self._xs = np.empty((h + 1, 3))
         self._U: FloatArray | None = None  # previous solution (scaled)
         self._U_lo0, self._U_hi0 = self._U_lo, self._U_hi  # (7) alone
-        # rate limits per step (scaled) of the envelope, None without; the rows D U, t = 1..h-1
-        self._rate_step: FloatArray | None = None
-        self._D = (np.eye(2 * h) - np.eye(2 * h, k=-2))[2:]
+        self._limited = False  # the last solve had the envelope's limits
+        # step t + 1 of each entry of U: how many rate steps u(t) is from the previous command
+        self._steps_ahead = np.repeat(np.arange(1.0, h + 1), 2)
         self._ipopt: Any = None
         self._ipopt_lam: tuple[Any, Any] | None = None
 
@@ -241,8 +250,9 @@ class Nmpc:
         """The two functions of a Gauss-Newton step, compiled to C when asked (and possible).
 
         ``lin(x0, U, Z, lo, hi)``, the QP at the clipped guess ``Uc = clip(U, lo_U, hi_U)``:
-        ``H = 2 J^T J + reg``, ``g = 2 J^T r``, the rows ``A = d[xhat(1..h); alpha] / dU``, the
-        bounds ``lo - [Uc; G(Uc)]`` and ``hi - [Uc; G(Uc)]`` of the step, ``Uc`` and ``r^T r``.
+        ``H = 2 J^T J + reg``, ``g = 2 J^T r``, the rows
+        ``A = d[xhat(1..h); alpha; u(t) - u(t-1)] / dU``, the bounds ``lo - [Uc; G(Uc)]`` and
+        ``hi - [Uc; G(Uc)]`` of the step, ``Uc`` and ``r^T r``.
         ``evaluate(x0, U, Z, xs_lo, xs_hi)``: ``r^T r``, the predicted states ``xhat(1..h)``,
         the terminal value of (44e) and the largest excess of ``xhat(1..h)`` over (8).
         Everything after the outer solve but the QP itself thus runs in two C calls.
@@ -250,14 +260,14 @@ class Nmpc:
         import casadi as ca
 
         h = self.params.h
-        n_u, n_g = 2 * h, 3 * h + 2 * h
+        n_u, n_g = 2 * h, 3 * h + 2 * h + self._n_rate
         x0 = ca.SX.sym("x0", 3)
         U = ca.SX.sym("U", n_u)
         Z = ca.SX.sym("Z", 3 * (h + 1))
         lo, hi = ca.SX.sym("lo", n_u + n_g), ca.SX.sym("hi", n_u + n_g)
         V = ca.SX.sym("V", n_u)  # the linearisation point (casadi differentiates by symbols)
         res, X, slips = self._residuals(x0, V, Z)
-        G = ca.vertcat(X, slips)
+        G = ca.vertcat(X, slips, _changes(V))
         J = ca.jacobian(res, V)
         at = ca.Function(
             "at", [x0, V, Z],
@@ -301,7 +311,7 @@ class Nmpc:
 
     # -- solve -------------------------------------------------------------------------------
     def _limits(self, limits: InnerLimits) -> None:
-        """Per-step input bounds and rate rows (scaled units) from the envelope's limits."""
+        """Per-step input bounds and rate limits (scaled units) from the envelope's limits."""
         h, tau2 = self.params.h, self.params.tau2
         m = self.vehicle.m
         lo = np.array([max(limits.F_min, self.vehicle.F_x_min) / m, self.vehicle.delta_f_min])
@@ -312,16 +322,21 @@ class Nmpc:
         if limits.u_prev is not None:
             # u(t) within (t + 1) steps of the previous command; out of [lo, hi] (a bound that
             # moved) it heads back into it at the full rate.
-            prev = np.array(limits.u_prev) / self._scale
-            reach = np.outer(np.arange(1, h + 1), step).ravel()
-            p = np.tile(prev, h)
+            p = np.tile(np.array(limits.u_prev) / self._scale, h)
+            reach = self._steps_ahead * np.tile(step, h)
             U_lo, U_hi = np.maximum(U_lo, p - reach), np.minimum(U_hi, p + reach)
             stuck = U_lo > U_hi
             U_lo[stuck] = U_hi[stuck] = np.where(p > U_hi, p - reach, p + reach)[stuck]
-        self._bounds_lo[: 2 * h] = U_lo
-        self._bounds_hi[: 2 * h] = U_hi
+        self._set_bounds(U_lo, U_hi, np.tile(step, h - 1))
+        self._limited = True
+
+    def _set_bounds(self, U_lo: FloatArray, U_hi: FloatArray, rate: FloatArray) -> None:
+        """The simple bounds of U and the bounds ``+-rate`` of its changes, for both solvers."""
+        h, n_r = self.params.h, self._n_rate
         self._U_lo, self._U_hi = U_lo, U_hi
-        self._rate_step = np.tile(step, h - 1)
+        self._bounds_lo[: 2 * h], self._bounds_hi[: 2 * h] = U_lo, U_hi
+        self._bounds_lo[-n_r:], self._bounds_hi[-n_r:] = -rate, rate
+        self._X_lo[-n_r:], self._X_hi[-n_r:] = -rate, rate
 
     def solve(
         self, xhat0: ArrayLike, zeta: ArrayLike, limits: InnerLimits | None = None
@@ -351,10 +366,9 @@ class Nmpc:
             raise ParameterError("zeta", f"expected shape ({h + 1}, 3), got {np.shape(zeta)}")
         if limits is not None:
             self._limits(limits)
-        elif self._rate_step is not None:  # back to (7) alone
-            self._bounds_lo[: 2 * h], self._bounds_hi[: 2 * h] = self._U_lo0, self._U_hi0
-            self._U_lo, self._U_hi = self._U_lo0, self._U_hi0
-            self._rate_step = None
+        elif self._limited:  # back to (7) alone
+            self._set_bounds(self._U_lo0, self._U_hi0, np.full(self._n_rate, _UNBOUNDED))
+            self._limited = False
         guess = self._initial_guess()
         try:
             if self.params.solver == "ipopt":
@@ -391,25 +405,17 @@ class Nmpc:
 
         n_u = U.size
         status = InnerStatus.OPTIMAL
-        rate = self._rate_step
+        n_r = self._n_rate
         for iteration in range(1, self.params.max_iterations + 1):
             H, g, A, lower, upper, Uc, c = self._lin(x0, U, Z, self._bounds_lo, self._bounds_hi)
             U, cost = Uc.ravel().copy(), float(c[0, 0])
             g = g.ravel()
-            upper, lower = upper.ravel(), lower.ravel()
-            rows = self._no_rows
-            if rate is not None:  # |u(t) - u(t-1)| <= rate, t = 1..h-1, on the step d
-                DU = self._D @ U
-                A = np.vstack([A, self._D])
-                upper = np.concatenate([upper, rate - DU])
-                lower = np.concatenate([lower, -rate - DU])
-                rows = self._D
-            d, _, flag, _ = daqp.solve(H, g, A, upper, lower)
-            if flag < 1:  # state bounds (8) infeasible from here: solve without them
-                n_r = rows.shape[0]
-                lo_s = np.concatenate([lower[:n_u], lower[lower.size - n_r :]])
-                hi_s = np.concatenate([upper[:n_u], upper[upper.size - n_r :]])
-                d, _, flag, _ = daqp.solve(H, g, rows, hi_s, lo_s)
+            d, _, flag, _ = daqp.solve(H, g, A, upper.ravel(), lower.ravel())
+            if flag < 1:  # state bounds (8) infeasible from here: solve without them (the
+                # slip-angle rows too), keeping the inputs' bounds and rate limits
+                keep = np.r_[0:n_u, upper.shape[0] - n_r : upper.shape[0]]
+                rows = np.ascontiguousarray(A[-n_r:])
+                d, _, flag, _ = daqp.solve(H, g, rows, upper[keep, 0], lower[keep, 0])
                 status = InnerStatus.STATE_SOFTENED
                 if flag < 1:
                     return None, iteration, InnerStatus.FALLBACK
@@ -441,7 +447,7 @@ class Nmpc:
             Us = ca.SX.sym("U", 2 * h)
             P = ca.SX.sym("P", 3 + 3 * (h + 1))
             res, X, slips = self._residuals(P[:3], Us, P[3:])
-            nlp = {"x": Us, "p": P, "f": ca.dot(res, res), "g": ca.vertcat(X, slips)}
+            nlp = {"x": Us, "p": P, "f": ca.dot(res, res), "g": ca.vertcat(X, slips, _changes(Us))}
             opts: dict[str, Any] = {
                 "ipopt.print_level": 0,
                 "print_time": False,

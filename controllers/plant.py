@@ -38,11 +38,12 @@ from controllers import codegen
 from controllers._checks import positive, positive_int
 from controllers.vehicle import (
     _V_STICTION,
-    GRAVITY,
     VehicleParams,
     _blended_rates,
-    _full_ops,
+    _casadi_ops,
+    _drive_limit,
     _pose,
+    _resistance,
 )
 
 FloatArray = NDArray[np.float64]
@@ -55,10 +56,9 @@ _MAX_LONGITUDINAL_SHARE = 0.995
 _STEPS: dict[tuple[VehicleParams, float, int], Any] = {}
 
 
-def _actuator_rate(target: Any, now: Any, tau: float, rate: float, h: float, ca: Any) -> Any:
-    """Rate of a first-order actuator with a rate limit (``tau = 0``: as fast as a sub-step)."""
-    tau_eff = max(tau, h)
-    r = (target - now) / tau_eff
+def _actuator_rate(target: Any, now: Any, tau: Any, rate: float, h: float, ca: Any) -> Any:
+    """Rate of a first-order actuator with a rate limit (a lag below ``h`` acts as ``h``)."""
+    r = (target - now) / ca.fmax(tau, h)
     return r if math.isinf(rate) else ca.fmin(ca.fmax(r, -rate), rate)
 
 
@@ -93,21 +93,16 @@ def plant_rates(state: Any, command: Any, p: VehicleParams, h: float) -> Any:
     """
     import casadi as ca
 
-    k = _full_ops(ca.sin)
+    k = _casadi_ops()
     _, _, psi, v_x, v_y, gamma, F_a, d_a = (state[j] for j in range(8))
     # actuator targets: the command within what the brakes and the engine deliver
-    drive_limit = p.F_x_max
-    if not math.isinf(p.engine_power):
-        drive_limit = ca.fmin(p.F_x_max, p.engine_power / ca.fmax(v_x, 1e-3))
-    F_t = ca.fmin(ca.fmax(command[0], p.F_x_min), drive_limit)
+    F_t = ca.fmin(ca.fmax(command[0], p.F_x_min), _drive_limit(v_x, p, k))
     d_t = ca.fmin(ca.fmax(command[1], p.delta_f_min), p.delta_f_max)
     if _ideal_drive(p):  # the paper's actuators: the command itself acts
         F_a, F_dot = F_t, 0.0 * F_a
     else:
         tau_F = ca.if_else(F_t < 0, p.brake_time_constant, p.drive_time_constant)
-        F_dot = (F_t - F_a) / ca.fmax(tau_F, h)
-        if not math.isinf(p.F_x_rate_max):
-            F_dot = ca.fmin(ca.fmax(F_dot, -p.F_x_rate_max), p.F_x_rate_max)
+        F_dot = _actuator_rate(F_t, F_a, tau_F, p.F_x_rate_max, h, ca)
     if _ideal_steering(p):
         d_a, d_dot = d_t, 0.0 * d_a
     else:
@@ -125,10 +120,7 @@ def plant_rates(state: Any, command: Any, p: VehicleParams, h: float) -> Any:
         F_xf = ca.fmin(ca.fmax(F_xf, -lim_f), lim_f)
         F_xr = ca.fmin(ca.fmax(F_xr, -lim_r), lim_r)
         scale = (ca.sqrt(1.0 - (F_xf / p.D_f) ** 2), ca.sqrt(1.0 - (F_xr / p.D_r) ** 2))
-    resistance = p.c_rr * p.m * GRAVITY * ca.tanh(v_x / _V_STICTION) + (
-        0.5 * p.rho_air * p.c_d_A * v_x * ca.fabs(v_x)
-    )
-    F_long = F_xf + F_xr - resistance
+    F_long = F_xf + F_xr - _resistance(v_x, p, k)
     body = _blended_rates(v_x, v_y, gamma, F_long, d_a, p, k, scale)
     pose = _pose(psi, v_x, v_y, gamma, k.sin, k.cos)
     return ca.vertcat(*pose, *body, F_dot, d_dot)

@@ -264,17 +264,18 @@ class VehicleParams:
         """Rolling resistance and air drag at ``v_x`` [N] (>= 0 for ``v_x >= 0``).
 
         ``c_rr m g tanh(v_x / 0.1) + rho c_d A v_x |v_x| / 2``: the rolling term fades out below
-        about 0.1 m/s, so that a standing truck is not pushed backwards.
+        about 0.1 m/s, so that a standing truck is not pushed backwards. The plant evaluates the
+        same expression on casadi symbols.
         """
-        return self.c_rr * self.m * GRAVITY * math.tanh(v_x / _V_STICTION) + (
-            0.5 * self.rho_air * self.c_d_A * v_x * abs(v_x)
-        )
+        return float(_resistance(v_x, self, _MATH_OPS))
 
     def drive_force_limit(self, v_x: float) -> float:
         """Largest drive force the engine delivers at ``v_x`` [N]: ``min(F_x_max, P / v_x)``."""
-        if math.isinf(self.engine_power) or v_x <= 0:
-            return self.F_x_max
-        return min(self.F_x_max, self.engine_power / v_x)
+        return float(_drive_limit(v_x, self, _MATH_OPS))
+
+    def net_drive_force(self, v_x: float) -> float:
+        """Drive force left for accelerating at ``v_x`` [N]: the engine's less the resistance."""
+        return self.drive_force_limit(v_x) - self.resistance(v_x)
 
 
 def steady_sideslip(p: VehicleParams, v_x: float, curvature: float) -> float:
@@ -409,6 +410,16 @@ def _forces(
     return F_yf, F_yr
 
 
+def _single_track(
+    v_x: Expr, v_y: Expr, gamma: Expr, F_x: Expr, F_yf: Expr, F_yr: Expr, p: VehicleParams
+) -> tuple[Expr, Expr, Expr]:
+    """(2a)-(2c) for given longitudinal and axle lateral forces."""
+    v_x_dot = v_y * gamma + F_x / p.m  # (2a)
+    v_y_dot = -v_x * gamma + (F_yf + F_yr) / p.m  # (2b)
+    gamma_dot = (p.l_f * F_yf - p.l_r * F_yr) / p.I_z  # (2c)
+    return v_x_dot, v_y_dot, gamma_dot
+
+
 def _body_rates(
     v_x: Expr,
     v_y: Expr,
@@ -420,12 +431,9 @@ def _body_rates(
     atan: Any,
 ) -> tuple[Expr, Expr, Expr]:
     if p.v_blend > 0:  # the low-speed blend needs min/max/tan of the same backend
-        return _blended_rates(v_x, v_y, gamma, F_x, delta_f, p, _full_ops(sin))
+        return _blended_rates(v_x, v_y, gamma, F_x, delta_f, p, _ops_of(sin))
     F_yf, F_yr = _forces(v_x, v_y, gamma, delta_f, p, sin, atan)
-    v_x_dot = v_y * gamma + F_x / p.m  # (2a)
-    v_y_dot = -v_x * gamma + (F_yf + F_yr) / p.m  # (2b)
-    gamma_dot = (p.l_f * F_yf - p.l_r * F_yr) / p.I_z  # (2c)
-    return v_x_dot, v_y_dot, gamma_dot
+    return _single_track(v_x, v_y, gamma, F_x, F_yf, F_yr, p)
 
 
 @dataclass(frozen=True, slots=True)
@@ -436,21 +444,49 @@ class _Ops:
     cos: Any
     atan: Any
     tan: Any
+    tanh: Any
+    fabs: Any
     fmin: Any
     fmax: Any
     sqrt: Any
 
 
-def _full_ops(sin: Any) -> _Ops:
+_MATH_OPS = _Ops(math.sin, math.cos, math.atan, math.tan, math.tanh, abs, min, max, math.sqrt)
+_NUMPY_OPS = _Ops(np.sin, np.cos, np.arctan, np.tan, np.tanh, np.abs, np.minimum, np.maximum,
+                  np.sqrt)  # fmt: skip
+
+
+@lru_cache(maxsize=1)
+def _casadi_ops() -> _Ops:
+    import casadi as ca
+
+    return _Ops(ca.sin, ca.cos, ca.atan, ca.tan, ca.tanh, ca.fabs, ca.fmin, ca.fmax, ca.sqrt)
+
+
+def _ops_of(sin: Any) -> _Ops:
     """The backend whose ``sin`` is ``sin``."""
     if sin is math.sin:
-        return _Ops(math.sin, math.cos, math.atan, math.tan, min, max, math.sqrt)
+        return _MATH_OPS
     if sin is np.sin:
-        return _Ops(np.sin, np.cos, np.arctan, np.tan, np.minimum, np.maximum, np.sqrt)
-    import casadi
+        return _NUMPY_OPS
+    return _casadi_ops()
 
-    return _Ops(casadi.sin, casadi.cos, casadi.atan, casadi.tan, casadi.fmin, casadi.fmax,
-                casadi.sqrt)  # fmt: skip
+
+def _resistance(v_x: Expr, p: VehicleParams, k: _Ops) -> Expr:
+    """Rolling resistance and air drag [N]: ``c_rr m g tanh(v_x / 0.1) + rho c_d A v_x |v_x| / 2``.
+
+    The rolling term fades out below about 0.1 m/s, so that a standing truck is not pushed
+    backwards.
+    """
+    rolling = p.c_rr * p.m * GRAVITY * k.tanh(v_x / _V_STICTION)
+    return rolling + 0.5 * p.rho_air * p.c_d_A * v_x * k.fabs(v_x)
+
+
+def _drive_limit(v_x: Expr, p: VehicleParams, k: _Ops) -> Expr:
+    """Largest drive force the engine delivers at ``v_x`` [N]: ``min(F_x_max, P / v_x)``."""
+    if math.isinf(p.engine_power):
+        return p.F_x_max
+    return k.fmin(p.F_x_max, p.engine_power / k.fmax(v_x, 1e-3))
 
 
 #: Time constant with which v_y and gamma follow the kinematic model at low speed [s].
@@ -469,34 +505,33 @@ def _blended_rates(
 ) -> tuple[Expr, Expr, Expr]:
     """(2) blended into the kinematic single-track model below ``2 v_blend`` (beyond the paper).
 
-    Above ``2 v_blend`` this is (2a)-(2c) exactly. Below ``v_blend`` the truck rolls without
-    slip: ``gamma -> v_x tan(delta_f) / (l_f + l_r)`` and ``v_y -> l_r gamma`` with the time
-    constant :data:`KINEMATIC_TIME_CONSTANT`, and ``v_x_dot = F_x / m``; in between the two
-    right-hand sides are blended by a smoothstep in ``v_x``. The slip angles (5) divide by
-    ``max(v_x, v_blend / 2)``, so the model is finite at standstill (as in the CommonRoad
-    vehicle models, which switch to the kinematic model at low speed). ``lateral_scale``
-    multiplies the front and rear lateral forces (the plant's friction ellipse).
+    Above ``2 v_blend`` (and always with ``v_blend = 0``) this is (2a)-(2c) exactly. Below
+    ``v_blend`` the truck rolls without slip: ``gamma -> v_x tan(delta_f) / (l_f + l_r)`` and
+    ``v_y -> l_r gamma`` with the time constant :data:`KINEMATIC_TIME_CONSTANT`, and
+    ``v_x_dot = F_x / m``; in between the two right-hand sides are blended by a smoothstep in
+    ``v_x``. The slip angles (5) divide by ``max(v_x, v_blend / 2)``, so the model is finite at
+    standstill (as in the CommonRoad vehicle models, which switch to the kinematic model at low
+    speed). ``lateral_scale`` multiplies the front and rear lateral forces (the plant's friction
+    ellipse).
     """
     v_s = k.fmax(v_x, 0.5 * p.v_blend) if p.v_blend > 0 else v_x
-    alpha_f, alpha_r = _slip(v_s, v_y, gamma, delta_f, p)  # (5) on the bounded speed
-    F_yf = lateral_scale[0] * _mf(alpha_f, p.B_f, p.C_f, p.D_f, p.E_f, k.sin, k.atan)  # (3)
-    F_yr = lateral_scale[1] * _mf(alpha_r, p.B_r, p.C_r, p.D_r, p.E_r, k.sin, k.atan)  # (4)
-    if p.v_blend <= 0:  # (2) as printed
-        return (v_y * gamma + F_x / p.m, -v_x * gamma + (F_yf + F_yr) / p.m,
-                (p.l_f * F_yf - p.l_r * F_yr) / p.I_z)  # fmt: skip
+    F_yf, F_yr = _forces(v_s, v_y, gamma, delta_f, p, k.sin, k.atan)  # (3)-(5), bounded speed
+    dynamic = _single_track(
+        v_x, v_y, gamma, F_x, lateral_scale[0] * F_yf, lateral_scale[1] * F_yr, p
+    )
+    if p.v_blend <= 0:
+        return dynamic
     w = k.fmin(k.fmax((v_x - p.v_blend) / p.v_blend, 0.0), 1.0)
     w = w * w * (3.0 - 2.0 * w)  # smoothstep: 0 below v_blend, 1 above 2 v_blend
     gamma_kin = v_x * k.tan(delta_f) / (p.l_f + p.l_r)
-    v_y_kin = p.l_r * gamma_kin
-    v_x_dot = w * v_y * gamma + F_x / p.m  # (2a)
-    v_y_dot = (
-        w * (-v_x * gamma + (F_yf + F_yr) / p.m)
-        + (1.0 - w) * (v_y_kin - v_y) / KINEMATIC_TIME_CONSTANT
-    )  # (2b)
-    gamma_dot = (
-        w * (p.l_f * F_yf - p.l_r * F_yr) / p.I_z
-        + (1.0 - w) * (gamma_kin - gamma) / KINEMATIC_TIME_CONSTANT
-    )  # (2c)
+    kinematic = (
+        F_x / p.m,
+        (p.l_r * gamma_kin - v_y) / KINEMATIC_TIME_CONSTANT,
+        (gamma_kin - gamma) / KINEMATIC_TIME_CONSTANT,
+    )
+    v_x_dot, v_y_dot, gamma_dot = (
+        w * d + (1.0 - w) * q for d, q in zip(dynamic, kinematic, strict=True)
+    )
     return v_x_dot, v_y_dot, gamma_dot
 
 

@@ -21,7 +21,7 @@ from controllers.envelope import EnvelopeParams
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams
 from controllers.nmpc import InnerLoopParams
-from controllers.vehicle import PRESETS, VehicleParams
+from controllers.vehicle import VehicleParams
 from platoon_cosim.errors import ScenarioError
 
 T = TypeVar("T")
@@ -52,8 +52,8 @@ class ControllerConfig:
         horizon (0.25 s) cannot see that a deceleration must be unwound a second before the
         speed is reached; weighting the acceleration part of the generalised input (47) like the
         speed (``Gamma_u[0] = Gamma_x[0] = 3e5``, Table III: 1e-10) makes it track the
-        reference's acceleration too, and removes the overshoot (1.4 m/s -> 0.1 m/s in the
-        default scenario).
+        reference's acceleration too, and removes the undershoot of a truck catching up with its
+        slot (1.7 m/s -> below 0.2 m/s: ``tests/test_cosim.py``).
         """
         return cls(
             vehicle=VehicleParams.default_truck(),
@@ -118,18 +118,16 @@ def from_table(cls: type[T], table: Any, path: Path, section: str, base: T | Non
 
 
 def _vehicle(table: Any, path: Path, default: VehicleParams) -> VehicleParams:
-    """``[vehicle]``: a ``preset`` (:data:`controllers.vehicle.PRESETS`) and overrides on it."""
+    """``[vehicle]``: a ``preset`` (``VehicleParams.preset``) and overrides on it."""
     if not isinstance(table, Mapping):
         raise ScenarioError(path, "vehicle", f"expected a table [vehicle], got {table!r}")
     rest = dict(table)
     base = default
     if "preset" in rest:
-        name = rest.pop("preset")
-        if not isinstance(name, str) or name not in PRESETS:
-            raise ScenarioError(
-                path, "vehicle.preset", f"expected one of {', '.join(PRESETS)}, got {name!r}"
-            )
-        base = VehicleParams.preset(name)
+        try:
+            base = VehicleParams.preset(rest.pop("preset"))
+        except ParameterError as e:
+            raise ScenarioError(path, f"vehicle.{e.field}", e.message) from e
     return from_table(VehicleParams, rest, path, "vehicle", base)
 
 

@@ -59,7 +59,6 @@ class LoopState:
 
     # [x, y, psi, v_x, v_y, gamma, F_x_applied, delta_f_applied] (controllers.plant)
     plants: dict[str, FloatArray] = field(default_factory=dict)
-    plant: TruckPlant | None = None
     lengths: dict[str, float] = field(default_factory=dict)
     widths: dict[str, float] = field(default_factory=dict)
     controller: PlatoonController | None = None
@@ -132,7 +131,7 @@ def run_loop(
                 f"{scenario.step_length} s"
             )
         dt = sumo.step_length
-        plant = st.plant = TruckPlant(c.vehicle, dt, PLANT_SUBSTEPS)
+        plant = TruckPlant(c.vehicle, dt, PLANT_SUBSTEPS)
         rec.seed = sumo.seed_used
         while True:
             t_sumo0 = time.perf_counter()
@@ -146,7 +145,7 @@ def run_loop(
                     st.lengths[vid] = step.vehicles[vid].length
                     st.widths[vid] = step.vehicles[vid].width
                     st.road_bounds = road_bounds(road, max(st.widths.values()))
-                    _sync_plant(st, scenario, step, vid)
+                    _sync_plant(st, plant, scenario, step, vid)
                     if st.controller is not None and vid not in st.controller.trucks:
                         st.controller.add_truck(vid)
             if scenario.leader in step.vehicles and scenario.leader_profile is not None:
@@ -177,7 +176,7 @@ def run_loop(
                 rec.record_sumo(t, step)
                 uncontrolled = list(st.plants)
             for vid in uncontrolled:  # not driven this step: SUMO moved it, follow SUMO
-                _sync_plant(st, scenario, step, vid)
+                _sync_plant(st, plant, scenario, step, vid)
             if progress is not None:
                 progress(t)
             if stop is not None and t >= stop - 1e-9:
@@ -188,14 +187,15 @@ def run_loop(
     return rec
 
 
-def _sync_plant(st: LoopState, scenario: Scenario, step: SumoStep, vid: str) -> None:
+def _sync_plant(
+    st: LoopState, plant: TruckPlant, scenario: Scenario, step: SumoStep, vid: str
+) -> None:
     """Set truck ``vid``'s plant to SUMO's pose and speed (at departure, or while not driven)."""
     v = step.vehicles.get(vid)
     if v is None:
         return
     x, y, psi = sumo_to_cog(v.x, v.y, v.angle, cog_to_front(scenario, v.length))
-    assert st.plant is not None
-    st.plants[vid] = st.plant.initial_state(x, y, psi, v.speed)
+    st.plants[vid] = plant.initial_state(x, y, psi, v.speed)
 
 
 def _handle_arrivals(step: SumoStep, st: LoopState, rec: Recorder, scenario: Scenario) -> None:

@@ -31,7 +31,7 @@ import numpy as np
 import pandas as pd
 from numpy.typing import NDArray
 
-from controllers.vehicle import VehicleParams, peak_slip_angle
+from controllers.vehicle import VehicleParams, peak_slip_angle, slip_angles
 
 __all__ = [
     "ACCELERATION_MAX",
@@ -542,8 +542,7 @@ def slip_fractions(ts: pd.DataFrame, vehicle: VehicleParams) -> dict[str, dict[s
         delta = _col(g, "delta_f_applied", "delta_f")  # [rad]
         ok = v_x >= SLIP_SPEED_MIN
         v_x, v_y, gamma, delta = v_x[ok], v_y[ok], gamma[ok], delta[ok]
-        alpha_f = delta - (v_y + p.l_f * gamma) / v_x  # [rad]
-        alpha_r = (p.l_r * gamma - v_y) / v_x  # [rad]
+        alpha_f, alpha_r = slip_angles(v_x, v_y, gamma, delta, p)  # (5) [rad]
         out[vid] = {"front": _num(_peak(alpha_f)), "rear": _num(_peak(alpha_r))}
         for axle, peak in (("front", peak_f), ("rear", peak_r)):
             v = out[vid][axle]

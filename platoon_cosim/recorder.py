@@ -115,14 +115,11 @@ class Recorder:
                 self.outer_u.setdefault(vid, []).append((t, outer.u0.copy()))
                 self.softened += outer.status is OuterStatus.SOFTENED
             z = cmd.zeta[0]
-            # what the actuators deliver: the plant's states 6, 7 when it models them, else the
-            # commands (ideal actuators)
-            f_x, delta = (p[6], p[7]) if len(p) >= 8 else (cmd.F_x, cmd.delta_f)
             self.rows.append((
                 t, vid, d.phase.value, a.predecessor, a.lane, p[0], p[1], p[2], p[3], p[4], p[5],
                 cmd.F_x, cmd.delta_f, e[0], e[1], e[2], z[0], z[1], z[2], gap,
                 outer.solve_time_s if outer is not None else math.nan,
-                cmd.inner.solve_time_s, fallback, f_x, delta, me.curvature,
+                cmd.inner.solve_time_s, fallback, p[6], p[7], me.curvature,  # p[6:8]: the actuators
             ))  # fmt: skip
 
     def finish(self, wall_s: float) -> None:

@@ -251,3 +251,24 @@ def test_envelope_holds(run):
         assert lc["lateral_jerk_05s_max_mps3"] <= 5.0, lc
     assert env["events"]["emergency_braking"] == 0, name  # normal driving needs none
     assert env["peak_slip_fraction"]["front"] < 1.0 and env["peak_slip_fraction"]["rear"] < 1.0
+
+
+def test_acceleration_weight_removes_the_speed_undershoot(tmp_path):
+    """The default Gamma_u[0] = 3e5 (README, "Trucks inside the physical envelope").
+
+    V2 of the default scenario starts 6 m behind its slot and catches up at 20 m/s. With Table
+    III's Gamma_u[0] = 1e-10 the jerk-limited inner loop undershoots 20 m/s by about 1.7 m/s when
+    it arrives; weighting the acceleration part of (47) like the speed keeps it within 0.2 m/s.
+    """
+    table_iii = tmp_path / "table_iii"
+    shutil.copytree(ROOT / "cut_in_constant_speed", table_iii)
+    with (table_iii / "platoon.toml").open("a") as f:
+        f.write("\n[inner_loop]\nGamma_u = [1e-10, 1e-2, 1.1e-6]\n")
+    undershoot = {}
+    for name, folder in (("default", ROOT / "cut_in_constant_speed"), ("table_iii", table_iii)):
+        out = tmp_path / f"out_{name}"
+        run_cli(folder, out, 20.0)
+        ts = pd.read_parquet(out / "timeseries.parquet")
+        undershoot[name] = 20.0 - ts.loc[ts["vehicle"] == "V2", "v_x"].min()
+    assert undershoot["default"] < 0.2
+    assert undershoot["table_iii"] > 1.0

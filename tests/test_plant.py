@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from controllers.plant import TruckPlant
-from controllers.vehicle import VehicleParams, lateral_forces, plant_step
+from controllers.vehicle import VehicleParams, lateral_forces, plant_step, steady_sideslip
 
 TAU2 = 0.05
 TRUCK = VehicleParams.default_truck()
@@ -92,3 +92,25 @@ def test_low_speed_is_kinematic(plant):
     L = TRUCK.l_f + TRUCK.l_r
     assert s[-1, 5] == pytest.approx(s[-1, 3] * np.tan(0.2) / L, rel=1e-3)
     assert np.isfinite(s).all()
+
+
+def test_steady_sideslip_matches_the_plants_steady_turn(plant):
+    """vehicle.steady_sideslip against the plant settled in a turn (the README's 0.4 m/s)."""
+    v = 25.0
+    s = plant.initial_state(0, 0, 0, v)
+    for _ in range(400):  # steer into a turn of about 500 m and let it settle
+        s = plant.step(s, (TRUCK.resistance(v) + 300.0, 0.016))
+    kappa = s[5] / s[3]
+    assert 450.0 < 1.0 / kappa < 550.0
+    expected = steady_sideslip(TRUCK, s[3], kappa)
+    assert s[4] == pytest.approx(expected, rel=0.05)
+    assert -0.5 < expected < -0.3
+
+
+def test_default_truck_speed_figures():
+    """The README's figures of the default truck: 0.5 m/s^2 left at 20 m/s, top speed 39 m/s."""
+    from scipy.optimize import brentq
+
+    assert 0.45 < TRUCK.net_drive_force(20.0) / TRUCK.m < 0.6
+    top = brentq(TRUCK.net_drive_force, 20.0, 60.0)
+    assert 38.5 < top < 40.0 and top > TRUCK.v_x_max
