@@ -112,51 +112,44 @@ def test_default_truck_is_consistent():
     assert p.v_x_min == 0.0 and p.v_blend > 0
 
 
-def _controller(members=("V1",)):
-    from controllers.coordinator import CoordinatorParams, PlatoonController
+def _drive(leader: tuple[float, float], truck: tuple[float, float], steps: int):
+    """A platoon controller with one default truck V1 behind V0, both at constant speeds.
+
+    ``leader``, ``truck``: ``(s at t = 0 [m], v_x [m/s])``; the states move at those speeds for
+    ``steps`` steps of tau2. Returns the events' reasons and V1's commanded forces.
+    """
+    from controllers.coordinator import CoordinatorParams, PlatoonController, RoadState
 
     c = ControllerConfig.truck()
     params = CoordinatorParams(
         vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, envelope=c.envelope
     )
-    return PlatoonController(params, "V0", list(members))
+    pc = PlatoonController(params, "V0", ["V1"])
+    reasons, forces = [], []
+    for k in range(steps):
+        t = c.inner_loop.tau2 * k
+        states = {
+            vid: RoadState(s=s0 + v * t, d=0.0, psi=0.0, v_x=v)
+            for vid, (s0, v) in (("V0", leader), ("V1", truck))
+        }
+        out = pc.step(t, states, [0.0], 0)
+        reasons += [e.reason for e in out.decision.events]
+        forces.append(out.commands["V1"].F_x)
+    return reasons, forces
 
 
 def test_collision_avoidance_brakes_harder_and_says_so():
-    """Closing at about 10 m/s on a vehicle 8 m ahead needs 8 m/s^2: harder braking, one event."""
-    from controllers.coordinator import RoadState
-
-    pc = _controller()
-    events, forces = [], []
-    for k in range(16):  # 0.8 s: the brakes build up at jerk_emergency
-        t = 0.05 * k
-        states = {
-            "V0": RoadState(s=100.0 + 10.0 * t, d=0.0, psi=0.0, v_x=10.0),
-            "V1": RoadState(s=80.0 + 19.0 * t, d=0.0, psi=0.0, v_x=20.0),
-        }
-        out = pc.step(t, states, [0.0], 0)
-        events += [e.reason for e in out.decision.events]
-        forces.append(out.commands["V1"].F_x)
-    emergency = [r for r in events if r.startswith("emergency braking: V1")]
-    assert len(emergency) == 1, events  # one per episode, not one per step
+    """Closing at 10 m/s on a vehicle 8 m ahead needs 8 m/s^2: harder braking, one event."""
+    reasons, forces = _drive((100.0, 10.0), (80.0, 20.0), 16)  # the brakes build up in 0.8 s
+    emergency = [r for r in reasons if r.startswith("emergency braking: V1")]
+    assert len(emergency) == 1, reasons  # one per episode, not one per step
     assert "behind V0" in emergency[0]
     assert min(forces) < -ENV.d_max * TRUCK.m  # harder than normal driving
     assert min(forces) >= -ENV.d_emergency * TRUCK.m + TRUCK.resistance(20.0) - 1.0
 
 
 def test_a_leader_faster_than_the_top_speed_is_reported():
-    from controllers.coordinator import RoadState
-
-    pc = _controller()
-    reasons, forces = [], []
-    for k in range(3):
-        t = 0.05 * k
-        states = {
-            "V0": RoadState(s=100.0 + 40.0 * t, d=0.0, psi=0.0, v_x=40.0),
-            "V1": RoadState(s=60.0 + 35.5 * t, d=0.0, psi=0.0, v_x=35.5),
-        }
-        out = pc.step(t, states, [0.0], 0)
-        reasons += [e.reason for e in out.decision.events]
-        forces.append(out.commands["V1"].F_x - TRUCK.resistance(35.5))
+    reasons, forces = _drive((100.0, 40.0), (60.0, 35.5), 3)
     assert [r for r in reasons if r.startswith("limit: V1 held at its top speed")] != []
-    assert max(forces) <= 0.0  # governed back to v_x_max, not accelerating after the leader
+    # governed back to v_x_max, not accelerating after the leader
+    assert max(forces) <= TRUCK.resistance(35.5)
