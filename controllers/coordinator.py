@@ -25,12 +25,13 @@ import numpy as np
 from numpy.typing import NDArray
 
 from controllers import decision as fsm
-from controllers.dmpc import Dmpc
+from controllers.dmpc import Dmpc, OuterStatus
 from controllers.envelope import EnvelopeParams, outer_params
 from controllers.hierarchical import TruckCommand, TruckController, TruckMeasurement
 from controllers.kinematics import OuterLoopParams, Spacing
-from controllers.nmpc import InnerLoopParams, Nmpc
+from controllers.nmpc import InnerLoopParams, InnerStatus, Nmpc
 from controllers.qp import DEFAULT_BACKEND
+from controllers.supervisor import FaultMonitor, FaultParams, TruckReading
 from controllers.terminal import gamma_h, terminal_ingredients
 from controllers.topology import TopologyParams, neighbour_trajectories, neighbours
 from controllers.vehicle import VehicleParams, steady_sideslip
@@ -50,6 +51,9 @@ class RoadState:
     gamma: float = 0.0  # yaw rate [rad/s]
     curvature: float = 0.0  # 1/R of the road at s [1/m] (left turn positive)
     length: float = 12.0  # [m]
+    width: float = 2.55  # [m]
+    # what a controlled truck's ECUs report its actuators deliver [F_x [N], delta_f [rad]]
+    actuators: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -65,6 +69,8 @@ class CoordinatorParams:
     backend: str = DEFAULT_BACKEND
     # the physical envelope (controllers.envelope); None = the paper's sets alone
     envelope: EnvelopeParams | None = None
+    # fault detection and the minimal-risk manoeuvre (controllers.supervisor); None = none
+    supervisor: FaultParams | None = None
 
     def __post_init__(self) -> None:
         self.topology.check(self.outer.Q)  # Remark 6: Q_i >= sum of F_i
@@ -86,6 +92,17 @@ class StepOutput:
     decision: fsm.Decision
     commands: dict[str, TruckCommand]  # by truck id
     errors: dict[str, FloatArray]  # error state x_i(k) each truck's outer loop saw
+    # trucks handed back to the simulator's driver at this step (a fault they could not contain)
+    released: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
+class Fault:
+    """A truck's fault, as the supervisor detected it."""
+
+    t: float  # [s]
+    reason: str
+    lane: int  # the lane its minimal-risk manoeuvre keeps
 
 
 def _wrap(angle: float) -> float:
@@ -133,6 +150,11 @@ class PlatoonController:
         # e_x^max raised by the gap a truck closes after its predecessor changed (ratchets down)
         self._closing: dict[str, float] = {}
         self._episodes: dict[tuple[str, str], float] = {}  # (truck, limit) -> last seen [s]
+        self.faults: dict[str, Fault] = {}  # trucks in their minimal-risk manoeuvre
+        self._monitor = (
+            FaultMonitor(veh, params.supervisor, inner.tau2) if params.supervisor else None
+        )
+        self._failed: dict[str, bool] = {}  # the last solve of each truck fell back
 
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
@@ -155,14 +177,32 @@ class PlatoonController:
         )
 
     def remove_truck(self, vid: str) -> None:
-        """Forget truck ``vid`` (it left the simulation): the platoon closes up behind it."""
+        """Forget truck ``vid`` (it left the simulation, or was handed back).
+
+        The platoon closes up behind it, a candidate whose slot was behind it takes the vehicle
+        ahead of it, and the manoeuvres it is part of end.
+        """
         self.trucks.pop(vid, None)
+        self.faults.pop(vid, None)
+        self._failed.pop(vid, None)
+        if self._monitor is not None:
+            self._monitor.forget(vid)
         st = self.state
         members = tuple(m for m in st.members if m != vid)
-        outsiders = tuple(o for o in st.outsiders if o[0] != vid)
-        active = st.active if st.active is None or st.active.vehicle != vid else None
-        phase = st.phase if active is not None else fsm.Phase.VEHICLE_FOLLOWING
-        self.state = replace(st, members=members, outsiders=outsiders, active=active, phase=phase)
+        # a candidate whose slot was behind it now cuts in behind the vehicle ahead of it
+        ahead = (self.leader, *st.members)[st.members.index(vid)] if vid in st.members else None
+        outsiders = tuple(
+            (o[0], ahead, o[2]) if o[1] == vid and ahead is not None else o
+            for o in st.outsiders
+            if o[0] != vid
+        )
+        queue = tuple(r for r in st.queue if vid not in (r.vehicle, r.behind))
+        self.state = replace(st, members=members, outsiders=outsiders, queue=queue)
+        if st.active is not None and vid in (st.active.vehicle, st.active.behind):
+            # the manoeuvre it was part of ends with it: vehicle-following, nothing in progress
+            self.state = replace(self.state, phase=fsm.Phase.VEHICLE_FOLLOWING, active=None,
+                                 left=False, started=None, lc_started=None, origin=None,
+                                 slot=None)  # fmt: skip
 
     def next_lane_change(
         self, platoon_lane: int, due: Sequence[fsm.Request] = ()
@@ -229,6 +269,7 @@ class PlatoonController:
         intruders: Mapping[str, tuple[str, RoadState]] | None = None,
         requests: Sequence[fsm.Request] = (),
         road_bounds: Sequence[tuple[float, float]] | None = None,
+        obstacles: Mapping[str, RoadState] | None = None,
     ) -> StepOutput:
         """One inner step of Algorithm 1 for every controlled truck.
 
@@ -249,14 +290,21 @@ class PlatoonController:
             and its platoon predecessor in the platoon's lane.
         requests
             New manoeuvre requests.
+        obstacles
+            Other vehicles near controlled trucks outside the platoon's lane (the vehicle ahead
+            of each in its lane): seen by collision avoidance only.
         road_bounds
             ``(e_y_min, e_y_max)`` per lane that keep a truck whose desired centreline is that
             lane inside the road (23); intersected with the per-centreline bounds of (24).
         """
-        intruders = intruders or {}
+        intruders = dict(intruders or {})
         all_states = dict(states)
+        for oid, ost in (obstacles or {}).items():
+            all_states.setdefault(oid, ost)
         for iid, ist in intruders.values():
             all_states[iid] = ist
+        if self.faults:  # a faulted truck outside the platoon, in its lane: the members follow it
+            self._faulted_intruders(all_states, lane_offsets, platoon_lane, intruders)
         lanes = {vid: nearest_lane(all_states[vid].d, lane_offsets) for vid in self.trucks}
         if not self._last:  # first step: the assignments of the initial FSM state
             bare = fsm.Observation(
@@ -269,16 +317,25 @@ class PlatoonController:
                 ),
             )
             self._last = fsm.assignments(self.state, bare)
-        observed = []
         # each truck's error state against its previous assignment (what the FSM observes),
         # reused below when the decision keeps that assignment
         before: dict[str, tuple[fsm.Assignment, FloatArray]] = {}
         for vid in self.trucks:
-            me = all_states[vid]
-            e = np.zeros(3)
             if vid in self._last and self._last[vid].predecessor in all_states:
                 e = self.error_state(vid, self._last[vid], all_states, lane_offsets)
                 before[vid] = (self._last[vid], e)
+        p = self.params
+        extra_events: list[fsm.Event] = []
+        released: list[str] = []
+        if self._monitor is not None:
+            released = self._supervise(t, all_states, before, lane_offsets, road_bounds,
+                                       extra_events)  # fmt: skip
+            for vid in released:
+                self.remove_truck(vid)
+        observed = []
+        for vid in self.trucks:
+            me = all_states[vid]
+            e = before[vid][1] if vid in before else np.zeros(3)
             observed.append(
                 fsm.VehicleObs(
                     id=vid, s=me.s, v=me.v_x, lane=lanes[vid], e_x=float(e[0]), e_y=float(e[1]),
@@ -297,13 +354,16 @@ class PlatoonController:
                 for m, (iid, ist) in intruders.items()
             ),
             requests=tuple(requests),
+            faulted=tuple((vid, f.reason) for vid, f in self.faults.items()),
         )
-        p = self.params
         self.state, decision = fsm.step(
             self.state, obs, p.safety, e_x_s=p.outer.e_x_s, e_y_s=p.outer.e_y_s
         )
         commands, errors = {}, {}
-        extra_events: list[fsm.Event] = []
+        if self.faults:  # a minimal-risk manoeuvre keeps the lane the truck was in at its fault
+            decision = replace(decision, assignments={
+                vid: self._minimal_risk_lane(vid, a, lanes) for vid, a in
+                decision.assignments.items()})  # fmt: skip
         # (38): the neighbours' assumed trajectories, all from the previous outer instant
         top, h = p.topology, p.outer.h
         assumed = (
@@ -358,14 +418,133 @@ class PlatoonController:
                     emergency_deceleration=emergency,
                     gap_manoeuvre=a.positions_apart > 1 or allowance > 0,
                     v_y_steady=self._steady_sideslip(me),
+                    minimal_risk=self._minimal_risk(vid),
+                    actuators=me.actuators,
                 )
             )
             for name in cmd.limits:
                 self._limit(vid, name, t, me.v_x, decision.phase.value, extra_events)
+            self._failed[vid] = cmd.inner.status is InnerStatus.FALLBACK or (
+                cmd.outer is not None and cmd.outer.status is OuterStatus.FALLBACK
+            )
+        if self._monitor is not None:
+            for vid in self.trucks:  # the actuator twins follow the commands sent
+                if vid in commands:
+                    c = commands[vid]
+                    self._monitor.commanded(vid, (c.F_x, c.delta_f), all_states[vid].v_x)
+                else:  # not driven by us this step: its twin restarts from its next report
+                    self._monitor.forget(vid)
         self._last = dict(decision.assignments)
         if extra_events:
             decision = replace(decision, events=(*decision.events, *extra_events))
-        return StepOutput(decision=decision, commands=commands, errors=errors)
+        return StepOutput(decision=decision, commands=commands, errors=errors,
+                          released=tuple(released))  # fmt: skip
+
+    # -- the supervisor ------------------------------------------------------------------------
+    def _supervise(
+        self,
+        t: float,
+        states: Mapping[str, RoadState],
+        before: Mapping[str, tuple[fsm.Assignment, FloatArray]],
+        lane_offsets: Sequence[float],
+        road_bounds: Sequence[tuple[float, float]] | None,
+        events: list[fsm.Event],
+    ) -> list[str]:
+        """Check every truck (``controllers.supervisor``); the trucks to hand back.
+
+        A new fault starts the truck's minimal-risk manoeuvre, with a ``"fault: "`` event. A truck
+        whose state is not finite, or one already in it that spins (heading error beyond
+        ``release_heading`` above ``check_speed``), is handed back, with a ``"fault: "`` event.
+        """
+        mon, p = self._monitor, self.params.supervisor
+        assert mon is not None and p is not None
+        phase = self.state.phase.value
+        released = []
+        for vid in self.trucks:
+            me = states.get(vid)
+            if me is None:
+                continue
+            a, e = before.get(vid, (None, None))
+            heading = float(e[2]) if e is not None else _wrap(self._steady_heading(me) - me.psi)
+            bounds = road_bounds[a.lane] if road_bounds is not None and a is not None else None
+            state = None
+            if a is not None:
+                lo, hi = self.params.outer.state_bounds(
+                    min(a.centreline_set, self.params.outer.n_centrelines - 1)
+                )
+                state = (float(lo[1]), float(hi[1]))  # fmt: skip
+            reading = TruckReading(
+                v_x=me.v_x, v_y=me.v_y, gamma=me.gamma, heading_error=heading,
+                e_y=float(e[1]) if e is not None else 0.0, e_y_bounds=bounds, e_y_state=state,
+                actuators=me.actuators, solver_failed=self._failed.get(vid, False),
+            )  # fmt: skip
+            finite = all(math.isfinite(v) for v in (me.s, me.d, me.psi, me.v_x, me.v_y, me.gamma))
+            if vid not in self.faults and finite:
+                why = mon.check(vid, reading)
+                if why:
+                    lane = nearest_lane(me.d, lane_offsets)
+                    self.faults[vid] = Fault(t, why, lane)
+                    events.append(fsm.Event(t, vid, phase, phase, (
+                        f"fault: {vid} {why}; minimal-risk manoeuvre: braking to standstill in "
+                        f"lane {lane} at {p.mrm_deceleration:g} m/s^2")))  # fmt: skip
+                continue
+            spinning = me.v_x >= p.check_speed and abs(heading) > p.release_heading
+            if not finite or spinning:  # nothing left to control: the driver model takes it
+                why = "state not finite" if not finite else (
+                    f"heading error {heading:+.2f} rad beyond release_heading "
+                    f"{p.release_heading:g} rad in its minimal-risk manoeuvre")  # fmt: skip
+                events.append(
+                    fsm.Event(
+                        t, vid, phase, phase, f"fault: {vid} {why}; handed back to the driver model"
+                    )
+                )
+                released.append(vid)
+        return released
+
+    def _faulted_intruders(
+        self,
+        states: Mapping[str, RoadState],
+        lane_offsets: Sequence[float],
+        platoon_lane: int,
+        intruders: dict[str, tuple[str, RoadState]],
+    ) -> None:
+        """Add the faulted trucks that are not members (a cut-in stopped halfway) to ``intruders``.
+
+        A faulted truck may not steer (a stuck or lost steering): it counts as in the platoon's
+        lane when it is there, or will be within :data:`FAULT_PREVIEW_S` at its lateral speed
+        relative to the road, ``v_x sin(psi) + v_y cos(psi)``. A member keeps the nearest
+        vehicle ahead of it in its gap.
+        """
+        members = set(self.state.members)
+        outside = {v: states[v] for v in self.faults if v not in members and v in states}
+        if not outside:
+            return
+        ahead = {}
+        for v, o in outside.items():
+            d_dot = o.v_x * math.sin(o.psi) + o.v_y * math.cos(o.psi)  # [m/s], left positive
+            ahead[v] = replace(o, d=o.d + FAULT_PREVIEW_S * d_dot)
+        chain = [self.leader, *self.state.members]
+        for m, (iid, _) in find_intruders(chain, states, ahead, lane_offsets,
+                                          platoon_lane).items():  # fmt: skip
+            ist = outside[iid]
+            if m not in intruders or ist.s < intruders[m][1].s:
+                intruders[m] = (iid, ist)
+
+    def _minimal_risk(self, vid: str) -> tuple[float, float] | None:
+        """``(deceleration, jerk)`` of truck ``vid``'s minimal-risk stop, if it has a fault."""
+        p = self.params.supervisor
+        if vid not in self.faults or p is None:
+            return None
+        return (p.mrm_deceleration, p.mrm_jerk)
+
+    def _minimal_risk_lane(
+        self, vid: str, a: fsm.Assignment, lanes: Mapping[str, int]
+    ) -> fsm.Assignment:
+        """``a`` with the lane of truck ``vid``'s minimal-risk manoeuvre, if it has a fault."""
+        f = self.faults.get(vid)
+        if f is None or a.lane == f.lane:
+            return a
+        return replace(a, lane=f.lane, centreline_set=0 if lanes.get(vid) == f.lane else 1)
 
     def _closing_allowance(self, vid: str, a: fsm.Assignment, e_x: float) -> float:
         """How far above e_x^max truck ``vid`` may start after its predecessor changed [m].
@@ -455,6 +634,12 @@ class PlatoonController:
 STANDSTILL_GAP = 2.0
 #: Lateral offset below which two vehicles' bodies overlap [m] (a truck's width).
 _OVERLAP = 2.5
+#: How far ahead the lateral motion of a faulted truck outside the platoon is previewed [s].
+FAULT_PREVIEW_S = 2.0
+#: Width of its body a vehicle must have inside the platoon's lane to be an intruder [m].
+INTRUSION_DEPTH = 0.5
+#: Lane width when the road has one lane (no second centreline to measure it from) [m].
+_LANE_WIDTH = 3.75
 #: A limit seen again within this time continues its episode (one event per episode) [s].
 _EPISODE_GAP_S = 2.0
 
@@ -472,6 +657,10 @@ def find_intruders(
     platoon_lane: int,
 ) -> dict[str, tuple[str, RoadState]]:
     """Background vehicles between consecutive platoon vehicles in the platoon's lane.
+
+    A vehicle is in the platoon's lane when at least :data:`INTRUSION_DEPTH` of its body's width
+    lies inside the lane (a vehicle changing lanes straddles the marking before its centre
+    crosses it); the lanes' width is the distance of their centrelines.
 
     Parameters
     ----------
@@ -491,9 +680,13 @@ def find_intruders(
         behind the vehicle ahead of it in the chain.
     """
     found: dict[str, tuple[str, RoadState]] = {}
+    centre = lane_offsets[platoon_lane]
+    half = 0.5 * (abs(lane_offsets[1] - lane_offsets[0]) if len(lane_offsets) > 1 else _LANE_WIDTH)
     # the candidates in the platoon's lane, sorted by s once: each gap is then a bisection
     in_lane = sorted(
-        (o.s, oid) for oid, o in others.items() if nearest_lane(o.d, lane_offsets) == platoon_lane
+        (o.s, oid)
+        for oid, o in others.items()
+        if half + 0.5 * o.width - abs(o.d - centre) >= INTRUSION_DEPTH
     )
     if not in_lane:
         return found

@@ -31,15 +31,20 @@ Beyond the paper:
 * **One manoeuvre at a time** (Remark 2): requests queue; a request naming a non-member, or one
   that conflicts with the manoeuvre in progress or a queued one, is rejected with a reason.
 * **Supervisor: manoeuvres that cannot finish.** A manoeuvre not completed more than
-  ``SafetyParams.manoeuvre_timeout`` after it left vehicle-following, or whose lane-changing
-  phase has lasted more than ``SafetyParams.lane_change_timeout`` (UN R79: an automatic lane
-  change of a heavy vehicle within 10 s), is aborted: back to vehicle-following with the
-  assignments from before the request (a cut-in candidate follows its old slot in its own lane, a
-  cut-out member returns to the platoon's lane), with an event whose reason starts with
-  ``"abort: "`` and gives what the FSM was still waiting for, with figures. A lane changer that
-  has already crossed into its target lane (its observed lane is the target) is not sent back:
-  the manoeuvre is completed instead, with a reason starting with ``"timeout: "``. The next
-  queued request starts at the next instant, as after a completion.
+  ``SafetyParams.manoeuvre_timeout`` after it left vehicle-following, or whose lane changer is
+  still crossing more than ``SafetyParams.lane_change_timeout`` after lane-changing began (UN
+  R79: an automatic lane change of a heavy vehicle within 10 s; a merged cut-in or a cut-out
+  that has left waits for (20) under ``manoeuvre_timeout`` only), is aborted: back to
+  vehicle-following with the assignments from before the request (a cut-in candidate follows its
+  old slot in its own lane, a cut-out member returns to the platoon's lane), with an event whose
+  reason starts with ``"abort: "`` and gives what the FSM was still waiting for, with figures.
+  A lane changer that has already crossed into its target lane (its observed lane is the
+  target) is not sent back: the manoeuvre is completed instead, with a reason starting with
+  ``"timeout: "``. The next queued request starts at the next instant, as after a completion.
+* **Supervisor: faults.** While a truck of the platoon (a member or a candidate) performs its
+  minimal-risk manoeuvre after a fault (``Observation.faulted``, ``controllers.supervisor``), the
+  manoeuvre in progress stops (aborted, or completed with a ``"fault: "`` reason if its lane
+  changer has crossed) and every queued or new request is rejected with the fault's name.
 
 The state bounds: ``centreline_set`` of a member is the index d of (23)-(24) into the per-centreline
 e_y bounds of Table III ({±2, ±4, ±6} m): 0 while on its lane's centreline, 1 while changing by
@@ -122,6 +127,8 @@ class Observation:
     # foreign vehicles in the platoon's lane, keyed by the member right behind them
     intruders: tuple[tuple[str, Neighbour], ...] = ()
     requests: tuple[Request, ...] = ()  # new requests at this instant
+    # trucks in a minimal-risk manoeuvre after a fault (controllers.supervisor), with the fault
+    faulted: tuple[tuple[str, str], ...] = ()
 
     def vehicle(self, vid: str) -> VehicleObs | None:
         """The observation of truck ``vid``, if present."""
@@ -294,7 +301,12 @@ def step(
     events: list[Event] = []
     rejected: list[tuple[Request, str]] = []
     queue = list(state.queue)
-    for req in obs.requests:
+    fault = _fault_of(state, obs)
+    if fault:  # no manoeuvre while a platoon truck is in its minimal-risk manoeuvre
+        rejected += [(req, f"fault of {fault}: no manoeuvre while it performs its minimal-risk "
+                           "manoeuvre") for req in (*queue, *obs.requests)]  # fmt: skip
+        queue = []
+    for req in obs.requests if not fault else ():
         why = _refusal(state, queue, req, obs)
         if why:
             rejected.append((req, why))
@@ -307,7 +319,17 @@ def step(
         return v is not None and abs(v.e_x) <= e_x_s and abs(v.e_y) <= e_y_s
 
     reason = ""
-    if st.phase is Phase.VEHICLE_FOLLOWING and st.active is None and st.queue:
+    if fault and st.active is not None:  # the manoeuvre stops: aborted, or done if crossed
+        req = st.active
+        cause = f"{_manoeuvre(req)} stopped by the fault of {fault} in {st.phase.value}"
+        veh = obs.vehicle(req.vehicle)
+        if _crossed(st) or (st.phase is Phase.LANE_CHANGING and veh is not None
+                            and veh.lane == _target_lane(req, obs)):  # fmt: skip
+            st, events, reason = _complete(st, obs, cause, e_x_s, e_y_s, params, events,
+                                           prefix="fault")  # fmt: skip
+        else:
+            st, events, reason = _abort(st, obs, cause, "", events)
+    elif st.phase is Phase.VEHICLE_FOLLOWING and st.active is None and st.queue:
         req, rest = st.queue[0], st.queue[1:]
         veh = obs.vehicle(req.vehicle)
         st = replace(
@@ -383,7 +405,7 @@ def step(
             hold = detail = why
         expired = _expired(st, obs.t, params)
         if expired:
-            st, events, reason = _abort(st, obs, expired, detail, events)
+            st, events, reason = _abort(st, obs, _overdue(st, expired), _unmet(detail), events)
         elif hold:
             reason = hold
         else:
@@ -461,13 +483,13 @@ def step(
         if expired:
             lane_to = _target_lane(req, obs)
             # crossed: in the target lane (a merged cut-in, a cut-out that has left, or observed)
-            merged = req.vehicle in st.members if req.kind is Kind.CUT_IN else st.left
-            crossed = merged or (veh is not None and veh.lane == lane_to)
+            crossed = _crossed(st) or (veh is not None and veh.lane == lane_to)
             if crossed:
-                st, events, reason = _complete(st, obs, expired, e_x_s, e_y_s, params, events)
+                st, events, reason = _complete(st, obs, _overdue(st, expired), e_x_s, e_y_s,
+                                               params, events)  # fmt: skip
             else:
                 detail = _lane_detail(obs, req.vehicle, lane_to)
-                st, events, reason = _abort(st, obs, expired, detail, events)
+                st, events, reason = _abort(st, obs, _overdue(st, expired), _unmet(detail), events)
     # trucks sent back by an abort: forgotten once in their lane (or gone, or manoeuvring again)
     known = {*st.members, *(o[0] for o in st.outsiders)}
     st = replace(
@@ -566,11 +588,13 @@ def _expired(st: FsmState, t: float, params: SafetyParams) -> tuple[str, float, 
     """The supervisor's timeout the active manoeuvre has exceeded at ``t``, if any.
 
     Returns ``(parameter name, elapsed [s], limit [s])``: the lane-changing phase's duration
-    against ``lane_change_timeout``, else the time since the manoeuvre left vehicle-following
+    against ``lane_change_timeout`` while the lane changer is still crossing (the lateral
+    motion UN R79 times: a merged cut-in or a cut-out that has left only waits for (20), which
+    ``manoeuvre_timeout`` bounds), else the time since the manoeuvre left vehicle-following
     against ``manoeuvre_timeout``; ``None`` while both are within their limits (to
     :data:`_T_TOL`, so that a time summed from steps does not expire a limit it only meets).
     """
-    if st.phase is Phase.LANE_CHANGING and st.lc_started is not None:
+    if st.phase is Phase.LANE_CHANGING and st.lc_started is not None and not _crossed(st):
         elapsed = t - st.lc_started
         if elapsed > params.lane_change_timeout + _T_TOL:
             return "lane_change_timeout", elapsed, params.lane_change_timeout
@@ -579,6 +603,25 @@ def _expired(st: FsmState, t: float, params: SafetyParams) -> tuple[str, float, 
         if elapsed > params.manoeuvre_timeout + _T_TOL:
             return "manoeuvre_timeout", elapsed, params.manoeuvre_timeout
     return None
+
+
+def _unmet(detail: str) -> str:
+    """What a timed-out manoeuvre was still waiting for."""
+    return detail or "ready only at the deadline"
+
+
+def _fault_of(st: FsmState, obs: Observation) -> str:
+    """The faulted trucks among the members, outsiders and the lane changer (``''`` if none)."""
+    ours = {*st.members, *(o[0] for o in st.outsiders)}
+    return ", ".join(vid for vid, _ in obs.faulted if vid in ours)
+
+
+def _crossed(st: FsmState) -> bool:
+    """The lane changer's lateral motion is over: a cut-in merged, a cut-out has left."""
+    req = st.active
+    if req is None:
+        return False
+    return req.vehicle in st.members if req.kind is Kind.CUT_IN else st.left
 
 
 def _manoeuvre(req: Request) -> str:
@@ -600,7 +643,7 @@ def _overdue(st: FsmState, expired: tuple[str, float, float]) -> str:
 def _abort(
     st: FsmState,
     obs: Observation,
-    expired: tuple[str, float, float],
+    cause: str,
     detail: str,
     events: list[Event],
 ) -> tuple[FsmState, list[Event], str]:
@@ -609,10 +652,11 @@ def _abort(
     Only called before the lane changer has crossed, so the members are those of the start. A
     cut-in candidate follows its old slot again; the lane changer goes back to the lane it
     started from (``origin``; for a cut-out the platoon's lane, where every member is kept).
+    The reason reads ``"abort: <cause>[: <detail>]"``.
     """
     req = st.active
     assert req is not None
-    why = f"abort: {_overdue(st, expired)}: {detail or 'ready only at the deadline'}"
+    why = f"abort: {cause}: {detail}" if detail else f"abort: {cause}"
     outsiders = st.outsiders
     if req.kind is Kind.CUT_IN and st.slot is not None:
         outsiders = tuple((o[0], st.slot, o[2]) if o[0] == req.vehicle else o for o in outsiders)
@@ -628,16 +672,19 @@ def _abort(
 def _complete(
     st: FsmState,
     obs: Observation,
-    expired: tuple[str, float, float],
+    cause: str,
     e_x_s: float,
     e_y_s: float,
     params: SafetyParams,
     events: list[Event],
+    *,
+    prefix: str = "timeout",
 ) -> tuple[FsmState, list[Event], str]:
-    """Complete the active manoeuvre on a timeout: its lane changer is already in its target lane.
+    """Complete the active manoeuvre early: its lane changer is already in its target lane.
 
-    A cut-in candidate becomes a member behind ``behind``; a cut-out member leaves the platoon
-    (its follower closes up). The reason says what was still unmet.
+    On a timeout, or when a fault stops the manoeuvre (``prefix`` ``"fault"``). A cut-in
+    candidate becomes a member behind ``behind``; a cut-out member leaves the platoon (its
+    follower closes up). The reason says what was still unmet.
     """
     req = st.active
     assert req is not None
@@ -660,7 +707,7 @@ def _complete(
         after = _member_after(st.members, pred)
         pending = _outside_20(obs, [v for v in (req.vehicle, after) if v], e_x_s, e_y_s)
     why = (
-        f"timeout: {_overdue(st, expired)}; {req.vehicle} already in its target lane {target}: "
+        f"{prefix}: {cause}; {req.vehicle} already in its target lane {target}: "
         f"completed, not aborted; {pending or '(20) not confirmed yet'}"
     )
     st, events = _switch(st, Phase.VEHICLE_FOLLOWING, obs.t, req.vehicle, why, events)

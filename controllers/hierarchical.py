@@ -41,6 +41,7 @@ from controllers.envelope import EnvelopeParams, InnerLimits, inner_limits, oute
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams, kinematic_input
 from controllers.nmpc import InnerResult, Nmpc
+from controllers.supervisor import braking_profile
 
 FloatArray = NDArray[np.float64]
 
@@ -66,6 +67,12 @@ class TruckMeasurement:
     # lateral speed of the steady turn the road asks for [m/s] (vehicle.steady_sideslip): the
     # reference (33) is v_y^r = v_y_steady + u2, and e_psi is taken from the heading of that turn
     v_y_steady: float = 0.0
+    # the minimal-risk manoeuvre after a fault (controllers.supervisor): brake to standstill at
+    # (deceleration [m/s^2], jerk [m/s^3]); None in normal driving
+    minimal_risk: tuple[float, float] | None = None
+    # what the actuators deliver now [F_x [N], delta_f [rad]] (the ECUs' reports), if known: the
+    # rate limits of the first command after a take-over start from it
+    actuators: tuple[float, float] | None = None
 
 
 @dataclass(frozen=True)
@@ -79,6 +86,18 @@ class TruckCommand:
     outer: OuterResult | None  # the outer result if the outer loop ran at this step
     limits: tuple[str, ...] = ()  # envelope limits that bound the command ("top-speed", ...)
 
+
+#: Largest lead of the outer plan's speed over the truck's [m/s] (anti-windup): a truck that
+#: cannot follow (its engine, a fault) does not wind its plan up beyond it. Without it the
+#: inner loop, its force saturated, buys speed from the v_y gamma term of (2a) by steering.
+#: In normal driving the inner loop lags the plan by at most about 1.6 m/s (gap generation).
+WINDUP_LEAD = 2.0
+
+#: Below this speed [m/s], with a speed reference below it over the inner horizon, the truck
+#: holds still on its brakes (stop-and-go: ISO 22179 "full speed range ACC" holds at standstill).
+HOLD_SPEED = 0.3
+#: The braking force of the standstill hold, as a deceleration [m/s^2] (holds on a 10% grade).
+HOLD_DECELERATION = 1.0
 
 #: Signs of the outer input ``u = [v_x_pred - v_x^r, v_y^r, gamma_des - gamma^r]`` in (33).
 _REFERENCE_SIGNS = np.array([-1.0, 1.0, -1.0])
@@ -117,6 +136,7 @@ class TruckController:
         self._u_inner: tuple[float, float] | None = None  # previous inner command (net force)
         self._u_prev2: FloatArray | None = None  # u(k-2), for the outer loop's jerk bound
         self._emergency = False
+        self._mrm: tuple[float, int] | None = None  # minimal-risk stop: (v0 [m/s], steps since)
         self.tau1, self.tau2 = tau1, tau2
         self.ratio = round(ratio)
         self._step = 0
@@ -139,6 +159,7 @@ class TruckController:
         self._u_inner = None
         self._u_prev2 = None
         self._emergency = False
+        self._mrm = None
 
     def step(self, m: TruckMeasurement) -> TruckCommand:
         """One inner step; runs the outer loop first when ``t`` is an outer instant.
@@ -149,7 +170,9 @@ class TruckController:
         net force the NMPC plans (its model (2a) has none). When ``m.emergency_deceleration`` is
         given (the coordinator's collision avoidance: above the envelope's ``d_max``), the speed
         reference becomes a braking ramp at that deceleration (at most ``d_emergency``) and the
-        outer loop restarts bumplessly from the realised input once the emergency is over.
+        outer loop restarts bumplessly from the realised input once the emergency is over. With
+        ``m.minimal_risk``, the speed reference is at most a jerk-limited stop from the speed at
+        its start (:func:`controllers.supervisor.braking_profile`); both loops keep the lane.
         """
         outer_result = None
         env = self.envelope
@@ -164,6 +187,10 @@ class TruckController:
             if self.u_prev is None:  # start bumplessly from the input the state realises (16)
                 self._u_prev2 = None
                 self.u_prev = kinematic_input(m.v_x_pred, v_now, m.xhat[1], m.gamma_des, m.xhat[2])
+            elif env is not None:  # anti-windup: the plan's lead over the truck's speed is bounded
+                realised = m.v_x_pred - v_now  # u1 of (16) at the truck's speed
+                self.u_prev[0] = min(max(self.u_prev[0], realised - WINDUP_LEAD),
+                                     realised + WINDUP_LEAD)  # fmt: skip
             bounds = None
             if m.x_min is not None and m.x_max is not None:
                 bounds = (np.asarray(m.x_min, dtype=float), np.asarray(m.x_max, dtype=float))
@@ -195,12 +222,21 @@ class TruckController:
         if env is not None:
             vehicle = self.inner.vehicle
             feedforward = vehicle.resistance(v_now)
+            if self._u_inner is None and m.actuators is not None:  # taken over: start from these
+                self._u_inner = (m.actuators[0] - feedforward, m.actuators[1])
             limits = inner_limits(vehicle, env, v_now, emergency_deceleration=a_e,
                                   u_prev=self._u_inner)  # fmt: skip
             if a_e is not None:  # brake along a ramp at the needed deceleration
                 a = min(a_e, env.d_emergency)
                 ramp = v_now - a * self.tau2 * np.arange(zeta.shape[0])
                 zeta[:, 0] = np.minimum(zeta[:, 0], np.maximum(ramp, 0.0))
+        if m.minimal_risk is not None:
+            if self._mrm is None:
+                self._mrm = (v_now, 0)
+            v0, k = self._mrm
+            t = self.tau2 * np.arange(k, k + zeta.shape[0])
+            zeta[:, 0] = np.minimum(zeta[:, 0], braking_profile(v0, *m.minimal_risk, t))
+            self._mrm = (v0, k + 1)
         if limits is None:  # the paper's inner loop: the input set (7) alone
             inner_result = self.inner.solve(m.xhat, zeta)
         else:
@@ -208,6 +244,13 @@ class TruckController:
         self._step += 1
         self._offset += 1
         F_net, delta = float(inner_result.u0[0]), float(inner_result.u0[1])
+        if limits is not None and v_now < HOLD_SPEED and float(zeta[:, 0].max()) < HOLD_SPEED:
+            # standstill hold: the brakes hold the truck, applied within the jerk limit. The
+            # model (2a) would reverse under a braking force, so the NMPC, bounded to v_x >= 0,
+            # cannot brake a standing truck, and the resistance fed forward would creep it on.
+            prev = self._u_inner[0] if self._u_inner is not None else 0.0
+            F_net = max(prev - limits.F_rate * self.tau2, -HOLD_DECELERATION * self.inner.vehicle.m)
+            feedforward = 0.0
         self._u_inner = (F_net, delta)
         return TruckCommand(
             F_x=F_net + feedforward,

@@ -29,6 +29,7 @@ once per ``(parameters, dt, sub-steps)`` and process.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -36,12 +37,14 @@ from numpy.typing import ArrayLike, NDArray
 
 from controllers import codegen
 from controllers._checks import positive, positive_int
+from controllers.errors import ParameterError
 from controllers.vehicle import (
     _V_STICTION,
     VehicleParams,
     _blended_rates,
     _casadi_ops,
     _drive_limit,
+    _Ops,
     _pose,
     _resistance,
 )
@@ -56,10 +59,42 @@ _MAX_LONGITUDINAL_SHARE = 0.995
 _STEPS: dict[tuple[VehicleParams, float, int], Any] = {}
 
 
-def _actuator_rate(target: Any, now: Any, tau: Any, rate: float, h: float, ca: Any) -> Any:
+def _actuator_rate(target: Any, now: Any, tau: Any, rate: float, h: float, k: _Ops) -> Any:
     """Rate of a first-order actuator with a rate limit (a lag below ``h`` acts as ``h``)."""
-    r = (target - now) / ca.fmax(tau, h)
-    return r if math.isinf(rate) else ca.fmin(ca.fmax(r, -rate), rate)
+    r = (target - now) / k.fmax(tau, h)
+    return r if math.isinf(rate) else k.fmin(k.fmax(r, -rate), rate)
+
+
+def actuator_rates(
+    applied: tuple[Any, Any], command: tuple[Any, Any], v_x: Any, p: VehicleParams, h: float,
+    k: _Ops,
+) -> tuple[Any, Any]:  # fmt: skip
+    """``(dF_x/dt [N/s], d delta_f/dt [rad/s])`` of the drive and steering actuators.
+
+    The targets are the commands within what the brakes, the engine (at ``v_x``) and the steering
+    stops deliver; each actuator follows its target through its lag (brakes or drive by the
+    target's sign) at most at its rate limit. Ideal actuators (lag 0, no rate limit) have no rate
+    here: the plant then applies the targets directly. One law for the plant and for the
+    supervisor's actuator monitor (``controllers.supervisor``), on any backend ``k``.
+    """
+    F_a, d_a = applied
+    F_t, d_t = actuator_targets(command, v_x, p, k)
+    F_dot, d_dot = 0.0 * F_a, 0.0 * d_a
+    if not _ideal_drive(p):
+        tau_F = k.if_else(F_t < 0, p.brake_time_constant, p.drive_time_constant)
+        F_dot = _actuator_rate(F_t, F_a, tau_F, p.F_x_rate_max, h, k)
+    if not _ideal_steering(p):
+        d_dot = _actuator_rate(d_t, d_a, p.steer_time_constant, p.delta_f_rate_max, h, k)
+    return F_dot, d_dot
+
+
+def actuator_targets(
+    command: tuple[Any, Any], v_x: Any, p: VehicleParams, k: _Ops
+) -> tuple[Any, Any]:
+    """The commands ``(F_x [N], delta_f [rad])`` within the brakes, the engine and the stops."""
+    F_t = k.fmin(k.fmax(command[0], p.F_x_min), _drive_limit(v_x, p, k))
+    d_t = k.fmin(k.fmax(command[1], p.delta_f_min), p.delta_f_max)
+    return F_t, d_t
 
 
 def _ideal_drive(p: VehicleParams) -> bool:
@@ -95,18 +130,12 @@ def plant_rates(state: Any, command: Any, p: VehicleParams, h: float) -> Any:
 
     k = _casadi_ops()
     _, _, psi, v_x, v_y, gamma, F_a, d_a = (state[j] for j in range(8))
-    # actuator targets: the command within what the brakes and the engine deliver
-    F_t = ca.fmin(ca.fmax(command[0], p.F_x_min), _drive_limit(v_x, p, k))
-    d_t = ca.fmin(ca.fmax(command[1], p.delta_f_min), p.delta_f_max)
+    F_dot, d_dot = actuator_rates((F_a, d_a), (command[0], command[1]), v_x, p, h, k)
+    F_t, d_t = actuator_targets((command[0], command[1]), v_x, p, k)
     if _ideal_drive(p):  # the paper's actuators: the command itself acts
-        F_a, F_dot = F_t, 0.0 * F_a
-    else:
-        tau_F = ca.if_else(F_t < 0, p.brake_time_constant, p.drive_time_constant)
-        F_dot = _actuator_rate(F_t, F_a, tau_F, p.F_x_rate_max, h, ca)
+        F_a = F_t
     if _ideal_steering(p):
-        d_a, d_dot = d_t, 0.0 * d_a
-    else:
-        d_dot = _actuator_rate(d_t, d_a, p.steer_time_constant, p.delta_f_rate_max, h, ca)
+        d_a = d_t
     # tyre forces: brakes over both axles by their peaks, drive on the rear axle
     fade = ca.tanh(v_x / _V_STICTION)  # brakes hold a standing truck, they do not reverse it
     F_b = ca.fmin(F_a, 0.0) * fade
@@ -185,3 +214,89 @@ class TruckPlant:
         u = np.asarray(command, dtype=float)
         out: FloatArray = self._fun(s, u)[0][:, 0].copy()
         return out
+
+
+# -- injected faults ---------------------------------------------------------------------------
+#: The kinds of fault :class:`FaultInjector` can inject, and their actuators and modes.
+FAULT_KINDS = ("yaw-disturbance", "actuator")
+FAULT_ACTUATORS = ("drive", "brakes", "steering")
+FAULT_MODES = ("lost", "stuck")
+
+
+@dataclass(frozen=True, slots=True)
+class PlantFault:
+    """A fault injected into one truck's plant at time ``t`` (``[[fault]]`` of ``platoon.toml``).
+
+    * ``"yaw-disturbance"``: an impulsive yaw moment (a gust, a tyre failure, a trailer that
+      pushes): the yaw rate jumps by ``yaw_rate`` [rad/s] at ``t``, ``I_z yaw_rate`` [N m s].
+    * ``"actuator"``: from ``t`` on, the ``actuator`` (``"drive"``: the engine's positive force;
+      ``"brakes"``: the negative force; ``"steering"``) is ``"lost"`` (delivers nothing: no drive,
+      no braking, the wheels return straight) or ``"stuck"`` (holds what it delivered at ``t``;
+      the other longitudinal actuator still adds its part).
+    """
+
+    vehicle: str
+    t: float  # [s]
+    kind: str
+    yaw_rate: float = 0.0  # [rad/s]
+    actuator: str = ""
+    mode: str = ""
+
+    def __post_init__(self) -> None:
+        if self.kind not in FAULT_KINDS:
+            raise ParameterError("kind", f"expected one of {FAULT_KINDS}, got {self.kind!r}")
+        if self.kind == "actuator":
+            if self.actuator not in FAULT_ACTUATORS:
+                raise ParameterError(
+                    "actuator", f"expected one of {FAULT_ACTUATORS}, got {self.actuator!r}"
+                )
+            if self.mode not in FAULT_MODES:
+                raise ParameterError("mode", f"expected one of {FAULT_MODES}, got {self.mode!r}")
+        elif not math.isfinite(self.yaw_rate) or self.yaw_rate == 0.0:
+            raise ParameterError("yaw_rate", f"expected a finite non-zero value, got "
+                                             f"{self.yaw_rate!r}")  # fmt: skip
+
+    def describe(self) -> str:
+        """What the fault does, for the event that reports its injection."""
+        if self.kind == "yaw-disturbance":
+            return f"yaw disturbance of {self.yaw_rate:+g} rad/s"
+        return f"{self.actuator} {self.mode}"
+
+
+class FaultInjector:
+    """Applies each :class:`PlantFault` to the plant's state and command, step by step.
+
+    Call :meth:`apply` for each truck before its plant step: it returns the state and command the
+    faulty truck really integrates, and the faults that started at this step (for their events).
+    """
+
+    def __init__(self, faults: tuple[PlantFault, ...] = ()) -> None:
+        self.faults = faults
+        self._started: dict[int, float] = {}  # fault index -> what it holds (a stuck value)
+
+    def apply(
+        self, vid: str, t: float, state: FloatArray, command: tuple[float, float]
+    ) -> tuple[FloatArray, tuple[float, float], list[PlantFault]]:
+        """The state and command of truck ``vid`` at ``t`` with its faults, and the new faults."""
+        new: list[PlantFault] = []
+        F, delta = command
+        for i, f in enumerate(self.faults):
+            if f.vehicle != vid or t < f.t - 1e-9:
+                continue
+            if i not in self._started:
+                new.append(f)
+                held = state[7] if f.actuator == "steering" else state[6]
+                self._started[i] = float(held)
+                if f.kind == "yaw-disturbance":  # an impulse: once
+                    state = state.copy()
+                    state[5] += f.yaw_rate
+            if f.kind != "actuator":
+                continue
+            held = self._started[i]
+            if f.actuator == "steering":
+                delta = 0.0 if f.mode == "lost" else held
+            elif f.actuator == "drive":  # the positive part: none, or held
+                F = min(F, 0.0) + (max(held, 0.0) if f.mode == "stuck" else 0.0)
+            else:  # brakes: the negative part
+                F = max(F, 0.0) + (min(held, 0.0) if f.mode == "stuck" else 0.0)
+        return state, (F, delta), new

@@ -43,7 +43,7 @@ class SpeedProfile:
     """A piecewise-linear speed profile ``v(t)``, held constant outside its breakpoints."""
 
     t: tuple[float, ...] = (0.0,)  # breakpoints [s], strictly increasing
-    v: tuple[float, ...] = (20.0,)  # speeds at the breakpoints [m/s], > 0
+    v: tuple[float, ...] = (20.0,)  # speeds at the breakpoints [m/s], >= 0
 
     def __post_init__(self) -> None:
         if len(self.t) != len(self.v) or not self.t:
@@ -52,7 +52,7 @@ class SpeedProfile:
             )
         for j, (tj, vj) in enumerate(zip(self.t, self.v, strict=True)):
             _checks.finite(f"t[{j}]", tj)
-            _checks.positive(f"v[{j}]", vj)
+            _checks.nonnegative(f"v[{j}]", vj)
         for j in range(1, len(self.t)):
             if self.t[j] <= self.t[j - 1]:
                 raise ParameterError(f"t[{j}]", f"breakpoints must increase, got {self.t!r}")

@@ -449,18 +449,25 @@ class _Ops:
     fmin: Any
     fmax: Any
     sqrt: Any
+    if_else: Any  # (condition, value if true, value if false)
 
 
-_MATH_OPS = _Ops(math.sin, math.cos, math.atan, math.tan, math.tanh, abs, min, max, math.sqrt)
+def _math_if_else(c: Any, a: Any, b: Any) -> Any:
+    return a if c else b
+
+
+_MATH_OPS = _Ops(math.sin, math.cos, math.atan, math.tan, math.tanh, abs, min, max, math.sqrt,
+                 _math_if_else)  # fmt: skip
 _NUMPY_OPS = _Ops(np.sin, np.cos, np.arctan, np.tan, np.tanh, np.abs, np.minimum, np.maximum,
-                  np.sqrt)  # fmt: skip
+                  np.sqrt, np.where)  # fmt: skip
 
 
 @lru_cache(maxsize=1)
 def _casadi_ops() -> _Ops:
     import casadi as ca
 
-    return _Ops(ca.sin, ca.cos, ca.atan, ca.tan, ca.tanh, ca.fabs, ca.fmin, ca.fmax, ca.sqrt)
+    return _Ops(ca.sin, ca.cos, ca.atan, ca.tan, ca.tanh, ca.fabs, ca.fmin, ca.fmax, ca.sqrt,
+                ca.if_else)  # fmt: skip
 
 
 def _ops_of(sin: Any) -> _Ops:

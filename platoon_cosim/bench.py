@@ -52,6 +52,19 @@ NMPC gets ``zeta(t) = r((k + t) tau2)``, ``t = 0..h``, a perfect preview as from
    untimed warm-up replay of the first :data:`NMPC_WARMUP_STEPS` problems per variant come
    before the timed replays, repeated ``repeats`` times with the variants interleaved, keeping
    the minimum per problem.
+
+The scenarios' default truck (:func:`truck_benchmark`, ``nmpc_benchmark()["default_truck"]``)
+---------------------------------------------------------------------------------------------
+The same method on the co-simulation's path: ``ControllerConfig.truck()`` (the 18 t
+``VehicleParams.default_truck()``, Gauss-Newton up to 3 iterations, its ``Gamma_u``) inside its
+envelope, on :class:`controllers.plant.TruckPlant` (actuator lags and rate limits, resistances,
+friction ellipse). Each step is the inner half of ``TruckController.step``: the resistance
+feed-forward, ``inner_limits`` with the previous command (the jerk and steering-rate limits),
+``Nmpc.solve(xhat, zeta, limits)``, the command ``F_net + R(v_x)`` (:func:`closed_loop_truck`).
+The reference (:func:`truck_reference`) asks for more acceleration than the engine gives and
+for a braking above the envelope's deceleration and jerk, so that its bounds bind in part of
+the steps. The problems of the Gauss-Newton loop (what the co-simulation runs) are replayed
+through it and IPOPT; the target is ``p99 <= 0.5 ms`` per solve (:data:`TRUCK_TARGET_P99_S`).
 """
 
 from __future__ import annotations
@@ -59,20 +72,24 @@ from __future__ import annotations
 import argparse
 import gc
 import json
+import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
 
 from controllers.dmpc import Dmpc, OuterStatus, closed_loop_lpv
+from controllers.envelope import EnvelopeParams, InnerLimits, inner_limits
 from controllers.kinematics import OuterLoopParams
 from controllers.nmpc import InnerLoopParams, InnerStatus, Nmpc
+from controllers.plant import TruckPlant
 from controllers.qp import DEFAULT_BACKEND, INF, backend_names
 from controllers.terminal import TerminalIngredients, gamma_h, terminal_ingredients
 from controllers.vehicle import VehicleParams, plant_step
+from platoon_cosim.config import ControllerConfig
 
 FloatArray = NDArray[np.float64]
 
@@ -858,7 +875,430 @@ def replay_nmpc(
     return InnerReplay(times, u0, tuple(status), iterations)
 
 
-def nmpc_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str, Any]:
+# The scenarios' default truck: ControllerConfig.truck() inside the envelope, on TruckPlant.
+
+#: Solver variants of the default-truck case: name -> InnerLoopParams.solver; both keep the rest
+#: of ``ControllerConfig.truck().inner_loop`` (Gauss-Newton: up to 3 iterations). Fast path first.
+TRUCK_VARIANTS: dict[str, str] = {NMPC_FAST: "gauss-newton", NMPC_BASELINE: "ipopt"}
+#: Timed replays of the baseline (IPOPT, about 30 times slower) in the default-truck case: only
+#: the reference of the cost gap, max|du0| and the speed-up, not a timing target.
+TRUCK_BASELINE_REPEATS = 1
+#: Target of the default truck's NMPC (issue "Trucks that drive like trucks"): p99 per solve [s].
+TRUCK_TARGET_P99_S = 0.5e-3
+#: Envelope limits counted when the applied input ``u(0|k)`` is at them, in this order.
+BINDING_NAMES = ("force-min", "force-max", "jerk", "steer-rate")
+#: Distance to a limit below which it counts as binding: on the force, this acceleration times
+#: the mass [m/s^2]; on the steering angle [rad].
+_BIND_ACCEL = 0.01
+_BIND_STEER = 1e-5
+
+
+def truck_reference(quick: bool = False) -> InnerReference:
+    """The default-truck case's reference: manoeuvres of a loaded truck at highway speed.
+
+    Chosen so that the envelope binds in part of the steps: the 18 t truck's engine gives about
+    0.43 m/s^2 at 23 m/s (240 kW less the resistances), the envelope allows 3.5 m/s^2 of
+    deceleration and 2.5 m/s^3 of jerk (``EnvelopeParams``). The lane changes keep the lateral
+    acceleration ``v_x gamma^r`` at UN R79's 1 m/s^2; the steering stays well below its rate limit
+    (0.35 rad/s), which only an evasive manoeuvre would reach.
+
+    Parameters
+    ----------
+    quick
+        A 10 s smoke test (200 steps) instead of the 20 s run (400 steps).
+
+    Returns
+    -------
+    InnerReference
+        Full, from 22 m/s: speed-up 22 -> 24 m/s over t = 1..6 s (peak 0.75 m/s^2: the
+        drive-power bound binds), lane change to the left at 24 m/s (6..11 s, gamma^r peaks of
+        0.04 rad/s, about 3 m sideways), braking 24 -> 20 m/s over 12..14 s (peaks of 3.75 m/s^2
+        and 5.8 m/s^3: the deceleration bound and the jerk limit bind), lane change back to the
+        right at 20 m/s (14.5..19.5 s, 0.05 rad/s). Quick: the speed-up over 0.5..3.5 s
+        (1 m/s^2), the lane change to the left over 3.5..8.5 s and the braking over 7..9 s,
+        during it.
+    """
+    if quick:
+        return InnerReference(
+            "truck-quick",
+            steps=200,
+            v0=22.0,
+            speed_steps=((0.5, 3.0, 2.0), (7.0, 2.0, -4.0)),
+            lane_changes=((3.5, 5.0, 0.04),),
+        )
+    return InnerReference(
+        "truck-full",
+        steps=400,
+        v0=22.0,
+        speed_steps=((1.0, 5.0, 2.0), (12.0, 2.0, -4.0)),
+        lane_changes=((6.0, 5.0, 0.04), (14.5, 5.0, -0.05)),
+    )
+
+
+@dataclass(frozen=True)
+class LimitedProblems(InnerProblems):
+    """The problems of a run inside the envelope: ``(xhat0, zeta)`` and the previous command.
+
+    The envelope's limits of step ``k`` are
+    ``inner_limits(vehicle, envelope, xhat0[k, 0], u_prev=u_prev[k])``.
+    """
+
+    u_prev: FloatArray  # (n, 2) previous net command [F [N], delta_f [rad]]; NaN row: none
+
+
+@dataclass(frozen=True)
+class TruckReplay(InnerReplay):
+    """An :class:`InnerReplay` inside the envelope: also the envelope's cost and what binds."""
+
+    envelope_s: FloatArray  # (n,) time of inner_limits + the resistance feed-forward [s]
+    binding: NDArray[np.bool_]  # (n, len(BINDING_NAMES)) limits u(0|k) is at
+
+
+def _previous_command(row: FloatArray) -> tuple[float, float] | None:
+    """``u_prev`` of :func:`controllers.envelope.inner_limits` from a row of ``u_prev``."""
+    return None if np.isnan(row).any() else (float(row[0]), float(row[1]))
+
+
+def _binding_flags(limits: InnerLimits, u0: FloatArray, m: float, tau2: float) -> list[bool]:
+    """Which of :data:`BINDING_NAMES` the applied input ``u0 = [F [N], delta_f [rad]]`` is at."""
+    F, delta = float(u0[0]), float(u0[1])
+    tol = _BIND_ACCEL * m  # [N]
+    prev = limits.u_prev
+    return [
+        F <= limits.F_min + tol,
+        F >= limits.F_max - tol,
+        prev is not None and abs(F - prev[0]) >= limits.F_rate * tau2 - tol,
+        prev is not None and abs(delta - prev[1]) >= limits.delta_rate * tau2 - _BIND_STEER,
+    ]
+
+
+def closed_loop_truck(
+    nmpc: Nmpc, plant: TruckPlant, reference: InnerReference, envelope: EnvelopeParams
+) -> InnerRun:
+    """Run ``nmpc`` inside ``envelope`` in closed loop on ``plant`` along ``reference``.
+
+    Each step is the inner half of ``controllers.hierarchical.TruckController.step`` with an
+    envelope: the resistance feed-forward ``R(v_x)`` (``VehicleParams.resistance``), the limits
+    ``inner_limits(vehicle, envelope, v_x, u_prev=previous net command)``, the solve
+    ``nmpc.solve(xhat, zeta, limits)``, and the command ``[F_net + R(v_x), delta_f]``, held over
+    ``tau2`` by ``plant.step`` (actuator lags and rate limits, resistances, friction ellipse).
+    The truck starts on the reference, driving straight at ``reference.v0`` with its drive
+    balancing the resistances (``TruckPlant.initial_state``), without a previous command (as a
+    fresh ``TruckController``); ``zeta(t) = r((k + t) tau2)`` as in :func:`closed_loop_nmpc`.
+
+    Parameters
+    ----------
+    nmpc
+        The inner-loop controller (its warm start is reset first); its vehicle is the plant's.
+    plant
+        The truck's plant, stepping ``tau2``.
+    reference
+        The reference and the number of steps.
+    envelope
+        The limits of automatic driving.
+
+    Returns
+    -------
+    InnerRun
+        ``state`` holds the plant's first six components ``[x, y, psi, v_x, v_y, gamma]``,
+        ``inputs`` the commands sent to the plant, ``problems`` is a :class:`LimitedProblems`.
+
+    Raises
+    ------
+    ValueError
+        If the plant's step is not the NMPC's ``tau2``.
+    """
+    tau2, h, n = nmpc.params.tau2, nmpc.params.h, reference.steps
+    if abs(plant.dt - tau2) > 1e-12:
+        raise ValueError(f"the plant steps {plant.dt} s, the NMPC's tau2 is {tau2} s")
+    vehicle = nmpc.vehicle
+    nmpc.reset()
+    t_all = np.asarray(tau2 * np.arange(n + h + 1), dtype=np.float64)
+    r_all = reference(t_all, vehicle)
+    full = plant.initial_state(0.0, 0.0, 0.0, reference.v0)  # 8 components (actuators last)
+    state = np.empty((n + 1, 6))
+    state[0] = full[:6]
+    inputs = np.empty((n, 2))
+    xhat0, zeta = np.empty((n, 3)), np.empty((n, h + 1, 3))
+    u_prev = np.full((n, 2), np.nan)
+    cost, iterations = np.empty(n), np.empty(n)
+    status: list[str] = []
+    previous: tuple[float, float] | None = None
+    for k in range(n):
+        xhat0[k], zeta[k] = full[3:6], r_all[k : k + h + 1]
+        v_x = float(xhat0[k, 0])
+        feedforward = vehicle.resistance(v_x)  # [N]
+        limits = inner_limits(vehicle, envelope, v_x, u_prev=previous)
+        res = nmpc.solve(xhat0[k], zeta[k], limits)
+        if previous is not None:
+            u_prev[k] = previous
+        previous = (float(res.u0[0]), float(res.u0[1]))
+        inputs[k] = (previous[0] + feedforward, previous[1])
+        cost[k], iterations[k] = res.cost, res.iterations
+        status.append(res.status.value)
+        full = plant.step(full, inputs[k])
+        state[k + 1] = full[:6]
+    return InnerRun(
+        t=t_all[: n + 1],
+        state=state,
+        inputs=inputs,
+        reference=r_all[: n + 1],
+        problems=LimitedProblems(xhat0, zeta, u_prev),
+        predicted_cost=cost,
+        status=tuple(status),
+        iterations=iterations,
+    )
+
+
+def replay_truck(
+    problems: LimitedProblems,
+    vehicle: VehicleParams,
+    params: InnerLoopParams,
+    terminal: FloatArray,
+    envelope: EnvelopeParams,
+    count: int | None = None,
+) -> TruckReplay:
+    """Solve the problems in order with a fresh ``Nmpc``, inside the envelope.
+
+    As :func:`replay_nmpc`, with each call as in :func:`closed_loop_truck`: the feed-forward and
+    ``inner_limits`` (timed apart, ``envelope_s``), then ``Nmpc.solve(xhat, zeta, limits)``.
+
+    Parameters
+    ----------
+    problems
+        Recorded problems, with the previous commands.
+    vehicle, params, terminal
+        The truck, the inner-loop parameters and Gamma_h.
+    envelope
+        The limits of automatic driving.
+    count
+        Solve only the first ``count`` problems (default: all).
+
+    Returns
+    -------
+    TruckReplay
+        ``solve_time_s``, ``u0``, status and iterations of every call, the time of the envelope's
+        computations and the limits ``u0`` is at.
+    """
+    nmpc = Nmpc(vehicle, params, terminal)
+    n = len(problems) if count is None else min(count, len(problems))
+    tau2 = params.tau2
+    first = inner_limits(vehicle, envelope, float(problems.xhat0[0, 0]),
+                         u_prev=_previous_command(problems.u_prev[0]))  # fmt: skip
+    nmpc.solve(problems.xhat0[0], problems.zeta[0], first)
+    nmpc.reset()
+    times, u0, iterations = np.empty(n), np.empty((n, 2)), np.empty(n)
+    envelope_s = np.empty(n)
+    binding = np.zeros((n, len(BINDING_NAMES)), dtype=bool)
+    status: list[str] = []
+    gc.collect()
+    for i in range(n):
+        t0 = time.perf_counter()
+        v_x = float(problems.xhat0[i, 0])
+        vehicle.resistance(v_x)  # the feed-forward TruckController.step computes [N]
+        limits = inner_limits(vehicle, envelope, v_x, u_prev=_previous_command(problems.u_prev[i]))
+        envelope_s[i] = time.perf_counter() - t0
+        res = nmpc.solve(problems.xhat0[i], problems.zeta[i], limits)
+        times[i] = res.solve_time_s
+        u0[i] = res.u0
+        iterations[i] = res.iterations
+        status.append(res.status.value)
+        binding[i] = _binding_flags(limits, res.u0, vehicle.m, tau2)
+    return TruckReplay(times, u0, tuple(status), iterations, envelope_s, binding)
+
+
+def _variant_entry(
+    params: InnerLoopParams,
+    times: FloatArray,
+    rep: InnerReplay,
+    run: InnerRun,
+    baseline: tuple[FloatArray, InnerReplay, InnerRun],
+    gamma_x: Sequence[float],
+) -> dict[str, Any]:
+    """The figures of one solver variant, against the baseline's (see :func:`nmpc_benchmark`).
+
+    Parameters
+    ----------
+    params
+        The variant's inner-loop parameters.
+    times
+        Per problem, the minimum time over the replays [s].
+    rep, run
+        Its first replay and its own closed loop.
+    baseline
+        ``(times, rep, run)`` of the baseline (IPOPT).
+    gamma_x
+        Weights of the closed-loop tracking cost.
+
+    Returns
+    -------
+    dict
+        The keys of a variant's entry in :func:`nmpc_benchmark`.
+    """
+    base_times, base, base_run = baseline
+    st, bs = _stats(times), _stats(base_times)
+    cost, pred = run.tracking_cost(gamma_x), float(np.sum(run.predicted_cost))
+    base_cost = base_run.tracking_cost(gamma_x)
+    base_pred = float(np.sum(base_run.predicted_cost))
+    err = np.abs(run.state[1:, 3:] - run.reference[1:])
+    return {
+        "solver": params.solver,
+        "max_iterations": params.max_iterations,
+        **st,
+        "max_at": int(np.argmax(times)),
+        "speedup": bs["median_s"] / st["median_s"],
+        "speedup_p99": bs["p99_s"] / st["p99_s"],
+        "iterations_mean": float(np.mean(rep.iterations)),
+        "iterations_max": int(np.max(rep.iterations)),
+        "max_du0": np.max(np.abs(rep.u0 - base.u0), axis=0).tolist(),
+        "iteration_limit": rep.status.count(InnerStatus.ITERATION_LIMIT.value),
+        "softened": rep.status.count(InnerStatus.STATE_SOFTENED.value),
+        "fallbacks": rep.status.count(InnerStatus.FALLBACK.value),
+        "cost": cost,
+        "cost_gap": (cost - base_cost) / base_cost,
+        "predicted_cost": pred,
+        "predicted_cost_gap": (pred - base_pred) / base_pred,
+        "max_abs_error": np.max(err, axis=0).tolist(),
+        "lateral_peak_m": float(np.max(np.abs(run.state[:, 1]))),
+        "lateral_offset_m": float(run.state[-1, 1]),
+        "loop_softened": run.status.count(InnerStatus.STATE_SOFTENED.value),
+        "loop_fallbacks": run.status.count(InnerStatus.FALLBACK.value),
+    }
+
+
+def truck_verdict(p99_s: float) -> tuple[bool, str]:
+    """Whether ``p99_s`` meets :data:`TRUCK_TARGET_P99_S`, and the verdict line saying so.
+
+    Parameters
+    ----------
+    p99_s
+        Measured p99 per solve [s].
+
+    Returns
+    -------
+    met : bool
+    text : str
+        ``"target p99 <= 0.5 ms: met (measured 0.412 ms)"`` or ``"... NOT met ..."``.
+    """
+    met = p99_s <= TRUCK_TARGET_P99_S
+    return met, (
+        f"target p99 <= {TRUCK_TARGET_P99_S * 1e3:.1f} ms: {'met' if met else 'NOT met'} "
+        f"(measured {p99_s * 1e3:.3f} ms)"
+    )
+
+
+def truck_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str, Any]:
+    """The inner-loop benchmark of the scenarios' default truck (``ControllerConfig.truck()``).
+
+    The method of :func:`nmpc_benchmark` on the co-simulation's path: the 18 t
+    ``VehicleParams.default_truck()``, the inner loop of ``ControllerConfig.truck()``
+    (Gauss-Newton, up to 3 iterations; ``Gamma_u = (3e5, 1e-2, 1.1e-6)``) inside its envelope
+    (``EnvelopeParams()``), each step as :func:`closed_loop_truck`, on
+    :class:`controllers.plant.TruckPlant`, along :func:`truck_reference`. Both variants of
+    :data:`TRUCK_VARIANTS` run their own closed loop (the closed-loop costs); the problems of
+    the Gauss-Newton loop (what the co-simulation runs) are replayed through both, IPOPT
+    :data:`TRUCK_BASELINE_REPEATS` times only.
+
+    Parameters
+    ----------
+    quick
+        The 10 s reference (200 steps) instead of the 20 s one (400 steps): a smoke test.
+    repeats
+        Timed replays per solver variant; the minimum time per problem is kept.
+
+    Returns
+    -------
+    dict
+        ``solvers`` (per variant the keys of a variant in :func:`nmpc_benchmark`), ``fast``,
+        ``baseline``, ``recorded_with``, ``binding`` (per name of :data:`BINDING_NAMES`, the
+        replayed steps of the fast path whose ``u(0|k)`` is at that limit, and ``steps``),
+        ``envelope_s`` (``median_s``, ``p99_s`` of the feed-forward and ``inner_limits`` per
+        step, outside ``solve_time_s``), ``truck`` (mass [kg], engine power [W], envelope),
+        ``reference``, ``setup_s``, ``target_p99_s``, ``target_met`` (the fast path's p99 within
+        it), ``verdict`` (the line of :func:`truck_verdict`), ``repeats``,
+        ``baseline_repeats`` (:data:`TRUCK_BASELINE_REPEATS`), ``quick``.
+    """
+    config = ControllerConfig.truck()
+    vehicle, envelope = config.vehicle, config.envelope
+    if envelope is None:  # ControllerConfig.truck() has one
+        raise ValueError("ControllerConfig.truck() has no envelope")
+    names = list(TRUCK_VARIANTS)
+    params = {v: replace(config.inner_loop, solver=TRUCK_VARIANTS[v]) for v in names}
+    gamma_x = config.inner_loop.Gamma_x
+    terminal = gamma_h(config.inner_loop, vehicle)
+    reference = truck_reference(quick)
+    tau2 = config.inner_loop.tau2
+
+    t0 = time.perf_counter()
+    solvers = {v: Nmpc(vehicle, params[v], terminal) for v in names}  # compiles (or loads) C code
+    plant = TruckPlant(vehicle, tau2, PLANT_SUBSTEPS)
+    setup_s = time.perf_counter() - t0
+    runs = {v: closed_loop_truck(solvers[v], plant, reference, envelope) for v in names}
+    problems = runs[NMPC_FAST].problems
+    assert isinstance(problems, LimitedProblems)  # closed_loop_truck records them
+
+    for v in names:  # warm-up: not timed
+        replay_truck(problems, vehicle, params[v], terminal, envelope, NMPC_WARMUP_STEPS)
+    replays: dict[str, list[TruckReplay]] = {v: [] for v in names}
+    base = NMPC_BASELINE
+    counts = {v: min(repeats, TRUCK_BASELINE_REPEATS) if v == base else repeats for v in names}
+    for i in range(repeats):
+        for v in names:  # interleaved, so that slow phases of the machine hit all variants
+            if i < counts[v]:
+                replays[v].append(replay_truck(problems, vehicle, params[v], terminal, envelope))
+
+    times = {v: np.min([r.times_s for r in replays[v]], axis=0) for v in names}
+    ref = (times[base], replays[base][0], runs[base])
+    entries = {
+        v: _variant_entry(params[v], times[v], replays[v][0], runs[v], ref, gamma_x) for v in names
+    }
+    fast = replays[NMPC_FAST]
+    binding = fast[0].binding.sum(axis=0)
+    env_s = np.min([r.envelope_s for r in fast], axis=0)
+    p99 = entries[NMPC_FAST]["p99_s"]
+    met, verdict = truck_verdict(p99)
+    return {
+        "solvers": entries,
+        "fast": NMPC_FAST,
+        "baseline": base,
+        "recorded_with": NMPC_FAST,
+        "binding": {
+            **{k: int(c) for k, c in zip(BINDING_NAMES, binding, strict=True)},
+            "steps": len(problems),
+        },
+        "envelope_s": {
+            "median_s": float(np.median(env_s)),
+            "p99_s": float(np.percentile(env_s, 99)),
+        },
+        "truck": {
+            "config": "ControllerConfig.truck()",
+            "m_kg": vehicle.m,
+            "engine_power_W": vehicle.engine_power,
+            "max_iterations": config.inner_loop.max_iterations,
+            "Gamma_u": list(config.inner_loop.Gamma_u),
+            "envelope": asdict(envelope),
+        },
+        "reference": {
+            "description": reference.describe(),
+            "steps": reference.steps,
+            "tau2_s": tau2,
+            "h": config.inner_loop.h,
+            "plant": "controllers.plant.TruckPlant",
+            "plant_substeps": PLANT_SUBSTEPS,
+        },
+        "setup_s": setup_s,
+        "baseline_repeats": counts[base],
+        "target_p99_s": TRUCK_TARGET_P99_S,
+        "target_met": met,
+        "verdict": verdict,
+        "repeats": repeats,
+        "quick": quick,
+    }
+
+
+def nmpc_benchmark(
+    quick: bool = False, *, repeats: int = REPEATS, default_truck: bool = True
+) -> dict[str, Any]:
     """Run the inner-loop benchmark and return its figures as a JSON-serialisable dict.
 
     Parameters
@@ -867,6 +1307,8 @@ def nmpc_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str, 
         The 10 s reference (200 steps) instead of the 20 s one (400 steps): a smoke test.
     repeats
         Timed replays per solver variant; the minimum time per problem is kept.
+    default_truck
+        Also run the case of the scenarios' default truck (:func:`truck_benchmark`).
 
     Returns
     -------
@@ -887,7 +1329,10 @@ def nmpc_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str, 
         replayed problems), ``targets`` (verdict for the fast path), ``reference``
         (description, steps, tau2, plant sub-steps), ``setup_s`` (building the solvers incl.
         compiling the casadi C code,
-        or loading it from the disk cache), ``repeats``, ``quick``.
+        or loading it from the disk cache), ``repeats``, ``quick``. All of these are of the
+        paper's Table II truck; ``default_truck`` holds the case of the scenarios' default truck
+        (:func:`truck_benchmark`, with its verdict for ``p99 <= 0.5 ms``) unless
+        ``default_truck`` is false.
     """
     vehicle = VehicleParams()
     names = list(NMPC_VARIANTS)
@@ -910,38 +1355,11 @@ def nmpc_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str, 
             replays[v].append(replay_nmpc(problems, vehicle, params[v], terminal))
 
     times = {v: np.min([r.times_s for r in replays[v]], axis=0) for v in names}
-    base = _stats(times[NMPC_BASELINE])
-    base_cost = runs[NMPC_BASELINE].tracking_cost(gamma_x)
-    base_pred = float(np.sum(runs[NMPC_BASELINE].predicted_cost))
-    base_u0 = replays[NMPC_BASELINE][0].u0
-    out: dict[str, Any] = {}
-    for v in names:
-        st, rep, run = _stats(times[v]), replays[v][0], runs[v]
-        cost, pred = run.tracking_cost(gamma_x), float(np.sum(run.predicted_cost))
-        err = np.abs(run.state[1:, 3:] - run.reference[1:])
-        out[v] = {
-            "solver": params[v].solver,
-            "max_iterations": params[v].max_iterations,
-            **st,
-            "max_at": int(np.argmax(times[v])),
-            "speedup": base["median_s"] / st["median_s"],
-            "speedup_p99": base["p99_s"] / st["p99_s"],
-            "iterations_mean": float(np.mean(rep.iterations)),
-            "iterations_max": int(np.max(rep.iterations)),
-            "max_du0": np.max(np.abs(rep.u0 - base_u0), axis=0).tolist(),
-            "iteration_limit": rep.status.count(InnerStatus.ITERATION_LIMIT.value),
-            "softened": rep.status.count(InnerStatus.STATE_SOFTENED.value),
-            "fallbacks": rep.status.count(InnerStatus.FALLBACK.value),
-            "cost": cost,
-            "cost_gap": (cost - base_cost) / base_cost,
-            "predicted_cost": pred,
-            "predicted_cost_gap": (pred - base_pred) / base_pred,
-            "max_abs_error": np.max(err, axis=0).tolist(),
-            "lateral_peak_m": float(np.max(np.abs(run.state[:, 1]))),
-            "lateral_offset_m": float(run.state[-1, 1]),
-            "loop_softened": run.status.count(InnerStatus.STATE_SOFTENED.value),
-            "loop_fallbacks": run.status.count(InnerStatus.FALLBACK.value),
-        }
+    b = NMPC_BASELINE
+    ref = (times[b], replays[b][0], runs[b])
+    out: dict[str, Any] = {
+        v: _variant_entry(params[v], times[v], replays[v][0], runs[v], ref, gamma_x) for v in names
+    }
     fast = out[NMPC_FAST]
     targets = {
         "solver": NMPC_FAST,
@@ -966,6 +1384,8 @@ def nmpc_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str, 
         repeats=repeats,
         quick=quick,
     )
+    if default_truck:
+        out["default_truck"] = truck_benchmark(quick, repeats=repeats)
     return out
 
 
@@ -984,20 +1404,12 @@ def format_nmpc_table(result: dict[str, Any]) -> str:
     Returns
     -------
     str
-        The table (replayed times, closed-loop costs) and the verdict line of the fast path.
+        The table (replayed times, closed-loop costs) and the verdict line of the fast path;
+        then, when the result has it, the default truck's (:func:`format_truck_table`), p50 /
+        p99 / max per case and the verdict line of the default truck's ``p99 <= 0.5 ms``.
     """
     ref, base, fast = result["reference"], result["baseline"], result["fast"]
     names = [k for k, v in result.items() if isinstance(v, dict) and "median_s" in v]
-    labels = {
-        v: (
-            f"{v} ({result[v]['max_iterations']} it)"
-            if result[v]["solver"] == "gauss-newton"
-            else v
-        )
-        + (" *" if v == fast else "")
-        for v in names
-    }
-    w = max(len(label) for label in labels.values()) + 1
     lines = [
         f"Problem 3 (h = {ref['h']}, tau2 = {ref['tau2_s']} s), one truck in closed loop on the "
         f"plant ({ref['plant_substeps']} RK4 sub-steps), {ref['steps']} steps: "
@@ -1010,21 +1422,8 @@ def format_nmpc_table(result: dict[str, Any]) -> str:
         "closed-loop cost = sum_k ||xhat(k+1) - r||^2_Gamma_x over the realised trajectory of "
         "each solver's own loop; pred = sum of InnerResult.cost; gaps relative to the baseline",
         "",
-        f"{'solver':<{w}} {'median':>7} {'p99':>7} {'max':>7}  {'x med':>6} {'x p99':>6}"
-        f"  {'iter':>4}  {'cost':>9} {'gap':>9}  {'pred gap':>9}  {'max|dF_x|':>9}"
-        f" {'max|ddf|':>8}  {'lim':>4} {'soft':>4} {'fall':>4}",
-        f"{'':<{w}} {'[ms]':>7} {'[ms]':>7} {'[ms]':>7}  {'':>6} {'':>6}  {'mean':>4}"
-        f"  {'':>9} {'':>9}  {'':>9}  {'[N]':>9} {'[rad]':>8}",
+        *_variant_table({v: result[v] for v in names}, fast),
     ]
-    for v in names:
-        r = result[v]
-        lines.append(
-            f"{labels[v]:<{w}} {_ms(r['median_s'])} {_ms(r['p99_s'])} {_ms(r['max_s'])}  "
-            f"{r['speedup']:6.2f} {r['speedup_p99']:6.2f}  {r['iterations_mean']:4.1f}  "
-            f"{r['cost']:9.4g} {r['cost_gap']:+9.2e}  {r['predicted_cost_gap']:+9.2e}  "
-            f"{r['max_du0'][0]:9.2e} {r['max_du0'][1]:8.1e}  {r['iteration_limit']:4d} "
-            f"{r['softened'] + r['loop_softened']:4d} {r['fallbacks'] + r['loop_fallbacks']:4d}"
-        )
     b = result[base]
     lines += [
         f"(* fast path; x med / x p99: speed-up vs {base}; max|du0|: vs {base} on the replay; "
@@ -1044,7 +1443,119 @@ def format_nmpc_table(result: dict[str, Any]) -> str:
         f"closed-loop cost gap {100 * f['cost_gap']:+.2g} % within "
         f"{100 * NMPC_TARGET_COST_GAP:.0f} % {_ok(tg['cost_ok'])}",
     ]
+    truck = result.get("default_truck")
+    if truck is not None:
+        t_fast = truck["fast"]
+        cases = [
+            ("paper: Table II truck, no envelope", f, _label(fast, f)),
+            ("default truck: ControllerConfig.truck()", truck["solvers"][t_fast],
+             _label(t_fast, truck["solvers"][t_fast])),
+        ]  # fmt: skip
+        w = max(len(f"{c}, {label}") for c, _, label in cases) + 2
+        lines += [
+            "",
+            format_truck_table(truck),
+            "",
+            f"{'per case, time per solve [ms]':<{w}} {'p50':>7} {'p99':>7} {'max':>7}",
+            *(
+                f"{'  ' + c + ', ' + label:<{w}} {_ms(r['median_s'])} {_ms(r['p99_s'])} "
+                f"{_ms(r['max_s'])}"
+                for c, r, label in cases
+            ),
+            ("[quick: indicative only] " if truck["quick"] else "")
+            + f"verdict (default truck, {cases[1][2]}): {truck['verdict']}",
+        ]
     return "\n".join(lines)
+
+
+def _label(name: str, entry: dict[str, Any]) -> str:
+    """``"gauss-newton (3 it)"`` for a Gauss-Newton variant, else its name."""
+    if entry["solver"] == "gauss-newton":
+        return f"{name} ({entry['max_iterations']} it)"
+    return name
+
+
+def _variant_table(entries: dict[str, dict[str, Any]], fast: str) -> list[str]:
+    """The rows of the solver variants of one case (times, speed-ups, costs, status counts).
+
+    Parameters
+    ----------
+    entries
+        Variant name -> its figures (the keys of a variant in :func:`nmpc_benchmark`).
+    fast
+        The fast path's name (marked ``*``).
+
+    Returns
+    -------
+    list of str
+        Two header lines and one line per variant.
+    """
+    labels = {v: _label(v, r) + (" *" if v == fast else "") for v, r in entries.items()}
+    w = max(len(label) for label in labels.values()) + 1
+    lines = [
+        f"{'solver':<{w}} {'median':>7} {'p99':>7} {'max':>7}  {'x med':>6} {'x p99':>6}"
+        f"  {'iter':>4}  {'cost':>9} {'gap':>9}  {'pred gap':>9}  {'max|dF_x|':>9}"
+        f" {'max|ddf|':>8}  {'lim':>4} {'soft':>4} {'fall':>4}",
+        f"{'':<{w}} {'[ms]':>7} {'[ms]':>7} {'[ms]':>7}  {'':>6} {'':>6}  {'mean':>4}"
+        f"  {'':>9} {'':>9}  {'':>9}  {'[N]':>9} {'[rad]':>8}",
+    ]
+    for v, r in entries.items():
+        lines.append(
+            f"{labels[v]:<{w}} {_ms(r['median_s'])} {_ms(r['p99_s'])} {_ms(r['max_s'])}  "
+            f"{r['speedup']:6.2f} {r['speedup_p99']:6.2f}  {r['iterations_mean']:4.1f}  "
+            f"{r['cost']:9.4g} {r['cost_gap']:+9.2e}  {r['predicted_cost_gap']:+9.2e}  "
+            f"{r['max_du0'][0]:9.2e} {r['max_du0'][1]:8.1e}  {r['iteration_limit']:4d} "
+            f"{r['softened'] + r['loop_softened']:4d} {r['fallbacks'] + r['loop_fallbacks']:4d}"
+        )
+    return lines
+
+
+def format_truck_table(case: dict[str, Any]) -> str:
+    """Render the default-truck case of :func:`truck_benchmark` as plain text.
+
+    Parameters
+    ----------
+    case
+        Output of :func:`truck_benchmark` (``nmpc_benchmark(...)["default_truck"]``).
+
+    Returns
+    -------
+    str
+        What was run, the table of the variants, what bound and the envelope's time per step
+        (the verdict line is :func:`format_nmpc_table`'s last).
+    """
+    ref, truck, fast, base = case["reference"], case["truck"], case["fast"], case["baseline"]
+    env = truck["envelope"]
+    bind = case["binding"]
+    es = case["envelope_s"]
+    power = truck["engine_power_W"]
+    return "\n".join(
+        [
+            f"Default truck, {truck['config']}: {truck['m_kg'] / 1e3:g} t, "
+            + (f"{power / 1e3:g} kW" if math.isfinite(power) else "no power limit")
+            + f", inner loop up to {truck['max_iterations']} Gauss-Newton iterations, "
+            f"Gamma_u = ({', '.join(f'{g:.2g}' for g in truck['Gamma_u'])}), envelope a_max "
+            f"{env['a_max']:g} m/s^2, d_max {env['d_max']:g} m/s^2, jerk {env['jerk_max']:g} "
+            "m/s^3",
+            f"Problem 3 (h = {ref['h']}, tau2 = {ref['tau2_s']} s) in closed loop on "
+            f"{ref['plant']} ({ref['plant_substeps']} RK4 sub-steps), {ref['steps']} steps: "
+            f"{ref['description']}",
+            "each step as TruckController.step: feed-forward R(v_x), inner_limits(v_x, previous "
+            "command), Nmpc.solve(xhat, zeta, limits), command F_net + R(v_x); time per call = "
+            f"solve_time_s on the problems of the {case['recorded_with']} closed loop; per "
+            f"problem the minimum of {case['repeats']} replays ({base}: "
+            f"{case['baseline_repeats']}); baseline {base}; solver setup "
+            f"{case['setup_s']:.2f} s, not timed"
+            + (" [QUICK: smoke test, noisy]" if case["quick"] else ""),
+            "",
+            *_variant_table(case["solvers"], fast),
+            "(* the co-simulation's solver; u(0|k) of its replay at a limit of the envelope: "
+            + ", ".join(f"{k} {bind[k]}" for k in BINDING_NAMES)
+            + f" of {bind['steps']} steps; feed-forward + inner_limits per step "
+            f"{es['median_s'] * 1e6:.1f} us median, {es['p99_s'] * 1e6:.1f} us p99, outside "
+            "solve_time_s)",
+        ]
+    )
 
 
 # ---------------------------------------------------------------------------------------------

@@ -3,9 +3,10 @@
 Every key must be a field of the dataclass (unknown keys are errors, never ignored), every value
 is checked by the dataclass' own ``__post_init__``, and each error names the file and the
 dotted key. A parameters file has the tables ``[vehicle]`` (``controllers.vehicle.VehicleParams``),
-``[outer_loop]`` (``controllers.kinematics.OuterLoopParams``) and ``[inner_loop]``
-(``controllers.nmpc.InnerLoopParams``), each optional; the keys are the field names, with the
-paper's defaults (see README, "Parameters").
+``[outer_loop]`` (``controllers.kinematics.OuterLoopParams``), ``[inner_loop]``
+(``controllers.nmpc.InnerLoopParams``), ``[envelope]`` (``controllers.envelope.EnvelopeParams``)
+and ``[supervisor]`` (``controllers.supervisor.FaultParams``), each optional; the keys are the
+field names, with the paper's defaults (see README, "Parameters").
 """
 
 from __future__ import annotations
@@ -21,13 +22,14 @@ from controllers.envelope import EnvelopeParams
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams
 from controllers.nmpc import InnerLoopParams
+from controllers.supervisor import FaultParams
 from controllers.vehicle import VehicleParams
 from platoon_cosim.errors import ScenarioError
 
 T = TypeVar("T")
 
 #: The parameter tables of a parameters file (and of ``platoon.toml``).
-TABLES = ("vehicle", "outer_loop", "inner_loop", "envelope")
+TABLES = ("vehicle", "outer_loop", "inner_loop", "envelope", "supervisor")
 
 
 @dataclass(frozen=True)
@@ -42,10 +44,11 @@ class ControllerConfig:
     outer_loop: OuterLoopParams = field(default_factory=OuterLoopParams)
     inner_loop: InnerLoopParams = field(default_factory=InnerLoopParams)
     envelope: EnvelopeParams | None = None  # the physical envelope (controllers.envelope)
+    supervisor: FaultParams | None = None  # fault detection (controllers.supervisor)
 
     @classmethod
     def truck(cls) -> ControllerConfig:
-        """The defaults of a scenario: the default truck inside the envelope.
+        """The defaults of a scenario: the default truck inside the envelope, supervised.
 
         The 18 t truck needs Gauss-Newton to convergence in the inner loop (README, "The 18 t
         truck"): ``max_iterations = 3``. With the jerk limit on F_x, the inner loop's short
@@ -59,6 +62,7 @@ class ControllerConfig:
             vehicle=VehicleParams.default_truck(),
             inner_loop=InnerLoopParams(max_iterations=3, Gamma_u=(3.0e5, 1.0e-2, 1.1e-6)),
             envelope=EnvelopeParams(),
+            supervisor=FaultParams(),
         )
 
     @property
@@ -137,7 +141,7 @@ def load_controller_config(
     *,
     defaults: ControllerConfig | None = None,
 ) -> ControllerConfig:
-    """Load ``[vehicle]``, ``[outer_loop]``, ``[inner_loop]``, ``[envelope]`` from a file.
+    """Load the parameter tables :data:`TABLES` from a file.
 
     Parameters
     ----------
@@ -149,8 +153,8 @@ def load_controller_config(
     defaults
         What the tables override: the paper's (``ControllerConfig()``) unless given (a scenario
         passes :meth:`ControllerConfig.truck`). ``[vehicle] preset`` replaces the vehicle's
-        defaults by a named set; ``[envelope]`` sets the envelope's limits (with the paper's
-        defaults, a table ``[envelope]`` turns it on).
+        defaults by a named set; ``[envelope]`` sets the envelope's limits and ``[supervisor]``
+        the fault detection's (with the paper's defaults, either table turns its part on).
     """
     base = defaults if defaults is not None else ControllerConfig()
     if path is None:
@@ -176,4 +180,9 @@ def load_controller_config(
             envelope.check_vehicle(vehicle)
         except ParameterError as e:
             raise ScenarioError(path, f"envelope.{e.field}", e.message) from e
-    return ControllerConfig(vehicle=vehicle, outer_loop=outer, inner_loop=inner, envelope=envelope)
+    supervisor = base.supervisor
+    if "supervisor" in data:
+        supervisor = from_table(FaultParams, data["supervisor"], path, "supervisor",
+                                supervisor or FaultParams())  # fmt: skip
+    return ControllerConfig(vehicle=vehicle, outer_loop=outer, inner_loop=inner, envelope=envelope,
+                            supervisor=supervisor)  # fmt: skip

@@ -10,9 +10,11 @@ Each SUMO step (tau2):
 4. build the observation in road coordinates (``platoon_cosim.road``): the trucks' plant states,
    the leader, background vehicles between members (intruders) and the lane changer's
    target-lane neighbours (SUMO's leaders and followers there); fire the manoeuvre triggers;
-5. decision layer, outer DMPC every tau1, inner NMPC every tau2
-   (:class:`controllers.coordinator.PlatoonController`);
-6. integrate each truck's plant over tau2 with its command; push the poses back into SUMO;
+5. decision layer, the supervisor, outer DMPC every tau1, inner NMPC every tau2
+   (:class:`controllers.coordinator.PlatoonController`); a truck the supervisor hands back
+   (a fault it could not contain) goes back to SUMO's driver and becomes background traffic;
+6. integrate each truck's plant over tau2 with its command and the scenario's injected faults
+   (``[[fault]]``, :class:`controllers.plant.FaultInjector`); push the poses back into SUMO;
 7. record.
 """
 
@@ -36,7 +38,7 @@ from controllers.coordinator import (
     find_intruders,
     nearest_lane,
 )
-from controllers.plant import TruckPlant
+from controllers.plant import FaultInjector, TruckPlant
 from platoon_cosim.errors import SimulationError
 from platoon_cosim.recorder import Recorder
 from platoon_cosim.road import Road
@@ -51,6 +53,8 @@ PLANT_SUBSTEPS = 4
 #: speeds, "emergency braking" of a plant that brakes harder than a vType's decel) say nothing
 #: SUMO could act on, so they are silenced.
 SUMO_ARGS = ("--no-warnings", "true")
+#: How far ahead a controlled truck outside the platoon's lane looks for a vehicle in its lane [m].
+OBSTACLE_RANGE_M = 150.0
 
 
 @dataclass
@@ -113,6 +117,7 @@ def run_loop(
     params = CoordinatorParams(
         vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, spacing=scenario.spacing,
         safety=scenario.safety, topology=scenario.topology, envelope=c.envelope,
+        supervisor=c.supervisor,
     )  # fmt: skip
     road = Road.from_net(scenario.net_file, scenario.routes[scenario.leader])
     lanes = road.lane_offsets()
@@ -132,6 +137,7 @@ def run_loop(
             )
         dt = sumo.step_length
         plant = TruckPlant(c.vehicle, dt, PLANT_SUBSTEPS)
+        faults = FaultInjector(scenario.faults)
         rec.seed = sumo.seed_used
         while True:
             t_sumo0 = time.perf_counter()
@@ -165,8 +171,19 @@ def run_loop(
                 t_ctrl0 = time.perf_counter()
                 out, states = _control_step(scenario, st, step, road, lanes, sumo, t)
                 rec.record(t, out, states, st.plants, step)  # the plant states at t
+                phase = out.decision.phase.value
+                for vid in out.released:  # the supervisor gives it up: SUMO drives it
+                    sumo.release(vid)
+                    st.plants.pop(vid, None)
+                    st.removed.add(vid)
                 for vid, cmd in out.commands.items():
-                    st.plants[vid] = nx = plant.step(st.plants[vid], (cmd.F_x, cmd.delta_f))
+                    x0, u, new = faults.apply(vid, t, st.plants[vid], (cmd.F_x, cmd.delta_f))
+                    for f in new:
+                        rec.event(fsm.Event(t, vid, phase, phase,
+                                            f"injected: {vid} {f.describe()}"))  # fmt: skip
+                    st.plants[vid] = nx = plant.step(x0, u)
+                    if not np.all(np.isfinite(nx)):  # the supervisor hands it back next step
+                        continue
                     sumo.push_pose(
                         vid, nx[0], nx[1], nx[2], nx[3], cog_to_front(scenario, st.lengths[vid])
                     )
@@ -212,16 +229,27 @@ def _handle_arrivals(step: SumoStep, st: LoopState, rec: Recorder, scenario: Sce
 
 
 def _road_state(
-    road: Road, x: float, y: float, psi: float, v_x: float, v_y: float, gamma: float, length: float
+    road: Road,
+    x: float,
+    y: float,
+    psi: float,
+    v_x: float,
+    v_y: float,
+    gamma: float,
+    length: float,
+    width: float,
+    actuators: tuple[float, float] | None = None,
 ) -> RoadState:
+    """A vehicle's road state; ``actuators``: what a controlled truck's ECUs report [N, rad]."""
     pose = road.to_road(x, y, psi)
     return RoadState(s=pose.s, d=pose.d, psi=pose.psi_rel, v_x=v_x, v_y=v_y, gamma=gamma,
-                     curvature=pose.curvature, length=length)  # fmt: skip
+                     curvature=pose.curvature, length=length, width=width,
+                     actuators=actuators)  # fmt: skip
 
 
 def _sumo_road_state(road: Road, v: SumoVehicle, scenario: Scenario) -> RoadState:
     x, y, psi = sumo_to_cog(v.x, v.y, v.angle, 0.5 * v.length)
-    return _road_state(road, x, y, psi, v.speed, 0.0, 0.0, v.length)
+    return _road_state(road, x, y, psi, v.speed, 0.0, 0.0, v.length, v.width)
 
 
 def _control_step(
@@ -240,7 +268,8 @@ def _control_step(
     }
     for vid, p in st.plants.items():
         if vid in ctrl.trucks:
-            states[vid] = _road_state(road, p[0], p[1], p[2], p[3], p[4], p[5], st.lengths[vid])
+            states[vid] = _road_state(road, p[0], p[1], p[2], p[3], p[4], p[5], st.lengths[vid],
+                                      st.widths[vid], (float(p[6]), float(p[7])))  # fmt: skip
     # background vehicles in the platoon's lane between members: intruders. Only those that SUMO
     # puts on the platoon's lane near the platoon are converted to road coordinates.
     head = step.vehicles[scenario.leader]
@@ -268,9 +297,16 @@ def _control_step(
             st.fired.add(i)
             requests.append(m.request)
     lead, follow = _target_neighbours(scenario, ctrl, states, lanes, sumo, requests)
+    # the vehicle ahead of each controlled truck outside the platoon's lane, in its own lane
+    obstacles = {}
+    for vid in ctrl.trucks:
+        if vid in states and step.vehicles[vid].lane_index != lane:
+            ahead = sumo.leader(vid, OBSTACLE_RANGE_M)
+            if ahead is not None and ahead[0] not in states and ahead[0] in step.vehicles:
+                obstacles[ahead[0]] = _sumo_road_state(road, step.vehicles[ahead[0]], scenario)
     out = ctrl.step(
         t, states, lanes, scenario.lane, target_leader=lead, target_follower=follow,
-        intruders=intruders, requests=requests, road_bounds=st.road_bounds,
+        intruders=intruders, requests=requests, road_bounds=st.road_bounds, obstacles=obstacles,
     )  # fmt: skip
     return out, states
 

@@ -99,6 +99,7 @@ EVENT_PREFIXES = {
     "abort:": "abort",
     "fault:": "fault",
     "emergency braking:": "emergency_braking",
+    "injected:": "injected_fault",
 }
 
 
@@ -564,7 +565,8 @@ def event_counts(events: pd.DataFrame | None, vehicles: list[str] | None = None)
     Returns
     -------
     dict
-        ``overall``: ``{"limit": n, "abort": n, "fault": n, "emergency_braking": n}``;
+        ``overall``: ``{"limit": n, "abort": n, "fault": n, "emergency_braking": n,
+        "injected_fault": n}``;
         ``per_truck``: the same by truck id (the given ``vehicles`` and every event's vehicle).
     """
     zero = dict.fromkeys(EVENT_PREFIXES.values(), 0)

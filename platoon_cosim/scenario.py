@@ -3,7 +3,10 @@
 Every key a user can write is checked on load: unknown keys, vehicle ids that the routes do not
 define, values out of range, a SUMO step length that is not tau2 or a tau1 that is not a whole
 multiple of it are errors that name the file, the key and what was expected (DESIGN.md §4).
-Nothing is run on a bad scenario.
+So are speeds the trucks cannot drive (the leader's speed profile and the controlled trucks'
+``departSpeed`` outside ``[v_x_min, v_x_max]`` of ``[vehicle]``) and a ``d0`` too short for the
+trucks' lengths at standstill (the vTypes of the routes files, plus
+``controllers.coordinator.STANDSTILL_GAP``). Nothing is run on a bad scenario.
 
 ``platoon.toml`` (documented key by key in the README):
 
@@ -32,23 +35,33 @@ Nothing is run on a bad scenario.
     target_lane = 1                      # cut-out: the lane it leaves to
     trigger = { time = 120.0 }
 
-plus the optional parameter tables ``[vehicle]``, ``[outer_loop]``, ``[inner_loop]``
-(:mod:`platoon_cosim.config`), ``[safety]`` (``controllers.decision.SafetyParams``) and
-``[truck]`` (geometry of the controlled trucks in SUMO).
+    [[fault]]                            # optional: faults injected into a truck's plant
+    vehicle = "V3"
+    t = 50.0
+    kind = "actuator"                    # | "yaw-disturbance" (with yaw_rate = 0.3 [rad/s])
+    actuator = "drive"                   # | "brakes" | "steering"
+    mode = "lost"                        # | "stuck"
+
+plus the optional parameter tables ``[vehicle]``, ``[outer_loop]``, ``[inner_loop]``,
+``[envelope]``, ``[supervisor]`` (:mod:`platoon_cosim.config`), ``[safety]``
+(``controllers.decision.SafetyParams``) and ``[truck]`` (geometry of the controlled trucks in
+SUMO).
 """
 
 from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from controllers import decision as fsm
+from controllers.coordinator import STANDSTILL_GAP, RoadState
 from controllers.errors import ParameterError
 from controllers.kinematics import Spacing, SpacingPolicy
+from controllers.plant import PlantFault
 from controllers.platoon import SpeedProfile
 from controllers.topology import Topology, TopologyParams
 from platoon_cosim.config import (
@@ -127,6 +140,7 @@ class Scenario:
     safety: fsm.SafetyParams = field(default_factory=fsm.SafetyParams)
     truck: TruckGeometry = field(default_factory=TruckGeometry)
     routes: Mapping[str, tuple[str, ...]] = field(default_factory=dict)  # edges by vehicle id
+    faults: tuple[PlantFault, ...] = ()  # faults injected into the trucks' plants ([[fault]])
 
     @property
     def vehicle_ids(self) -> frozenset[str]:
@@ -172,8 +186,31 @@ def _sumocfg_values(path: Path) -> dict[str, str]:
     return values
 
 
-def _routes(path: Path) -> dict[str, tuple[str, ...]]:
-    """The edges of every vehicle and trip a routes file defines, by id (flows are not read)."""
+@dataclass(frozen=True, slots=True)
+class _RouteVehicle:
+    """A ``<vehicle>`` or ``<trip>`` of a routes file, as far as the loader reads it."""
+
+    file: Path  # the routes file that defines it
+    tag: str  # "vehicle" or "trip"
+    edges: tuple[str, ...]
+    vtype: str  # its ``type``; SUMO's DEFAULT_VEHTYPE when not given
+    depart_speed: str | None  # its ``departSpeed`` as written; None: not given (SUMO: 0 m/s)
+
+
+@dataclass
+class _Routes:
+    """What the loader reads of the routes files: vehicles, vTypes and their distributions."""
+
+    vehicles: dict[str, _RouteVehicle] = field(default_factory=dict)
+    vtypes: dict[str, tuple[Path, str | None]] = field(default_factory=dict)  # id -> file, length
+    distributions: dict[str, tuple[str, ...]] = field(default_factory=dict)  # id -> vType ids
+
+
+def _routes(path: Path, into: _Routes) -> None:
+    """Add the vehicles, trips, vTypes and vTypeDistributions of a routes file to ``into``.
+
+    Flows are not read (they are never controlled trucks).
+    """
     try:
         root = ET.parse(path).getroot()
     except FileNotFoundError as e:
@@ -183,7 +220,14 @@ def _routes(path: Path) -> dict[str, tuple[str, ...]]:
     named = {
         r.attrib["id"]: r.attrib.get("edges", "") for r in root.iter("route") if "id" in r.attrib
     }
-    out: dict[str, tuple[str, ...]] = {}
+    for vt in root.iter("vType"):
+        if "id" in vt.attrib:
+            into.vtypes[vt.attrib["id"]] = (path, vt.attrib.get("length"))
+    for dist in root.iter("vTypeDistribution"):
+        if "id" in dist.attrib:
+            members = [vt.attrib["id"] for vt in dist.iter("vType") if "id" in vt.attrib]
+            members += dist.attrib.get("vTypes", "").split()
+            into.distributions[dist.attrib["id"]] = tuple(members)
     for el in root.iter():
         if el.tag not in ("vehicle", "trip") or "id" not in el.attrib:
             continue
@@ -195,8 +239,9 @@ def _routes(path: Path) -> dict[str, tuple[str, ...]]:
             edges = inner.attrib.get("edges", "")
         else:
             edges = " ".join([a.get("from", ""), a.get("via", ""), a.get("to", "")])
-        out[a["id"]] = tuple(edges.split())
-    return out
+        into.vehicles[a["id"]] = _RouteVehicle(
+            path, el.tag, tuple(edges.split()), a.get("type", _DEFAULT_VTYPE), a.get("departSpeed")
+        )
 
 
 def load_scenario(sumocfg: Path) -> Scenario:
@@ -225,9 +270,10 @@ def load_scenario(sumocfg: Path) -> Scenario:
     route_files = tuple(
         folder / r.strip() for r in values.get("route-files", "").split(",") if r.strip()
     )
-    routes: dict[str, tuple[str, ...]] = {}
+    parsed = _Routes()
     for rf in route_files:
-        routes.update(_routes(rf))
+        _routes(rf, parsed)
+    routes = {vid: v.edges for vid, v in parsed.vehicles.items()}
     ids = set(routes)
     try:
         step_length = float(values.get("step-length", "1"))
@@ -239,7 +285,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
 
     toml_path = folder / PLATOON_TOML
     data = read_toml(toml_path)
-    known = {"platoon", "spacing", "leader", "manoeuvre", "safety", "truck", *TABLES}
+    known = {"platoon", "spacing", "leader", "manoeuvre", "fault", "safety", "truck", *TABLES}
     unknown = sorted(set(data) - known)
     if unknown:
         raise ScenarioError(
@@ -248,6 +294,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
     controller = load_controller_config(
         toml_path, {k: data[k] for k in TABLES if k in data}, defaults=ControllerConfig.truck()
     )
+    speeds = _SpeedRange.of(controller, data.get("vehicle", {}))
     tau1, tau2 = controller.outer_loop.tau1, controller.inner_loop.tau2
     if abs(step_length - tau2) > 1e-9:
         raise ScenarioError(
@@ -328,6 +375,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
         prof = leader_t["speed_profile"]
         if not isinstance(prof, Mapping):
             raise ScenarioError(toml_path, "leader.speed_profile", "expected a table with t and v")
+        _check_profile_speeds(prof, toml_path, speeds)
         profile = from_table(SpeedProfile, prof, toml_path, "leader.speed_profile")
 
     manoeuvres = tuple(
@@ -336,11 +384,200 @@ def load_scenario(sumocfg: Path) -> Scenario:
     )
     safety = from_table(fsm.SafetyParams, _table(data, "safety", toml_path), toml_path, "safety")
     truck = from_table(TruckGeometry, _table(data, "truck", toml_path), toml_path, "truck")
-    return Scenario(
+    scenario = Scenario(
         sumocfg=sumocfg, net_file=net_file, route_files=route_files, step_length=step_length,
         end=end, leader=leader, members=tuple(members), topology=topo, lane=lane,
         spacing=spacing, leader_profile=profile, manoeuvres=manoeuvres, controller=controller,
         safety=safety, truck=truck, routes=routes,
+    )  # fmt: skip
+    faults = tuple(
+        _fault(f, i, toml_path, scenario.controlled)
+        for i, f in enumerate(_array_of_tables(data, "fault", toml_path))
+    )
+    scenario = replace(scenario, faults=faults)
+    _check_depart_speeds(scenario.controlled, parsed, speeds)
+    _check_standstill_spacing(spacing, toml_path, leader, scenario.controlled, parsed)
+    return scenario
+
+
+# -- the trucks' speeds and lengths ----------------------------------------------------------
+#: SUMO's vType of a vehicle without ``type``.
+_DEFAULT_VTYPE = "DEFAULT_VEHTYPE"
+#: Length assumed for a vehicle whose vType the routes files do not give a length [m]: the
+#: controllers' own default (``controllers.coordinator.RoadState.length``).
+ASSUMED_LENGTH: float = RoadState(s=0.0, d=0.0, psi=0.0, v_x=0.0).length
+#: ``departSpeed`` values SUMO resolves at insertion; they are not checked on load.
+_SUMO_DEPART_SPEEDS = frozenset({"random", "max", "desired", "speedLimit", "last", "avg"})
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x)
+
+
+@dataclass(frozen=True, slots=True)
+class _SpeedRange:
+    """The controlled trucks' longitudinal speed range (8) ``[v_x_min, v_x_max]`` [m/s]."""
+
+    lo: float  # v_x_min [m/s]
+    hi: float  # v_x_max [m/s]
+    origin: str  # where the bounds come from, for the messages
+
+    @classmethod
+    def of(cls, controller: ControllerConfig, vehicle_table: Any) -> _SpeedRange:
+        """The range of ``controller``'s vehicle and a description of ``[vehicle]``'s part in it."""
+        table = vehicle_table if isinstance(vehicle_table, Mapping) else {}
+        origin = f"[vehicle] preset {table.get('preset', 'default')!r}"
+        overridden = [k for k in ("v_x_min", "v_x_max") if k in table]
+        if overridden:
+            origin += f", {' and '.join(overridden)} set in [vehicle]"
+        v = controller.vehicle
+        return cls(v.v_x_min, v.v_x_max, origin)
+
+    def bounds(self) -> str:
+        """``v_x_min = .., v_x_max = .. m/s (origin)``."""
+        return f"v_x_min = {self.lo} m/s, v_x_max = {self.hi} m/s of {self.origin}"
+
+
+def _check_profile_speeds(prof: Mapping[str, Any], path: Path, speeds: _SpeedRange) -> None:
+    """``[leader.speed_profile] v`` inside the trucks' speed range.
+
+    The followers track the leader's speed, so it must lie in ``[v_x_min, v_x_max]`` (8): with
+    the paper's preset (``v_x_min = 10 m/s``) a slower leader would take them out of the LPV
+    range (18) that the outer loop's terminal ingredients are computed for; a truck that runs
+    from standstill (``v_x_min = 0``, the default) follows a leader that stops. Entries that are
+    not numbers are left to ``SpeedProfile``'s own checks.
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``leader.speed_profile.v[j]``, the speed [m/s], its time ``t[j]`` [s] and the range.
+    """
+    v, t = prof.get("v"), prof.get("t")
+    if not isinstance(v, list):
+        return
+    for j, vj in enumerate(v):
+        if not _is_number(vj):
+            continue
+        if max(speeds.lo, 0.0) <= vj <= speeds.hi:
+            continue
+        tj = t[j] if isinstance(t, list) and j < len(t) and _is_number(t[j]) else None
+        at = f" at t = {tj} s (t[{j}])" if tj is not None else ""
+        lower = f"{max(speeds.lo, 0.0)} <= v"
+        raise ScenarioError(
+            path, f"leader.speed_profile.v[{j}]",
+            f"leader speed {vj} m/s{at} is outside the trucks' speed range: expected "
+            f"{lower} <= {speeds.hi} m/s ({speeds.bounds()}; the followers track the leader)",
+        )  # fmt: skip
+
+
+def _check_depart_speeds(controlled: Sequence[str], routes: _Routes, speeds: _SpeedRange) -> None:
+    """Each controlled truck's ``departSpeed`` inside ``[v_x_min, v_x_max]`` (8).
+
+    The plant starts from SUMO's speed at departure. A missing ``departSpeed`` is SUMO's default,
+    0 m/s; the values SUMO resolves at insertion (``"max"``, ``"desired"``, ...) are not checked.
+
+    Raises
+    ------
+    ScenarioError
+        Naming the routes file, ``vehicle[ID].departSpeed``, the speed [m/s] and the range.
+    """
+    for vid in controlled:
+        veh = routes.vehicles[vid]
+        key = f"{veh.tag}[{vid}].departSpeed"
+        raw = veh.depart_speed
+        if raw is None:
+            speed, what = 0.0, "no departSpeed: SUMO inserts the truck at 0.0 m/s"
+        elif raw.strip() in _SUMO_DEPART_SPEEDS:
+            continue
+        else:
+            try:
+                speed = float(raw)
+            except ValueError:
+                raise ScenarioError(
+                    veh.file, key,
+                    f"expected a speed [m/s] or one of {', '.join(sorted(_SUMO_DEPART_SPEEDS))}, "
+                    f"got {raw!r}",
+                ) from None  # fmt: skip
+            what = f"truck {vid!r} departs at {speed} m/s"
+        if not (math.isfinite(speed) and speeds.lo <= speed <= speeds.hi):
+            raise ScenarioError(
+                veh.file, key,
+                f"{what}, outside the trucks' speed range: expected {speeds.lo} <= departSpeed "
+                f"<= {speeds.hi} m/s ({speeds.bounds()}; the plant starts at this speed)",
+            )  # fmt: skip
+
+
+def _length(vid: str, routes: _Routes) -> tuple[float, str]:
+    """Length of vehicle ``vid`` in SUMO [m], and where it comes from (for the messages).
+
+    The vType's ``length``; the longest of a vTypeDistribution's; :data:`ASSUMED_LENGTH` for a
+    vType the routes files do not define or that gives no length (SUMO then takes its vClass'
+    default).
+    """
+    vtype = routes.vehicles[vid].vtype
+    best: tuple[float, str] | None = None
+    for tid in routes.distributions.get(vtype) or (vtype,):
+        if tid not in routes.vtypes:
+            found = (ASSUMED_LENGTH, f"assumed: vType {tid!r} is not in the routes files")
+        else:
+            file, raw = routes.vtypes[tid]
+            if raw is None:
+                found = (ASSUMED_LENGTH, f"assumed: vType {tid!r} gives no length")
+            else:
+                try:
+                    length = float(raw)
+                except ValueError:
+                    length = math.nan
+                if not math.isfinite(length) or length <= 0:
+                    raise ScenarioError(
+                        file, f"vType[{tid}].length", f"expected a length > 0 [m], got {raw!r}"
+                    )
+                found = (length, f"vType {tid!r}")
+        if best is None or found[0] > best[0]:
+            best = found
+    assert best is not None
+    return best
+
+
+def _check_standstill_spacing(
+    spacing: Spacing, path: Path, leader: str, controlled: Sequence[str], routes: _Routes
+) -> None:
+    """``[spacing] d0`` leaves the standstill gap between any two adjacent platoon vehicles.
+
+    The desired distance (14) is centre to centre: ``d0 + T_h v_x`` (10) or ``d0`` (9)
+    (``controllers.kinematics.Spacing.desired_distance``), so when the platoon stops it is
+    ``d0``. The bumpers of a vehicle ``a`` and the one behind it, ``b``, are then
+    ``d0 - (L_a + L_b) / 2`` apart (gaps measured as ``controllers.coordinator`` measures them),
+    and collision avoidance keeps ``STANDSTILL_GAP`` (2 m): ``d0 >= (L_a + L_b) / 2 +
+    STANDSTILL_GAP`` for every pair that can be adjacent, the leader and a controlled truck or
+    two controlled trucks (members and cut-in candidates). With 12 m trucks: d0 >= 14 m.
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``spacing.d0``, its value [m], the minimum [m] and the pair that needs it.
+    """
+    lengths = {vid: _length(vid, routes) for vid in (leader, *controlled)}
+    pairs = [(a, b) for i, a in enumerate(controlled) for b in controlled[i + 1 :]]
+    pairs += [(leader, b) for b in controlled]
+    need, (a, b) = max(
+        ((0.5 * (lengths[a][0] + lengths[b][0]) + STANDSTILL_GAP, (a, b)) for a, b in pairs),
+        key=lambda x: x[0],
+    )
+    if spacing.d0 >= need - 1e-9:
+        return
+    (la, src_a), (lb, src_b) = lengths[a], lengths[b]
+    trucks = (
+        f"{la} m each, {src_a}" if (la, src_a) == (lb, src_b)
+        else f"{la} m, {src_a}; {lb} m, {src_b}"
+    )  # fmt: skip
+    raise ScenarioError(
+        path, "spacing.d0",
+        f"d0 = {spacing.d0} m is too short: it is the centre-to-centre distance at standstill "
+        f"(d = d0 + T_h v_x, or d0 under constant spacing), and {a} and {b} ({trucks}) need "
+        f"half of each length plus the standstill gap of {STANDSTILL_GAP} m "
+        f"(controllers.coordinator.STANDSTILL_GAP) not to overlap or touch when the platoon "
+        f"stops: expected d0 >= {round(need, 3)} m",
     )  # fmt: skip
 
 
@@ -410,6 +647,32 @@ def _manoeuvre(
     if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t) or t < 0:
         raise ScenarioError(path, f"{where}.trigger.time", f"expected a time >= 0 [s], got {t!r}")
     return Manoeuvre(fsm.Request(kind, vehicle, behind, target_lane), TimeTrigger(float(t)))
+
+
+def _fault(f: Any, i: int, path: Path, controlled: Sequence[str]) -> PlantFault:
+    """One ``[[fault]]`` entry: a fault injected into a controlled truck's plant."""
+    where = f"fault[{i}]"
+    if not isinstance(f, Mapping):
+        raise ScenarioError(path, where, "expected a table")
+    _keys(f, {"vehicle", "t", "kind", "yaw_rate", "actuator", "mode"}, path, where)
+    vehicle = _string(f, "vehicle", path, where, required=True)
+    if vehicle not in controlled:
+        raise ScenarioError(
+            path, f"{where}.vehicle",
+            f"expected a controlled truck ({', '.join(controlled)}), got {vehicle!r}",
+        )  # fmt: skip
+    t: Any = f.get("t")
+    if not _is_number(t) or t < 0:
+        raise ScenarioError(path, f"{where}.t", f"expected a time >= 0 [s], got {t!r}")
+    yaw_rate = f.get("yaw_rate", 0.0)
+    if not _is_number(yaw_rate):
+        raise ScenarioError(path, f"{where}.yaw_rate", f"expected a number [rad/s], got "
+                                                       f"{yaw_rate!r}")  # fmt: skip
+    try:
+        return PlantFault(vehicle, float(t), str(f.get("kind")), float(yaw_rate),
+                          str(f.get("actuator", "")), str(f.get("mode", "")))  # fmt: skip
+    except ParameterError as e:
+        raise ScenarioError(path, f"{where}.{e.field}", e.message) from e
 
 
 def _table(

@@ -138,12 +138,13 @@ SCENARIOS = {
         end=90.0,
     ),
     "cut_in_varying_speed": dict(
-        title="Cut-in under a time-varying leader speed, d0 = 10 m, T_h = 0.8 s (cf. Fig. 11)",
+        title="Cut-in under a time-varying leader speed, d0 = 15 m, T_h = 0.8 s (cf. Fig. 11; "
+        "the paper's 10 m is shorter than a 12 m truck plus the 2 m standstill gap)",
         network="straight_highway",
         members=["V1", "V3"],
         candidates=["V2"],
         policy="constant-time-headway",
-        d0=10.0,
+        d0=15.0,
         profile=VARYING,
         manoeuvres=[CUT_IN],
         end=120.0,
@@ -160,12 +161,13 @@ SCENARIOS = {
         end=90.0,
     ),
     "cut_out_varying_speed": dict(
-        title="Cut-out under a time-varying leader speed, d0 = 10 m, T_h = 0.8 s (cf. Fig. 13)",
+        title="Cut-out under a time-varying leader speed, d0 = 15 m, T_h = 0.8 s (cf. Fig. 13; "
+        "the paper's 10 m is shorter than a 12 m truck plus the 2 m standstill gap)",
         network="straight_highway",
         members=["V1", "V2", "V3"],
         candidates=[],
         policy="constant-time-headway",
-        d0=10.0,
+        d0=15.0,
         profile=VARYING,
         manoeuvres=[CUT_OUT],
         end=120.0,

@@ -173,3 +173,36 @@ sys.exit(main(["run", "--out", {str(out)!r}, "--end", "20", "--quiet"]))
     assert proc.returncode == 130, proc.stderr[-2000:]
     assert "interrupted; nothing was written" in proc.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "message"),
+    [
+        ("d0 = 15.0", "d0 = 10.0", "spacing.d0: d0 = 10.0 m is too short: .* expected d0 >= 14.0 m"),
+        ("v = [20.0, 20.0, 24.0", "v = [20.0, 20.0, 36.0",
+         r"leader.speed_profile.v\[2\]: leader speed 36.0 m/s at t = 30.0 s .*"
+         r"expected 0.0 <= v <= 35.0 m/s"),
+    ],
+)  # fmt: skip
+def test_run_refuses_a_scenario_the_trucks_cannot_drive(tmp_path, old, new, message):
+    """d0 shorter than a truck and the standstill gap, a leader faster than v_x_max: exit 2."""
+    import re
+    import shutil
+
+    from platoon_cosim.cli import SCENARIOS_DIR
+
+    folder = tmp_path / "scenario"
+    shutil.copytree(SCENARIOS_DIR / "cut_in_varying_speed", folder)
+    toml = folder / "platoon.toml"
+    toml.write_text(toml.read_text().replace(old, new, 1))
+    out = tmp_path / "out"
+    proc = subprocess.run(
+        [sys.executable, "-m", "platoon_cosim.cli", "run", str(folder), "--out", str(out)],
+        capture_output=True, text=True, cwd=tmp_path, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    (line,) = proc.stderr.strip().splitlines()
+    assert line.startswith(f"platoon-cosim: error: {toml}: "), line
+    assert re.search(message, line), line
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scenario"]  # no out/, no out/NAME

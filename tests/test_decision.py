@@ -968,9 +968,10 @@ def test_merged_cut_in_waiting_for_its_follower_completes_on_the_timeout() -> No
     d = sim.step(lanes={"C": PL}, errors={"V2": EX_OUT})  # merged, V2 not in (20)
     assert "C" in sim.state.members and d.phase is LC
     d = run_until_phase_change(sim)
-    assert d.reason.startswith("timeout: ") and d.reason.endswith(
-        "spacing error of V2 3.00 m > e_x^s 0.5 m"
-    )
+    # merged: its lateral motion is over, so only manoeuvre_timeout (1 s) ends the wait for (20)
+    assert d.reason.startswith(
+        "timeout: cut-in of C behind V1 not done after 1.05 s (manoeuvre_timeout 1.0 s)"
+    ) and d.reason.endswith("spacing error of V2 3.00 m > e_x^s 0.5 m")
     assert d.assignments == chain(("V1", "C", "V2", "V3"))
 
 
@@ -1234,7 +1235,10 @@ def _check_step(
         assert obs.t - after.started <= params.manoeuvre_timeout + tol
         if after.phase is LC:
             assert after.lc_started is not None
-            assert obs.t - after.lc_started <= params.lane_change_timeout + tol
+            crossed = (after.active.vehicle in after.members
+                       if after.active.kind is Kind.CUT_IN else after.left)  # fmt: skip
+            if not crossed:  # the lateral motion is timed, not the wait for (20) after it
+                assert obs.t - after.lc_started <= params.lane_change_timeout + tol
     phase_change = [e for e in d.events if e.from_phase != e.to_phase]
     why = phase_change[0].reason if phase_change else ""
     aborted, timed_out = why.startswith("abort: "), why.startswith("timeout: ")
@@ -1360,3 +1364,37 @@ def test_fsm_invariants_over_random_observation_sequences(
         assert assignments(new, obs) == d.assignments
         assert step(state, obs, params) == (new, d)  # pure: same inputs, same outputs
         state = new
+
+
+# --- the supervisor: faults ----------------------------------------------------------------
+FAULT = (("V2", "heading error +0.40 rad"),)
+
+
+def test_a_fault_aborts_the_manoeuvre_in_progress_and_refuses_requests() -> None:
+    sim = Sim(candidates=(("C", "V1"),))
+    assert sim.step(cut_in("C", "V1")).phase is GG
+    d = sim.step(faulted=FAULT)
+    assert d.phase is VF
+    assert d.reason == "abort: cut-in of C behind V1 stopped by the fault of V2 in gap-generation"
+    assert phase_events(d) == [("C", "gap-generation", "vehicle-following")]
+    assert sim.state.active is None
+    d = sim.step(cut_out("V3"), faulted=FAULT)
+    assert d.phase is VF and [r.vehicle for r, _ in d.rejected] == ["V3"]
+    assert d.rejected[0][1].startswith("fault of V2: no manoeuvre")
+
+
+def test_a_fault_drops_the_queue_and_a_crossed_cut_out_completes() -> None:
+    sim = Sim()
+    assert sim.step(cut_out("V2"), cut_out("V3")).phase is LC  # V3's request queues
+    d = sim.step(lanes={"V2": SIDE}, errors={"V2": (0.0, 0.9)}, faulted=(("V1", "x"),))
+    assert d.phase is VF and d.reason.startswith(
+        "fault: cut-out of V2 to lane 0 stopped by the fault of V1 in lane-changing; V2 already "
+        "in its target lane 0: completed, not aborted"
+    )
+    assert [r.vehicle for r, _ in d.rejected] == ["V3"] and sim.state.queue == ()
+    assert sim.state.members == ("V1", "V3")
+
+
+def test_a_fault_outside_the_platoon_changes_nothing() -> None:
+    sim = Sim()
+    assert sim.step(cut_out("V2"), faulted=(("X", "x"),)).phase is LC

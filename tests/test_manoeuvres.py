@@ -196,13 +196,18 @@ def test_road_bounds_23_tighten_the_lateral_state_set(monkeypatch):
 @given(
     gaps=st.lists(st.floats(5.0, 60.0), min_size=1, max_size=8),
     others=st.lists(
-        st.tuples(st.floats(-50.0, 450.0), st.sampled_from([-0.5, 0.0, 0.4, 1.9, 3.75, 7.5])),
+        st.tuples(
+            st.floats(-50.0, 450.0), st.sampled_from([-0.5, 0.0, 0.4, 1.9, 2.6, 2.7, 3.75, 7.5])
+        ),
         max_size=30,
     ),
 )
 def test_find_intruders_is_the_nearest_vehicle_in_each_gap(gaps, others):
-    """find_intruders (sorted once, bisected per gap) equals a scan of every gap."""
-    from controllers.coordinator import RoadState, find_intruders, nearest_lane
+    """find_intruders (sorted once, bisected per gap) equals a scan of every gap.
+
+    A 2.55 m truck body is in the 3.75 m lane when 0.5 m of it is: |d| <= 1.875 + 1.275 - 0.5.
+    """
+    from controllers.coordinator import RoadState, find_intruders
 
     lanes = [0.0, 3.75, 7.5]
     chain = [f"V{i}" for i in range(len(gaps) + 1)]
@@ -213,7 +218,7 @@ def test_find_intruders_is_the_nearest_vehicle_in_each_gap(gaps, others):
     for ahead, member in itertools.pairwise(chain):
         lo, hi = states[member].s, states[ahead].s
         inside = sorted(
-            (o.s, oid) for oid, o in bg.items() if nearest_lane(o.d, lanes) == 0 and lo < o.s < hi
+            (o.s, oid) for oid, o in bg.items() if abs(o.d) <= 2.65 + 1e-9 and lo < o.s < hi
         )
         if inside:
             want[member] = inside[0][1]

@@ -90,3 +90,165 @@ def test_missing_platoon_toml(scenario_dir):
     (scenario_dir / "platoon.toml").unlink()
     with pytest.raises(ScenarioError, match=r"platoon\.toml: file not found"):
         load_scenario(scenario_dir)
+
+
+# -- the trucks' speed range and their standstill spacing --------------------------------------
+def load_error(folder: Path) -> ScenarioError:
+    """The error ``load_scenario`` raises on ``folder``."""
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(folder)
+    return e.value
+
+
+def set_profile(folder: Path, t: list[float], v: list[float]) -> None:
+    """Replace the constant 20 m/s leader profile of ``cut_in_constant_speed``."""
+    edit(folder / "platoon.toml", "t = [0.0]\nv = [20.0]", f"t = {t}\nv = {v}")
+
+
+PAPER = '[vehicle]\npreset = "paper-table-ii"\n\n[spacing]'
+
+
+@pytest.mark.parametrize(
+    ("vehicle", "t", "v", "key", "value", "expected"),
+    [
+        # the default truck runs from standstill to v_x_max = 35 m/s
+        ("", [0.0, 30.0, 60.0], [20.0, 36.0, 20.0], "v[1]", "36.0 m/s at t = 30.0 s", "0.0 <= v <= 35.0 m/s"),
+        ("", [0.0, 30.0], [20.0, -1.0], "v[1]", "-1.0 m/s at t = 30.0 s", "0.0 <= v <= 35.0 m/s"),
+        # the paper's truck stays in the LPV range v_x_min = 10 .. v_x_max = 35 m/s
+        (PAPER, [0.0, 45.0], [20.0, 9.5], "v[1]", "9.5 m/s at t = 45.0 s", "10.0 <= v <= 35.0 m/s"),
+        ("[vehicle]\nv_x_max = 25.0\n\n[spacing]", [0.0, 10.0], [20.0, 26.0], "v[1]",
+         "26.0 m/s at t = 10.0 s", "0.0 <= v <= 25.0 m/s"),
+    ],
+)  # fmt: skip
+def test_a_leader_speed_outside_the_trucks_range_is_refused(
+    scenario_dir, vehicle, t, v, key, value, expected
+):
+    if vehicle:
+        edit(scenario_dir / "platoon.toml", "[spacing]", vehicle)
+    set_profile(scenario_dir, t, v)
+    err = load_error(scenario_dir)
+    assert err.path == scenario_dir / "platoon.toml"
+    assert err.key == f"leader.speed_profile.{key}"
+    msg = str(err)
+    assert msg.startswith(f"{scenario_dir / 'platoon.toml'}: leader.speed_profile.{key}: "), msg
+    assert f"leader speed {value}" in msg and f"expected {expected}" in msg, msg
+    assert "v_x_min" in msg and "v_x_max" in msg and "[vehicle] preset" in msg, msg  # the source
+    if "v_x_max = 25.0" in vehicle:
+        assert "v_x_max set in [vehicle]" in msg, msg
+
+
+def test_leader_speeds_at_the_bounds_load(scenario_dir):
+    set_profile(scenario_dir, [0.0, 30.0, 60.0], [20.0, 35.0, 0.0])  # the leader may stop
+    assert load_scenario(scenario_dir).leader_profile.v == (20.0, 35.0, 0.0)
+    edit(scenario_dir / "platoon.toml", "[spacing]", PAPER)
+    edit(scenario_dir / "platoon.toml", "v = [20.0, 35.0, 0.0]", "v = [20.0, 35.0, 10.0]")
+    assert load_scenario(scenario_dir).leader_profile.v == (20.0, 35.0, 10.0)
+
+
+@pytest.mark.parametrize(
+    ("vehicle", "old", "new", "key", "expected"),
+    [
+        ("V1", 'departSpeed="20.0"', 'departSpeed="36.0"', "vehicle[V1].departSpeed",
+         "truck 'V1' departs at 36.0 m/s, outside the trucks' speed range: "
+         "expected 0.0 <= departSpeed <= 35.0 m/s"),
+        ("V2", 'departSpeed="20.0"', 'departSpeed="-3"', "vehicle[V2].departSpeed",
+         "truck 'V2' departs at -3.0 m/s"),  # a cut-in candidate is a controlled truck too
+        ("V3", 'departSpeed="20.0"', 'departSpeed="fast"', "vehicle[V3].departSpeed",
+         "expected a speed [m/s] or one of avg, desired"),
+    ],
+)  # fmt: skip
+def test_a_departure_speed_outside_the_trucks_range_is_refused(
+    scenario_dir, vehicle, old, new, key, expected
+):
+    routes = scenario_dir / "routes.rou.xml"
+    text = routes.read_text()
+    line = next(ln for ln in text.splitlines() if f'id="{vehicle}"' in ln)
+    routes.write_text(text.replace(line, line.replace(old, new)))
+    err = load_error(scenario_dir)
+    assert err.path == routes and err.key == key
+    assert str(err).startswith(f"{routes}: {key}: "), str(err)
+    assert expected in str(err), str(err)
+
+
+def test_a_missing_departure_speed_is_sumos_standstill(scenario_dir):
+    """No departSpeed: SUMO inserts the truck at 0 m/s, fine for the default truck, not the paper's."""
+    routes = scenario_dir / "routes.rou.xml"
+    edit(routes, 'departPos="280.0" departLane="0" departSpeed="20.0"',
+         'departPos="280.0" departLane="0"')  # fmt: skip
+    load_scenario(scenario_dir)  # the default truck starts from standstill
+    edit(scenario_dir / "platoon.toml", "[spacing]", PAPER)
+    err = load_error(scenario_dir)
+    assert err.path == routes and err.key == "vehicle[V1].departSpeed"
+    assert "no departSpeed: SUMO inserts the truck at 0.0 m/s" in str(err)
+    assert "expected 10.0 <= departSpeed <= 35.0 m/s" in str(err)
+    assert "preset 'paper-table-ii'" in str(err)
+
+
+def test_speeds_that_sumo_resolves_at_insertion_are_not_checked(scenario_dir):
+    edit(scenario_dir / "routes.rou.xml", 'departSpeed="20.0"', 'departSpeed="desired"')
+    load_scenario(scenario_dir)
+
+
+def test_d0_below_a_truck_length_plus_the_standstill_gap_is_refused(tmp_path):
+    """The issue's case: constant time headway, d0 = 10 m, 12 m trucks (d0 >= 12 + 2 m)."""
+    folder = tmp_path / "cth"
+    shutil.copytree(ROOT / "cut_in_varying_speed", folder)
+    edit(folder / "platoon.toml", "d0 = 15.0", "d0 = 10.0")
+    err = load_error(folder)
+    assert err.path == folder / "platoon.toml" and err.key == "spacing.d0"
+    msg = str(err)
+    assert msg.startswith(f"{folder / 'platoon.toml'}: spacing.d0: d0 = 10.0 m is too short"), msg
+    assert "centre-to-centre distance at standstill" in msg
+    assert "12.0 m each, vType 'platoon_truck'" in msg
+    assert "standstill gap of 2.0 m (controllers.coordinator.STANDSTILL_GAP)" in msg
+    assert msg.endswith("expected d0 >= 14.0 m"), msg
+    edit(folder / "platoon.toml", "d0 = 10.0", "d0 = 14.0")
+    assert load_scenario(folder).spacing.d0 == 14.0
+
+
+@pytest.mark.parametrize(
+    ("vtype", "attrs", "need", "named"),
+    [
+        # a longer leader: half of its 18 m and half of a 12 m truck behind it
+        ("leader_truck", 'length="18.0"', 17.0, "V0 and V1 (18.0 m, vType 'leader_truck'; 12.0 m"),
+        # shorter trucks behind a 12 m leader: the leader's pair decides
+        ("platoon_truck", 'length="8.0"', 12.0, "V0 and V1 (12.0 m, vType 'leader_truck'; 8.0 m"),
+        # a length SUMO takes from the vClass: the controllers' 12 m is assumed
+        ("platoon_truck", "", 14.0, "assumed: vType 'platoon_truck' gives no length"),
+    ],
+)  # fmt: skip
+def test_the_minimum_d0_follows_the_vtype_lengths(scenario_dir, vtype, attrs, need, named):
+    routes = scenario_dir / "routes.rou.xml"
+    text = routes.read_text()
+    line = next(ln for ln in text.splitlines() if f'<vType id="{vtype}"' in ln)
+    routes.write_text(text.replace(line, line.replace('length="12.0"', attrs)))
+    toml = scenario_dir / "platoon.toml"
+    edit(toml, "d0 = 20.0", f"d0 = {need - 0.1:.1f}")
+    msg = str(load_error(scenario_dir))
+    assert named in msg and msg.endswith(f"expected d0 >= {need} m"), msg
+    edit(toml, f"d0 = {need - 0.1:.1f}", f"d0 = {need}")
+    load_scenario(scenario_dir)
+
+
+def test_a_vtype_length_that_is_not_a_length_is_refused(scenario_dir):
+    routes = scenario_dir / "routes.rou.xml"
+    edit(routes, '<vType id="platoon_truck" vClass="truck" length="12.0"',
+         '<vType id="platoon_truck" vClass="truck" length="long"')  # fmt: skip
+    err = load_error(scenario_dir)
+    assert err.path == routes and err.key == "vType[platoon_truck].length"
+    assert "expected a length > 0 [m], got 'long'" in str(err)
+
+
+def test_a_vtype_distribution_counts_its_longest_type(scenario_dir):
+    routes = scenario_dir / "routes.rou.xml"
+    edit(routes, '    <route id="main"',
+         '    <vTypeDistribution id="mixed">\n'
+         '        <vType id="short" vClass="truck" length="10.0" probability="0.5"/>\n'
+         '        <vType id="long" vClass="truck" length="16.5" probability="0.5"/>\n'
+         '    </vTypeDistribution>\n    <route id="main"')  # fmt: skip
+    text = routes.read_text()
+    routes.write_text(text.replace('id="V3" type="platoon_truck"', 'id="V3" type="mixed"'))
+    edit(scenario_dir / "platoon.toml", "d0 = 20.0", "d0 = 16.0")
+    msg = str(load_error(scenario_dir))
+    assert "V1 and V3 (12.0 m, vType 'platoon_truck'; 16.5 m, vType 'long')" in msg, msg
+    assert msg.endswith("expected d0 >= 16.25 m"), msg
