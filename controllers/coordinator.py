@@ -94,6 +94,19 @@ class StepOutput:
     errors: dict[str, FloatArray]  # error state x_i(k) each truck's outer loop saw
     # trucks handed back to the simulator's driver at this step (a fault they could not contain)
     released: tuple[str, ...] = ()
+    # trucks whose spacing reference changes at this step (a gap opened or closed, a formation
+    # ramp, a lane change, a fault, collision avoidance): the sources of a disturbance
+    manoeuvring: frozenset[str] = frozenset()
+
+
+@dataclass(slots=True)
+class _Formation:
+    """A member forming its gap after its take-over (``PlatoonController._formation_offset``)."""
+
+    predecessor: str
+    offset: float  # its spacing error at take-over [m]
+    duration: float  # of its ramp [s]
+    start: float | None = None  # when its ramp began [s]; None while the member behind forms
 
 
 @dataclass(frozen=True, slots=True)
@@ -155,6 +168,8 @@ class PlatoonController:
             FaultMonitor(veh, params.supervisor, inner.tau2) if params.supervisor else None
         )
         self._failed: dict[str, bool] = {}  # the last solve of each truck fell back
+        self._formed: set[str] = set()  # trucks driven at least once (a formation considered)
+        self._forming: dict[str, _Formation] = {}  # members still forming after their take-over
 
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
@@ -185,6 +200,7 @@ class PlatoonController:
         self.trucks.pop(vid, None)
         self.faults.pop(vid, None)
         self._failed.pop(vid, None)
+        self._forming.pop(vid, None)
         if self._monitor is not None:
             self._monitor.forget(vid)
         st = self.state
@@ -372,15 +388,27 @@ class PlatoonController:
             else {}
         )
         steady = decision.phase is fsm.Phase.VEHICLE_FOLLOWING
-        for vid, a in decision.assignments.items():
-            if vid not in self.trucks or a.predecessor not in all_states:
-                continue
-            me = all_states[vid]
+        drivable = {
+            vid: a
+            for vid, a in decision.assignments.items()
+            if vid in self.trucks and a.predecessor in all_states
+        }
+        for vid, a in drivable.items():  # (14) against the spacing policy
             seen = before.get(vid)
             if seen is not None and seen[0] == a:
-                x = seen[1]
+                errors[vid] = seen[1]
             else:
-                x = self.error_state(vid, a, all_states, lane_offsets)
+                errors[vid] = self.error_state(vid, a, all_states, lane_offsets)
+        self._start_formations(drivable, errors)
+        active = self.state.active.vehicle if self.state.active is not None else None
+        manoeuvring: set[str] = set()
+        for vid, a in drivable.items():
+            me = all_states[vid]
+            x = errors[vid]
+            offset, forming = self._formation_offset(vid, a, t)
+            if offset:  # the outer loop sees the error against the formation's ramp
+                x = x.copy()
+                x[0] -= offset
             x_min, x_max = p.outer.state_bounds(min(a.centreline_set, p.outer.n_centrelines - 1))
             if road_bounds is not None:  # (23): the road's edges, for this centreline
                 lo, hi = road_bounds[a.lane]
@@ -395,7 +423,7 @@ class PlatoonController:
             if allowance > 0:
                 x_max = x_max.copy()
                 x_max[0] += allowance
-            errors[vid] = x
+            gap_manoeuvre = a.positions_apart > 1 or allowance > 0 or forming
             # neighbours only while the platoon is steady: during a manoeuvre the members'
             # error states refer to different predecessors and centrelines
             nbrs: tuple[FloatArray, ...] = ()
@@ -416,7 +444,7 @@ class PlatoonController:
                     x_max=(float(x_max[0]), float(x_max[1]), float(x_max[2])),
                     neighbours=nbrs,
                     emergency_deceleration=emergency,
-                    gap_manoeuvre=a.positions_apart > 1 or allowance > 0,
+                    gap_manoeuvre=gap_manoeuvre,
                     v_y_steady=self._steady_sideslip(me),
                     minimal_risk=self._minimal_risk(vid),
                     actuators=me.actuators,
@@ -424,6 +452,8 @@ class PlatoonController:
             )
             for name in cmd.limits:
                 self._limit(vid, name, t, me.v_x, decision.phase.value, extra_events)
+            if gap_manoeuvre or vid == active or vid in self.faults or emergency is not None:
+                manoeuvring.add(vid)
             self._failed[vid] = cmd.inner.status is InnerStatus.FALLBACK or (
                 cmd.outer is not None and cmd.outer.status is OuterStatus.FALLBACK
             )
@@ -438,7 +468,56 @@ class PlatoonController:
         if extra_events:
             decision = replace(decision, events=(*decision.events, *extra_events))
         return StepOutput(decision=decision, commands=commands, errors=errors,
-                          released=tuple(released))  # fmt: skip
+                          released=tuple(released), manoeuvring=frozenset(manoeuvring))  # fmt: skip
+
+    # -- the formation after a take-over ---------------------------------------------------------
+    def _start_formations(
+        self, drivable: Mapping[str, fsm.Assignment], errors: Mapping[str, FloatArray]
+    ) -> None:
+        """A formation for each member first driven with a spacing error beyond e_x^s.
+
+        Trucks taken over at other than their desired spacing form the platoon one gap at a time,
+        from the back: each ramps its spacing error to zero along a smooth profile at a relative
+        speed of at most :data:`FORMATION_SPEED` (:meth:`_formation_offset`) once the member
+        behind it has formed. Opened (or closed) at once, the gaps would add up down the platoon:
+        the last truck would brake (or accelerate) for all of them. One at a time, the trucks
+        behind a forming one follow its speed change, which string stability then bounds.
+        """
+        for vid, a in drivable.items():
+            if vid in self._formed:
+                continue
+            self._formed.add(vid)
+            e = float(errors[vid][0])
+            if a.member and a.positions_apart == 1 and abs(e) > self._outer.e_x_s:
+                self._forming[vid] = _Formation(
+                    a.predecessor, e, math.pi * abs(e) / (2.0 * FORMATION_SPEED)
+                )
+
+    def _formation_offset(self, vid: str, a: fsm.Assignment, t: float) -> tuple[float, bool]:
+        """``(offset [m], ramping)`` of truck ``vid``'s spacing error in its formation.
+
+        The offset is the error at take-over while the member behind it forms, then
+        ``e_0 (1 + cos(pi tau / T)) / 2`` over ``T = pi |e_0| / (2 v_f)`` (peak rate ``v_f``,
+        :data:`FORMATION_SPEED`), then 0. A new predecessor ends the formation.
+        """
+        f = self._forming.get(vid)
+        if f is None:
+            return 0.0, False
+        if a.predecessor != f.predecessor:
+            del self._forming[vid]
+            return 0.0, False
+        if f.start is None:
+            members = self.state.members
+            i = members.index(vid) if vid in members else -1
+            behind = members[i + 1] if 0 <= i < len(members) - 1 else None
+            if behind is not None and behind in self._forming:
+                return f.offset, False
+            f.start = t
+        tau = t - f.start
+        if tau >= f.duration:
+            del self._forming[vid]
+            return 0.0, False
+        return f.offset * 0.5 * (1.0 + math.cos(math.pi * tau / f.duration)), True
 
     # -- the supervisor ------------------------------------------------------------------------
     def _supervise(
@@ -634,6 +713,8 @@ class PlatoonController:
 STANDSTILL_GAP = 2.0
 #: Lateral offset below which two vehicles' bodies overlap [m] (a truck's width).
 _OVERLAP = 2.5
+#: Largest relative speed at which a member forms its gap after its take-over [m/s].
+FORMATION_SPEED = 2.0
 #: How far ahead the lateral motion of a faulted truck outside the platoon is previewed [s].
 FAULT_PREVIEW_S = 2.0
 #: Width of its body a vehicle must have inside the platoon's lane to be an intruder [m].

@@ -426,6 +426,17 @@ def _switch_times(events: pd.DataFrame | None) -> list[float]:
     return sorted({float(t) for t in events.loc[sel, "t"]})
 
 
+def _source_changes(ts: pd.DataFrame) -> list[float]:
+    """Times at which the set of trucks with ``manoeuvring`` rows changes [s]."""
+    if "manoeuvring" not in ts.columns or ts.empty:
+        return []
+    sets = ts[ts["manoeuvring"].astype(bool)].groupby("t")["vehicle"].agg(frozenset)
+    per_t = pd.Series([frozenset()] * ts["t"].nunique(), index=np.sort(ts["t"].unique()))
+    per_t.loc[sets.index] = sets.to_numpy()
+    changed = per_t.ne(per_t.shift()) & (np.arange(len(per_t)) > 0)
+    return [float(t) for t in per_t.index[changed]]
+
+
 def _ratio(num: float | None, den: float | None) -> float | None:
     """``num / den``, ``None`` when either is missing or ``den`` is below the threshold."""
     if num is None or den is None or den < STRING_DENOMINATOR_MIN:
@@ -439,18 +450,22 @@ def string_stability(
     acc: pd.DataFrame | None = None,
     dt: float | None = None,
 ) -> dict[str, Any]:
-    """Peak ratios truck / predecessor of ``|a_x|`` and ``|e_x|`` between phase switches.
+    """Peak ratios truck / predecessor of ``|a_x|`` and ``|e_x|`` between disturbances.
 
-    The run is cut into windows at the phase switches; windows shorter than
-    :data:`STRING_WINDOW_MIN_S` are left out. In a window, a truck whose ``predecessor`` is one
-    and the same controlled truck (one with rows in the window) on all its rows gets the ratios
-    ``max|a_x|(truck) / max|a_x|(predecessor)`` and ``max|e_x|(truck) / max|e_x|(predecessor)``;
-    a ratio whose denominator is below :data:`STRING_DENOMINATOR_MIN` (m/s^2 or m) is ``None``.
+    The run is cut into windows at the phase switches and wherever the set of trucks whose
+    spacing reference changes (column ``manoeuvring``: a gap opened or closed, a formation, a
+    lane change, a fault, collision avoidance; the disturbances' sources) changes; windows
+    shorter than :data:`STRING_WINDOW_MIN_S` are left out. In a window, a truck that is no source
+    there and whose ``predecessor`` is one and the same controlled truck (one with rows in the
+    window) on all its rows gets the ratios ``max|a_x|(truck) / max|a_x|(predecessor)`` and
+    ``max|e_x|(truck) / max|e_x|(predecessor)``: how much of the disturbance it passes on. A
+    ratio whose denominator is below :data:`STRING_DENOMINATOR_MIN` (m/s^2 or m) is ``None``.
 
     Parameters
     ----------
     ts
-        Time series (columns ``t``, ``vehicle``, ``predecessor``, ``e_x`` and the plant's).
+        Time series (columns ``t``, ``vehicle``, ``predecessor``, ``e_x``, the plant's and,
+        if present, ``manoeuvring``).
     events
         The events (columns ``t, vehicle, from_phase, to_phase, reason``), or ``None``.
     acc
@@ -471,7 +486,8 @@ def string_stability(
     step = nominal_step(ts) if dt is None else dt
     acc = accelerations(ts, step) if acc is None else acc
     t_first, t_last = float(ts["t"].min()), float(ts["t"].max())
-    cuts = [t for t in _switch_times(events) if t_first < t < t_last]
+    switches = sorted({*_switch_times(events), *_source_changes(ts)})
+    cuts = [t for t in switches if t_first < t < t_last]
     bounds = [t_first, *cuts, t_last]
     for n in range(len(bounds) - 1):
         lo, hi = bounds[n], bounds[n + 1]
@@ -487,7 +503,7 @@ def string_stability(
         pairs = []
         for vid, g in w.groupby("vehicle", sort=True):
             preds = {str(p) for p in g["predecessor"].unique()}
-            if len(preds) != 1:
+            if len(preds) != 1 or ("manoeuvring" in g and g["manoeuvring"].astype(bool).any()):
                 continue
             pred = preds.pop()
             if pred == str(vid) or pred not in present:

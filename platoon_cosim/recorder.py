@@ -30,6 +30,7 @@ TIMESERIES_COLUMNS = [
     "t", "vehicle", "phase", "predecessor", "lane_target", "x", "y", "psi", "v_x", "v_y",
     "gamma", "F_x", "delta_f", "e_x", "e_y", "e_psi", "v_x_ref", "v_y_ref", "gamma_ref", "gap",
     "outer_solve_s", "inner_solve_s", "fallback", "F_x_applied", "delta_f_applied", "kappa",
+    "manoeuvring",
 ]  # fmt: skip
 #: Columns of ``events.csv``.
 EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason"]
@@ -120,6 +121,7 @@ class Recorder:
                 cmd.F_x, cmd.delta_f, e[0], e[1], e[2], z[0], z[1], z[2], gap,
                 outer.solve_time_s if outer is not None else math.nan,
                 cmd.inner.solve_time_s, fallback, p[6], p[7], me.curvature,  # p[6:8]: the actuators
+                vid in out.manoeuvring,
             ))  # fmt: skip
 
     def finish(self, wall_s: float) -> None:

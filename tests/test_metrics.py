@@ -266,6 +266,25 @@ def test_string_stability_needs_one_controlled_predecessor_throughout():
     assert metrics.string_stability(ts, None)["windows"][0]["t_end"] == pytest.approx(22.0)
 
 
+def test_string_stability_measures_what_the_sources_pass_on():
+    """V2 opens a gap in 0-10 s (a source: not measured there); V3 behind it is. Once V2 stops
+    manoeuvring at 10 s a new window starts, in which V2 is measured again."""
+    ts = chain()
+    ts["manoeuvring"] = (ts["vehicle"] == "V2") & (ts["t"] < 10.0)
+    ss = metrics.string_stability(ts, None)
+    assert [(w["t_start"], w["t_end"]) for w in ss["windows"]] == [(0.0, 10.0), (10.0, 22.0)]
+    first, second = ({p["vehicle"]: p for p in w["pairs"]} for w in ss["windows"])
+    assert set(first) == {"V3"} and first["V3"]["accel_ratio"] == pytest.approx(0.5)
+    assert set(second) == {"V2", "V3"}
+    # each start and end of a source's manoeuvre cuts; windows under 5 s are left out
+    ts["manoeuvring"] = (ts["vehicle"] == "V3") & (
+        ts["t"].between(2.0, 2.5) | ts["t"].between(12.0, 12.5)
+    )
+    windows = metrics.string_stability(ts, None)["windows"]
+    assert [(w["t_start"], w["t_end"]) for w in windows] == [(2.55, 12.0), (12.55, 22.0)]
+    assert all("V3" in {p["vehicle"] for p in w["pairs"]} for w in windows)
+
+
 # -- breaks, events, JSON --------------------------------------------------------------------------
 def test_a_break_in_t_is_not_differenced_across():
     """5 s, a 5 s hole in which SUMO drove the truck from 20 to 25 m/s, 5 s more."""
@@ -332,7 +351,7 @@ def test_envelope_is_json_without_nan():
 
 
 def test_recorder_columns_are_appended():
-    assert TIMESERIES_COLUMNS[-3:] == ["F_x_applied", "delta_f_applied", "kappa"]
+    assert TIMESERIES_COLUMNS[-4:] == ["F_x_applied", "delta_f_applied", "kappa", "manoeuvring"]
     assert TIMESERIES_COLUMNS.index("fallback") == 22  # the existing columns keep their place
 
 

@@ -97,7 +97,7 @@ OTHERS: dict[str, dict[str, Any]] = {
     ),
     "six-members": dict(
         road="straight", speed=25.0, manoeuvre=None, policy="constant-time-headway",
-        n_members=6, depart_spacing=20.0, end=60.0,
+        n_members=6, depart_spacing=20.0, end=100.0,
     ),
     "curve-bias": dict(
         road="curve600", speed=30.0, manoeuvre=None, policy="constant-time-headway",
@@ -298,13 +298,9 @@ def test_six_members_stay_in_their_lane(runs):
     assert_stays_in_lane(runs.get("six-members"))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="string stability not within 1.1 yet (README, 'Not done yet'); measured on this run "
-    "(one window, 0-60 s): accel ratios V2/V1 1.33, V3/V2 1.02, V4/V3 1.00, V5/V4 1.00, V6/V5 "
-    "1.00; spacing-error ratios V2/V1 1.62, V3/V2 2.04, V4/V3 1.62, V5/V4 0.23, V6/V5 0.83",
-)
 def test_six_members_string_stability(runs):
+    """Formed one gap at a time from the back (``PlatoonController._start_formations``): each
+    truck passes on at most 1.1 of its predecessor's peak |a_x| and |e_x| in every window."""
     strings = runs.get("six-members").summary["envelope"]["string_stability"]
     pairs = [
         (w["t_start"], w["t_end"], p["vehicle"], p["predecessor"], p["accel_ratio"],
