@@ -94,8 +94,9 @@ class StepOutput:
     errors: dict[str, FloatArray]  # error state x_i(k) each truck's outer loop saw
     # trucks handed back to the simulator's driver at this step (a fault they could not contain)
     released: tuple[str, ...] = ()
-    # trucks whose spacing reference changes at this step (a gap opened or closed, a formation
-    # ramp, a lane change, a fault, collision avoidance): the sources of a disturbance
+    # trucks that are not plain followers in the string at this step: outside it (candidates,
+    # trucks that cut out, faults) or the sources of a disturbance (a gap opened or closed, a
+    # formation, a new assignment not yet settled, a lane change, collision avoidance)
     manoeuvring: frozenset[str] = frozenset()
 
 
@@ -170,6 +171,8 @@ class PlatoonController:
         self._failed: dict[str, bool] = {}  # the last solve of each truck fell back
         self._formed: set[str] = set()  # trucks driven at least once (a formation considered)
         self._forming: dict[str, _Formation] = {}  # members still forming after their take-over
+        # trucks whose assignment changed -> since when within e_x^s [s] (None: not yet)
+        self._settling: dict[str, float | None] = {}
 
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
@@ -201,6 +204,7 @@ class PlatoonController:
         self.faults.pop(vid, None)
         self._failed.pop(vid, None)
         self._forming.pop(vid, None)
+        self._settling.pop(vid, None)
         if self._monitor is not None:
             self._monitor.forget(vid)
         st = self.state
@@ -452,7 +456,8 @@ class PlatoonController:
             )
             for name in cmd.limits:
                 self._limit(vid, name, t, me.v_x, decision.phase.value, extra_events)
-            if gap_manoeuvre or vid == active or vid in self.faults or emergency is not None:
+            source = self._source(vid, a, float(errors[vid][0]), gap_manoeuvre, t)
+            if source or vid == active or emergency is not None:
                 manoeuvring.add(vid)
             self._failed[vid] = cmd.inner.status is InnerStatus.FALLBACK or (
                 cmd.outer is not None and cmd.outer.status is OuterStatus.FALLBACK
@@ -469,6 +474,37 @@ class PlatoonController:
             decision = replace(decision, events=(*decision.events, *extra_events))
         return StepOutput(decision=decision, commands=commands, errors=errors,
                           released=tuple(released), manoeuvring=frozenset(manoeuvring))  # fmt: skip
+
+    def _source(
+        self, vid: str, a: fsm.Assignment, e_x: float, gap_manoeuvre: bool, t: float
+    ) -> bool:
+        """Whether truck ``vid`` is outside the string or the source of a disturbance.
+
+        Outside: not a member (a cut-in candidate, a truck that has cut out), or faulted. A
+        source: a gap being opened or closed, a formation, or an assignment that changed (a new
+        predecessor or spacing), until its spacing error has stayed within e_x^s (20) for
+        :data:`SETTLE_DWELL_S` (the tail of its own transient is no disturbance passed on).
+        """
+        last = self._last.get(vid)
+        if last is not None and (last.predecessor, last.positions_apart) != (
+            a.predecessor, a.positions_apart
+        ):  # fmt: skip
+            self._settling[vid] = None
+        elif vid in self._settling:
+            since = self._settling[vid]
+            if abs(e_x) > self._outer.e_x_s:
+                self._settling[vid] = None
+            elif since is None:
+                self._settling[vid] = t
+            elif t - since >= SETTLE_DWELL_S:
+                del self._settling[vid]
+        return (
+            not a.member
+            or vid in self.faults
+            or gap_manoeuvre
+            or vid in self._forming
+            or vid in self._settling
+        )
 
     # -- the formation after a take-over ---------------------------------------------------------
     def _start_formations(
@@ -713,6 +749,9 @@ class PlatoonController:
 STANDSTILL_GAP = 2.0
 #: Lateral offset below which two vehicles' bodies overlap [m] (a truck's width).
 _OVERLAP = 2.5
+#: How long a truck whose assignment changed keeps its spacing error within e_x^s before it
+#: counts as a plain follower again (``StepOutput.manoeuvring``) [s].
+SETTLE_DWELL_S = 5.0
 #: Largest relative speed at which a member forms its gap after its take-over [m/s].
 FORMATION_SPEED = 2.0
 #: How far ahead the lateral motion of a faulted truck outside the platoon is previewed [s].

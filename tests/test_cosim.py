@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from controllers.kinematics import SpacingPolicy
 from platoon_cosim.scenario import load_scenario
 from platoon_cosim.sumo_adapter import cog_to_sumo
 
@@ -251,6 +252,21 @@ def test_envelope_holds(run):
         assert lc["lateral_jerk_05s_max_mps3"] <= 5.0, lc
     assert env["events"]["emergency_braking"] == 0, name  # normal driving needs none
     assert env["peak_slip_fraction"]["front"] < 1.0 and env["peak_slip_fraction"]["rear"] < 1.0
+
+
+def test_string_stable_under_constant_time_headway(run):
+    """No amplification down the platoon under constant time headway (the leader's speed
+    changes, the gaps opened and closed): each truck passes on at most 1.1 of its predecessor's
+    peak |a_x| and |e_x| (metrics.string_stability). Constant spacing with predecessor-only
+    information cannot be string stable (a known result): there the ratios are only reported."""
+    name, scenario, _, summary = run
+    strings = summary["envelope"]["string_stability"]
+    if scenario.spacing.policy is not SpacingPolicy.CONSTANT_TIME_HEADWAY:
+        assert "max_accel_ratio" in strings
+        return
+    assert strings["max_accel_ratio"] is not None, name
+    assert strings["max_accel_ratio"] <= 1.1, (name, strings)
+    assert strings["max_spacing_error_ratio"] <= 1.1, (name, strings)
 
 
 def test_acceleration_weight_removes_the_speed_undershoot(tmp_path):
