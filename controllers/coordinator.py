@@ -207,15 +207,10 @@ class PlatoonController:
         self._settling.pop(vid, None)
         if self._monitor is not None:
             self._monitor.forget(vid)
+        self._move_slots(vid)
         st = self.state
         members = tuple(m for m in st.members if m != vid)
-        # a candidate whose slot was behind it now cuts in behind the vehicle ahead of it
-        ahead = (self.leader, *st.members)[st.members.index(vid)] if vid in st.members else None
-        outsiders = tuple(
-            (o[0], ahead, o[2]) if o[1] == vid and ahead is not None else o
-            for o in st.outsiders
-            if o[0] != vid
-        )
+        outsiders = tuple(o for o in st.outsiders if o[0] != vid)
         queue = tuple(r for r in st.queue if vid not in (r.vehicle, r.behind))
         self.state = replace(st, members=members, outsiders=outsiders, queue=queue)
         if st.active is not None and vid in (st.active.vehicle, st.active.behind):
@@ -223,6 +218,15 @@ class PlatoonController:
             self.state = replace(self.state, phase=fsm.Phase.VEHICLE_FOLLOWING, active=None,
                                  left=False, started=None, lc_started=None, origin=None,
                                  slot=None)  # fmt: skip
+
+    def _move_slots(self, vid: str) -> None:
+        """A candidate whose slot is behind member ``vid`` takes the vehicle ahead of ``vid``."""
+        st = self.state
+        if vid not in st.members:
+            return
+        ahead = (self.leader, *st.members)[st.members.index(vid)]
+        outsiders = tuple((o[0], ahead, o[2]) if o[1] == vid else o for o in st.outsiders)
+        self.state = replace(st, outsiders=outsiders)
 
     def next_lane_change(
         self, platoon_lane: int, due: Sequence[fsm.Request] = ()
@@ -583,11 +587,9 @@ class PlatoonController:
             heading = float(e[2]) if e is not None else _wrap(self._steady_heading(me) - me.psi)
             bounds = road_bounds[a.lane] if road_bounds is not None and a is not None else None
             state = None
-            if a is not None:
-                lo, hi = self.params.outer.state_bounds(
-                    min(a.centreline_set, self.params.outer.n_centrelines - 1)
-                )
-                state = (float(lo[1]), float(hi[1]))  # fmt: skip
+            if a is not None and a.centreline_set == 0:  # keeping its lane: a lane changer's
+                lo, hi = self.params.outer.state_bounds(0)  # e_y starts a lane width away
+                state = (float(lo[1]), float(hi[1]))
             reading = TruckReading(
                 v_x=me.v_x, v_y=me.v_y, gamma=me.gamma, heading_error=heading,
                 e_y=float(e[1]) if e is not None else 0.0, e_y_bounds=bounds, e_y_state=state,
@@ -599,6 +601,7 @@ class PlatoonController:
                 if why:
                     lane = nearest_lane(me.d, lane_offsets)
                     self.faults[vid] = Fault(t, why, lane)
+                    self._move_slots(vid)  # a candidate does not stop beside it
                     events.append(fsm.Event(t, vid, phase, phase, (
                         f"fault: {vid} {why}; minimal-risk manoeuvre: braking to standstill in "
                         f"lane {lane} at {p.mrm_deceleration:g} m/s^2")))  # fmt: skip

@@ -8,9 +8,9 @@ first check that fails is the truck's fault, reported once with its figures:
   ``check_speed``): the truck no longer points along its road;
 * a slip angle beyond ``slip_max`` times the tyre's peak (5), on either axle (above
   ``check_speed``): the tyre has passed its peak, the truck is about to spin or slide;
-* a lateral error beyond the state bounds (24) of its desired centreline (Table III: 2 m for a
-  truck keeping its lane, past the lane's marking: it has left its lane), or the body beyond
-  the road's edge by more than ``road_margin`` (the bounds (23) of its lane);
+* a lateral error beyond the state bounds (24) of a truck keeping its lane (Table III: 2 m,
+  past the lane's marking: it has left its lane), or the body beyond the road's edge by more
+  than ``road_margin`` (the bounds (23) of its lane);
 * an actuator that does not do what it is told: the drive/brake force and the steering angle the
   truck's ECUs report are compared with what a healthy actuator would deliver for the commands
   (a twin of the actuator law :func:`controllers.plant.actuator_rates`, run from the commands
@@ -89,7 +89,7 @@ class TruckReading:
     e_y: float  # lateral error to its desired centreline [m]
     e_y_bounds: tuple[float, float] | None  # (e_y_min, e_y_max) keeping it on the road (23) [m]
     actuators: tuple[float, float] | None  # reported [F_x [N], delta_f [rad]], None: unknown
-    e_y_state: tuple[float, float] | None = None  # the state bounds (24) of its centreline [m]
+    e_y_state: tuple[float, float] | None = None  # the state bounds (24) keeping its lane [m]
     solver_failed: bool = False  # the last inner or outer solve fell back
 
 

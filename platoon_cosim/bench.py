@@ -1566,7 +1566,8 @@ def bench_summary(quick: bool = True) -> dict[str, Any]:
     """Both benchmarks, reduced to the figures a user needs to judge the machine.
 
     The outer loop is benchmarked with the default backend against ``qpsolvers:quadprog`` only,
-    the inner loop with the three solver variants of :func:`nmpc_benchmark`.
+    the inner loop with the scenarios' default truck (:func:`truck_benchmark`: the path the
+    co-simulation runs, whose p99 the real-time verdict uses).
 
     Parameters
     ----------
@@ -1585,7 +1586,8 @@ def bench_summary(quick: bool = True) -> dict[str, Any]:
         ``nmpc_p99_share``.
     """
     d = dmpc_benchmark(quick, backends=(DEFAULT_BACKEND,))
-    n = nmpc_benchmark(quick)
+    truck = truck_benchmark(quick)
+    n = truck["solvers"]
 
     def entry(res: dict[str, Any], name: str, base: str) -> dict[str, Any]:
         r, b = res[name], res[base]
@@ -1605,8 +1607,9 @@ def bench_summary(quick: bool = True) -> dict[str, Any]:
     tau1, tau2 = OuterLoopParams().tau1, InnerLoopParams().tau2
     dmpc_doc = entry(d, DEFAULT_BACKEND, DMPC_BASELINE)
     dmpc_doc["max_diff"] = float(d[DEFAULT_BACKEND]["max_diff"])
-    nmpc_doc = entry(n, NMPC_FAST, NMPC_BASELINE)
-    nmpc_doc["cost_gap"] = float(n[NMPC_FAST]["cost_gap"])
+    nmpc_doc = entry(n, truck["fast"], truck["baseline"])
+    nmpc_doc["cost_gap"] = float(n[truck["fast"]]["cost_gap"])
+    nmpc_doc["truck"] = "default"  # VehicleParams.default_truck(), inside its envelope
     return {
         "dmpc": dmpc_doc,
         "nmpc": nmpc_doc,
@@ -1653,7 +1656,7 @@ def format_summary(doc: dict[str, Any]) -> str:
             f"platoon-cosim bench: time per solve in closed loop ({kind})",
             line("  outer loop (DMPC, Problem 4)", d, f"max|du0| {d['max_diff']:.1e}"),
             line(
-                "  inner loop (NMPC, Problem 3)",
+                f"  inner loop (NMPC, Problem 3, {n.get('truck', 'paper')} truck)",
                 n,
                 f"closed-loop cost {100 * n['cost_gap']:+.2g} % vs {n['baseline']['solver']}",
             ),

@@ -55,7 +55,8 @@ def test_json_keys_and_types(doc: dict[str, Any]) -> None:
     assert {"dmpc", "nmpc", "realtime"} <= set(doc)
     assert doc["quick"] is True
     assert set(doc["dmpc"]) == LOOP_KEYS | {"max_diff"}
-    assert set(doc["nmpc"]) == LOOP_KEYS | {"cost_gap"}
+    assert set(doc["nmpc"]) == LOOP_KEYS | {"cost_gap", "truck"}
+    assert doc["nmpc"]["truck"] == "default"  # what the scenarios run
     assert set(doc["realtime"]) == REALTIME_KEYS
     for loop in ("dmpc", "nmpc"):
         d = doc[loop]

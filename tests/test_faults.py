@@ -106,6 +106,9 @@ def test_lost_drive_is_found_and_the_truck_stops_in_its_lane(runs):
     assert min_gap_behind(run, "V1") >= STANDSTILL_GAP
     v3 = run.ts[run.ts["vehicle"] == "V3"].set_index("t")
     assert v3.loc[t_stop + 3.0 :, "v_x"].max() < 0.1
+    # the cut-in candidate beside it does not stop with it: its slot moves ahead of V1
+    v2 = run.ts[run.ts["vehicle"] == "V2"].set_index("t")
+    assert v2.loc[t_stop:, "v_x"].min() > 15.0
     refused = run.reasons("request cut-in rejected: fault of V1")
     assert len(refused) == 1 and float(refused["t"].iloc[0]) == pytest.approx(40.0)
     assert run.summary["envelope"]["overall"]["a_x_2s_min_mps2"] >= -3.5

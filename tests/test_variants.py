@@ -202,18 +202,14 @@ def test_sweep_manoeuvre_ends(runs, variant):
     assert reason, outcome
 
 
-#: The lateral limit cycle at high speed (about 0.1 m, u2 at its bound; being fixed): the
-#: cut-out lane change at 33 m/s on the 600 m curve never comes within 0.2 m of its centreline.
+#: The lateral limit cycle at high speed (about 0.1 m, u2 at its bound; being fixed).
 LATERAL_LIMIT_CYCLE = pytest.mark.xfail(
     strict=True, reason="lateral limit cycle of about 0.1 m at 28-35 m/s (open, #9)"
 )
-HIGH_SPEED_CURVE_CUT_OUTS = ("33mps-curve600-cut-out-cs", "33mps-curve600-cut-out-cth")
 
 
 @sweep
-def test_sweep_envelope(runs, variant, request):
-    if variant in HIGH_SPEED_CURVE_CUT_OUTS:
-        request.applymarker(LATERAL_LIMIT_CYCLE)
+def test_sweep_envelope(runs, variant):
     problems = envelope_problems(runs.get(variant).summary)
     assert not problems, problems
 
@@ -258,7 +254,7 @@ def test_stop_and_go(runs):
         ["min", "max"]
     )
     outcome, reason = manoeuvre_outcome(run.events, STOP_AND_GO_TRIGGER)
-    assert outcome in ("completed", "timeout"), f"{outcome}: {reason}"
+    assert outcome == "completed", f"{outcome}: {reason}"
 
 
 # -- 3. a leader faster than the trucks ------------------------------------------------------------
