@@ -28,7 +28,8 @@ Outer loop (:func:`dmpc_benchmark`)
 Inner loop (:func:`nmpc_benchmark`)
 -----------------------------------
 One truck (:class:`controllers.vehicle.VehicleParams`, the paper's defaults) on the plant
-(:func:`controllers.vehicle.plant_step`, 4 RK4 sub-steps per ``tau2 = 0.05 s``) tracks a
+(:class:`controllers.plant.TruckPlant`, with this preset (2)-(5) alone, 4 RK4 sub-steps per
+``tau2 = 0.05 s``) tracks a
 reference ``r(t) = [v_x^r, v_y^r, gamma^r]`` (:class:`InnerReference`) made of smooth speed
 steps and lane changes: ``v_x^r`` moves between speeds along a quintic smoothstep, ``gamma^r`` of
 a lane change is a positive then a negative ``sin^2`` bump (the heading turns and comes back; the
@@ -60,7 +61,7 @@ The same method on the co-simulation's path: ``ControllerConfig.truck()`` (the 1
 envelope, on :class:`controllers.plant.TruckPlant` (actuator lags and rate limits, resistances,
 friction ellipse). Each step is the inner half of ``TruckController.step``: the resistance
 feed-forward, ``inner_limits`` with the previous command (the jerk and steering-rate limits),
-``Nmpc.solve(xhat, zeta, limits)``, the command ``F_net + R(v_x)`` (:func:`closed_loop_truck`).
+``Nmpc.solve(xhat, zeta, limits)``, the command ``F_net + R(v_x)`` (:func:`closed_loop_nmpc`).
 The reference (:func:`truck_reference`) asks for more acceleration than the engine gives and
 for a braking above the envelope's deceleration and jerk, so that its bounds bind in part of
 the steps. The problems of the Gauss-Newton loop (what the co-simulation runs) are replayed
@@ -84,11 +85,11 @@ from numpy.typing import NDArray
 from controllers.dmpc import Dmpc, OuterStatus, closed_loop_lpv
 from controllers.envelope import EnvelopeParams, InnerLimits, inner_limits
 from controllers.kinematics import OuterLoopParams
-from controllers.nmpc import InnerLoopParams, InnerStatus, Nmpc
+from controllers.nmpc import InnerLoopParams, InnerResult, InnerStatus, Nmpc
 from controllers.plant import TruckPlant
 from controllers.qp import DEFAULT_BACKEND, INF, backend_names
 from controllers.terminal import TerminalIngredients, gamma_h, terminal_ingredients
-from controllers.vehicle import VehicleParams, plant_step
+from controllers.vehicle import VehicleParams
 from platoon_cosim.config import ControllerConfig
 
 FloatArray = NDArray[np.float64]
@@ -734,10 +735,15 @@ def nmpc_reference(quick: bool = False) -> InnerReference:
 
 @dataclass(frozen=True)
 class InnerProblems:
-    """The problems ``(xhat0, zeta)`` visited by an inner closed-loop run, in order."""
+    """The problems visited by an inner closed-loop run, in order.
+
+    Inside an envelope, the limits of step ``k`` are
+    ``inner_limits(vehicle, envelope, xhat0[k, 0], u_prev=u_prev[k])``.
+    """
 
     xhat0: FloatArray  # (n, 3) measured [v_x, v_y, gamma]
     zeta: FloatArray  # (n, h + 1, 3) reference over the horizon
+    u_prev: FloatArray  # (n, 2) previous net command [F [N], delta_f [rad]]; NaN row: none
 
     def __len__(self) -> int:
         return int(self.xhat0.shape[0])
@@ -775,104 +781,6 @@ class InnerReplay:
 def _inner_params(variant: str) -> InnerLoopParams:
     solver, iterations = NMPC_VARIANTS[variant]
     return InnerLoopParams(solver=solver, max_iterations=iterations)
-
-
-def closed_loop_nmpc(
-    nmpc: Nmpc,
-    reference: InnerReference,
-    vehicle: VehicleParams,
-    plant_substeps: int = PLANT_SUBSTEPS,
-) -> InnerRun:
-    """Run ``nmpc`` in closed loop on the plant along ``reference``.
-
-    The truck starts on the reference, driving straight at ``reference.v0`` (``y = psi = 0``);
-    at step ``k`` the NMPC gets ``zeta(t) = r((k + t) tau2)``, ``t = 0..h``, and its ``u0`` is
-    held over ``tau2`` by :func:`controllers.vehicle.plant_step`.
-
-    Parameters
-    ----------
-    nmpc
-        The inner-loop controller (its warm start is reset first).
-    reference
-        The reference and the number of steps.
-    vehicle
-        The plant (the same parameters as the NMPC's model).
-    plant_substeps
-        RK4 sub-steps of the plant per ``tau2``.
-
-    Returns
-    -------
-    InnerRun
-    """
-    tau2, h, n = nmpc.params.tau2, nmpc.params.h, reference.steps
-    nmpc.reset()
-    t_all = np.asarray(tau2 * np.arange(n + h + 1), dtype=np.float64)
-    r_all = reference(t_all, vehicle)
-    state = np.empty((n + 1, 6))
-    state[0] = [0.0, 0.0, 0.0, reference.v0, 0.0, 0.0]
-    inputs = np.empty((n, 2))
-    xhat0, zeta = np.empty((n, 3)), np.empty((n, h + 1, 3))
-    cost, iterations = np.empty(n), np.empty(n)
-    status: list[str] = []
-    for k in range(n):
-        xhat0[k], zeta[k] = state[k, 3:], r_all[k : k + h + 1]
-        res = nmpc.solve(xhat0[k], zeta[k])
-        inputs[k] = res.u0
-        cost[k], iterations[k] = res.cost, res.iterations
-        status.append(res.status.value)
-        state[k + 1] = plant_step(state[k], inputs[k], tau2, vehicle, plant_substeps)
-    return InnerRun(
-        t=t_all[: n + 1],
-        state=state,
-        inputs=inputs,
-        reference=r_all[: n + 1],
-        problems=InnerProblems(xhat0, zeta),
-        predicted_cost=cost,
-        status=tuple(status),
-        iterations=iterations,
-    )
-
-
-def replay_nmpc(
-    problems: InnerProblems,
-    vehicle: VehicleParams,
-    params: InnerLoopParams,
-    terminal: FloatArray,
-    count: int | None = None,
-) -> InnerReplay:
-    """Solve the problems in order with a fresh ``Nmpc`` (warm-started along the sequence).
-
-    The fresh solver first solves the first problem untimed and is then ``reset()``, so that
-    one-time costs (IPOPT's ``nlpsol`` is built on the first solve) stay out of the times.
-
-    Parameters
-    ----------
-    problems
-        Recorded problems.
-    vehicle, params, terminal
-        The truck, the inner-loop parameters (solver, iterations) and Gamma_h.
-    count
-        Solve only the first ``count`` problems (default: all).
-
-    Returns
-    -------
-    InnerReplay
-        ``solve_time_s``, ``u0``, the status and the iterations of every call.
-    """
-    nmpc = Nmpc(vehicle, params, terminal)
-    n = len(problems) if count is None else min(count, len(problems))
-    nmpc.solve(problems.xhat0[0], problems.zeta[0])
-    nmpc.reset()
-    times, u0, iterations = np.empty(n), np.empty((n, 2)), np.empty(n)
-    status: list[str] = []
-    gc.collect()
-    for i in range(n):
-        res = nmpc.solve(problems.xhat0[i], problems.zeta[i])
-        times[i] = res.solve_time_s
-        u0[i] = res.u0
-        iterations[i] = res.iterations
-        status.append(res.status.value)
-    return InnerReplay(times, u0, tuple(status), iterations)
 
 
 # The scenarios' default truck: ControllerConfig.truck() inside the envelope, on TruckPlant.
@@ -936,17 +844,6 @@ def truck_reference(quick: bool = False) -> InnerReference:
 
 
 @dataclass(frozen=True)
-class LimitedProblems(InnerProblems):
-    """The problems of a run inside the envelope: ``(xhat0, zeta)`` and the previous command.
-
-    The envelope's limits of step ``k`` are
-    ``inner_limits(vehicle, envelope, xhat0[k, 0], u_prev=u_prev[k])``.
-    """
-
-    u_prev: FloatArray  # (n, 2) previous net command [F [N], delta_f [rad]]; NaN row: none
-
-
-@dataclass(frozen=True)
 class TruckReplay(InnerReplay):
     """An :class:`InnerReplay` inside the envelope: also the envelope's cost and what binds."""
 
@@ -972,36 +869,40 @@ def _binding_flags(limits: InnerLimits, u0: FloatArray, m: float, tau2: float) -
     ]
 
 
-def closed_loop_truck(
-    nmpc: Nmpc, plant: TruckPlant, reference: InnerReference, envelope: EnvelopeParams
+def closed_loop_nmpc(
+    nmpc: Nmpc,
+    plant: TruckPlant,
+    reference: InnerReference,
+    envelope: EnvelopeParams | None = None,
 ) -> InnerRun:
-    """Run ``nmpc`` inside ``envelope`` in closed loop on ``plant`` along ``reference``.
+    """Run ``nmpc`` in closed loop on ``plant`` along ``reference``, inside ``envelope`` if given.
 
-    Each step is the inner half of ``controllers.hierarchical.TruckController.step`` with an
-    envelope: the resistance feed-forward ``R(v_x)`` (``VehicleParams.resistance``), the limits
-    ``inner_limits(vehicle, envelope, v_x, u_prev=previous net command)``, the solve
-    ``nmpc.solve(xhat, zeta, limits)``, and the command ``[F_net + R(v_x), delta_f]``, held over
-    ``tau2`` by ``plant.step`` (actuator lags and rate limits, resistances, friction ellipse).
-    The truck starts on the reference, driving straight at ``reference.v0`` with its drive
-    balancing the resistances (``TruckPlant.initial_state``), without a previous command (as a
-    fresh ``TruckController``); ``zeta(t) = r((k + t) tau2)`` as in :func:`closed_loop_nmpc`.
+    Each step is the inner half of ``controllers.hierarchical.TruckController.step``: without
+    an envelope (the paper's inner loop) ``nmpc.solve(xhat, zeta)`` and its ``u0`` as the
+    command; with one, the resistance feed-forward ``R(v_x)`` (``VehicleParams.resistance``),
+    the limits ``inner_limits(vehicle, envelope, v_x, u_prev=previous net command)``, the solve
+    ``nmpc.solve(xhat, zeta, limits)`` and the command ``[F_net + R(v_x), delta_f]``. The command
+    is held over ``tau2`` by ``plant.step``. The truck starts on the reference, driving straight
+    at ``reference.v0`` with its drive balancing the resistances (``TruckPlant.initial_state``),
+    without a previous command (as a fresh ``TruckController``); at step ``k`` the NMPC gets
+    ``zeta(t) = r((k + t) tau2)``, ``t = 0..h``.
 
     Parameters
     ----------
     nmpc
         The inner-loop controller (its warm start is reset first); its vehicle is the plant's.
     plant
-        The truck's plant, stepping ``tau2``.
+        The truck's plant, stepping ``tau2`` (with the paper's preset it is (2)-(5) alone).
     reference
         The reference and the number of steps.
     envelope
-        The limits of automatic driving.
+        The limits of automatic driving, or ``None``.
 
     Returns
     -------
     InnerRun
         ``state`` holds the plant's first six components ``[x, y, psi, v_x, v_y, gamma]``,
-        ``inputs`` the commands sent to the plant, ``problems`` is a :class:`LimitedProblems`.
+        ``inputs`` the commands sent to the plant.
 
     Raises
     ------
@@ -1026,10 +927,14 @@ def closed_loop_truck(
     previous: tuple[float, float] | None = None
     for k in range(n):
         xhat0[k], zeta[k] = full[3:6], r_all[k : k + h + 1]
-        v_x = float(xhat0[k, 0])
-        feedforward = vehicle.resistance(v_x)  # [N]
-        limits = inner_limits(vehicle, envelope, v_x, u_prev=previous)
-        res = nmpc.solve(xhat0[k], zeta[k], limits)
+        if envelope is None:
+            feedforward = 0.0
+            res = nmpc.solve(xhat0[k], zeta[k])
+        else:
+            v_x = float(xhat0[k, 0])
+            feedforward = vehicle.resistance(v_x)  # [N]
+            limits = inner_limits(vehicle, envelope, v_x, u_prev=previous)
+            res = nmpc.solve(xhat0[k], zeta[k], limits)
         if previous is not None:
             u_prev[k] = previous
         previous = (float(res.u0[0]), float(res.u0[1]))
@@ -1043,67 +948,79 @@ def closed_loop_truck(
         state=state,
         inputs=inputs,
         reference=r_all[: n + 1],
-        problems=LimitedProblems(xhat0, zeta, u_prev),
+        problems=InnerProblems(xhat0, zeta, u_prev),
         predicted_cost=cost,
         status=tuple(status),
         iterations=iterations,
     )
 
 
-def replay_truck(
-    problems: LimitedProblems,
+def replay_nmpc(
+    problems: InnerProblems,
     vehicle: VehicleParams,
     params: InnerLoopParams,
     terminal: FloatArray,
-    envelope: EnvelopeParams,
+    envelope: EnvelopeParams | None = None,
     count: int | None = None,
 ) -> TruckReplay:
-    """Solve the problems in order with a fresh ``Nmpc``, inside the envelope.
+    """Solve the problems in order with a fresh ``Nmpc`` (warm-started along the sequence).
 
-    As :func:`replay_nmpc`, with each call as in :func:`closed_loop_truck`: the feed-forward and
-    ``inner_limits`` (timed apart, ``envelope_s``), then ``Nmpc.solve(xhat, zeta, limits)``.
+    Each call as in :func:`closed_loop_nmpc`; inside an envelope the feed-forward and
+    ``inner_limits`` are timed apart (``envelope_s``). The fresh solver first solves the first
+    problem untimed and is then ``reset()``, so that one-time costs (IPOPT's ``nlpsol`` is built
+    on the first solve) stay out of the times.
 
     Parameters
     ----------
     problems
         Recorded problems, with the previous commands.
     vehicle, params, terminal
-        The truck, the inner-loop parameters and Gamma_h.
+        The truck, the inner-loop parameters (solver, iterations) and Gamma_h.
     envelope
-        The limits of automatic driving.
+        The limits of automatic driving, or ``None`` (the paper's inner loop).
     count
         Solve only the first ``count`` problems (default: all).
 
     Returns
     -------
     TruckReplay
-        ``solve_time_s``, ``u0``, status and iterations of every call, the time of the envelope's
-        computations and the limits ``u0`` is at.
+        ``solve_time_s``, ``u0``, status and iterations of every call; inside an envelope also
+        the time of its computations and the limits ``u0`` is at (zeros without one).
     """
     nmpc = Nmpc(vehicle, params, terminal)
     n = len(problems) if count is None else min(count, len(problems))
     tau2 = params.tau2
-    first = inner_limits(vehicle, envelope, float(problems.xhat0[0, 0]),
-                         u_prev=_previous_command(problems.u_prev[0]))  # fmt: skip
-    nmpc.solve(problems.xhat0[0], problems.zeta[0], first)
+
+    def limits_of(i: int) -> InnerLimits | None:
+        if envelope is None:
+            return None
+        v_x = float(problems.xhat0[i, 0])
+        vehicle.resistance(v_x)  # the feed-forward TruckController.step computes [N]
+        return inner_limits(vehicle, envelope, v_x, u_prev=_previous_command(problems.u_prev[i]))
+
+    def solve(i: int, limits: InnerLimits | None) -> InnerResult:
+        if limits is None:
+            return nmpc.solve(problems.xhat0[i], problems.zeta[i])
+        return nmpc.solve(problems.xhat0[i], problems.zeta[i], limits)
+
+    solve(0, limits_of(0))
     nmpc.reset()
     times, u0, iterations = np.empty(n), np.empty((n, 2)), np.empty(n)
-    envelope_s = np.empty(n)
+    envelope_s = np.zeros(n)
     binding = np.zeros((n, len(BINDING_NAMES)), dtype=bool)
     status: list[str] = []
     gc.collect()
     for i in range(n):
         t0 = time.perf_counter()
-        v_x = float(problems.xhat0[i, 0])
-        vehicle.resistance(v_x)  # the feed-forward TruckController.step computes [N]
-        limits = inner_limits(vehicle, envelope, v_x, u_prev=_previous_command(problems.u_prev[i]))
-        envelope_s[i] = time.perf_counter() - t0
-        res = nmpc.solve(problems.xhat0[i], problems.zeta[i], limits)
+        limits = limits_of(i)
+        envelope_s[i] = time.perf_counter() - t0 if limits is not None else 0.0
+        res = solve(i, limits)
         times[i] = res.solve_time_s
         u0[i] = res.u0
         iterations[i] = res.iterations
         status.append(res.status.value)
-        binding[i] = _binding_flags(limits, res.u0, vehicle.m, tau2)
+        if limits is not None:
+            binding[i] = _binding_flags(limits, res.u0, vehicle.m, tau2)
     return TruckReplay(times, u0, tuple(status), iterations, envelope_s, binding)
 
 
@@ -1193,7 +1110,7 @@ def truck_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str,
     The method of :func:`nmpc_benchmark` on the co-simulation's path: the 18 t
     ``VehicleParams.default_truck()``, the inner loop of ``ControllerConfig.truck()``
     (Gauss-Newton, up to 3 iterations; ``Gamma_u = (3e5, 1e-2, 1.1e-6)``) inside its envelope
-    (``EnvelopeParams()``), each step as :func:`closed_loop_truck`, on
+    (``EnvelopeParams()``), each step as :func:`closed_loop_nmpc` with the envelope, on
     :class:`controllers.plant.TruckPlant`, along :func:`truck_reference`. Both variants of
     :data:`TRUCK_VARIANTS` run their own closed loop (the closed-loop costs); the problems of
     the Gauss-Newton loop (what the co-simulation runs) are replayed through both, IPOPT
@@ -1233,19 +1150,18 @@ def truck_benchmark(quick: bool = False, *, repeats: int = REPEATS) -> dict[str,
     solvers = {v: Nmpc(vehicle, params[v], terminal) for v in names}  # compiles (or loads) C code
     plant = TruckPlant(vehicle, tau2, PLANT_SUBSTEPS)
     setup_s = time.perf_counter() - t0
-    runs = {v: closed_loop_truck(solvers[v], plant, reference, envelope) for v in names}
+    runs = {v: closed_loop_nmpc(solvers[v], plant, reference, envelope) for v in names}
     problems = runs[NMPC_FAST].problems
-    assert isinstance(problems, LimitedProblems)  # closed_loop_truck records them
 
     for v in names:  # warm-up: not timed
-        replay_truck(problems, vehicle, params[v], terminal, envelope, NMPC_WARMUP_STEPS)
+        replay_nmpc(problems, vehicle, params[v], terminal, envelope, NMPC_WARMUP_STEPS)
     replays: dict[str, list[TruckReplay]] = {v: [] for v in names}
     base = NMPC_BASELINE
     counts = {v: min(repeats, TRUCK_BASELINE_REPEATS) if v == base else repeats for v in names}
     for i in range(repeats):
         for v in names:  # interleaved, so that slow phases of the machine hit all variants
             if i < counts[v]:
-                replays[v].append(replay_truck(problems, vehicle, params[v], terminal, envelope))
+                replays[v].append(replay_nmpc(problems, vehicle, params[v], terminal, envelope))
 
     times = {v: np.min([r.times_s for r in replays[v]], axis=0) for v in names}
     ref = (times[base], replays[base][0], runs[base])
@@ -1344,11 +1260,12 @@ def nmpc_benchmark(
     t0 = time.perf_counter()
     solvers = {v: Nmpc(vehicle, params[v], terminal) for v in names}  # compiles (or loads) C code
     setup_s = time.perf_counter() - t0
-    runs = {v: closed_loop_nmpc(solvers[v], reference, vehicle) for v in names}
+    plant = TruckPlant(vehicle, params[NMPC_FAST].tau2, PLANT_SUBSTEPS)  # (2)-(5) alone
+    runs = {v: closed_loop_nmpc(solvers[v], plant, reference) for v in names}
     problems = runs[NMPC_BASELINE].problems
 
     for v in names:  # warm-up: not timed
-        replay_nmpc(problems, vehicle, params[v], terminal, NMPC_WARMUP_STEPS)
+        replay_nmpc(problems, vehicle, params[v], terminal, count=NMPC_WARMUP_STEPS)
     replays: dict[str, list[InnerReplay]] = {v: [] for v in names}
     for _ in range(repeats):
         for v in names:  # interleaved, so that slow phases of the machine hit all variants

@@ -229,7 +229,7 @@ def test_truck_verdict_wording() -> None:
 
 
 def test_truck_closed_loop_is_the_cosimulation_step() -> None:
-    # closed_loop_truck calls the NMPC as TruckController.step does: limits with the previous
+    # closed_loop_nmpc calls the NMPC as TruckController.step does: limits with the previous
     # net command, the resistance fed forward on top of the net force.
     config = ControllerConfig.truck()
     vehicle, inner, env = config.vehicle, config.inner_loop, config.envelope
@@ -238,9 +238,8 @@ def test_truck_closed_loop_is_the_cosimulation_step() -> None:
     plant = TruckPlant(vehicle, inner.tau2, bench.PLANT_SUBSTEPS)
     ref = bench.truck_reference(quick=True)
     short = bench.InnerReference("short", 30, ref.v0, ref.speed_steps, ref.lane_changes)
-    run = bench.closed_loop_truck(nmpc, plant, short, env)
+    run = bench.closed_loop_nmpc(nmpc, plant, short, env)
     problems = run.problems
-    assert isinstance(problems, bench.LimitedProblems)
     assert np.isnan(problems.u_prev[0]).all() and np.isfinite(problems.u_prev[1:]).all()
     v_x = run.state[:-1, 3]
     net = run.inputs - np.stack([[vehicle.resistance(float(v)), 0.0] for v in v_x])
