@@ -117,6 +117,7 @@ class Fault:
     t: float  # [s]
     reason: str
     lane: int  # the lane its minimal-risk manoeuvre keeps
+    stop: tuple[float, float]  # its minimal-risk stop: (deceleration [m/s^2], jerk [m/s^3])
 
 
 def _wrap(angle: float) -> float:
@@ -173,6 +174,8 @@ class PlatoonController:
         self._forming: dict[str, _Formation] = {}  # members still forming after their take-over
         # trucks whose assignment changed -> since when within e_x^s [s] (None: not yet)
         self._settling: dict[str, float | None] = {}
+        # each truck's last steady heading: (t [s], desired lane, heading [rad]), for its rate
+        self._steady: dict[str, tuple[float, int, float]] = {}
 
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
@@ -186,6 +189,7 @@ class PlatoonController:
                 neighbour_weight=top.F if top.n_neighbours else None,
                 n_neighbours=top.n_neighbours,
                 jerk_step=None if p.envelope is None else p.envelope.jerk_max * p.outer.tau1**2,
+                sideslip=p.envelope is not None,
             ),
             Nmpc(p.vehicle, p.inner, self._gamma_h),
             p.outer.tau1,
@@ -205,6 +209,7 @@ class PlatoonController:
         self._failed.pop(vid, None)
         self._forming.pop(vid, None)
         self._settling.pop(vid, None)
+        self._steady.pop(vid, None)
         if self._monitor is not None:
             self._monitor.forget(vid)
         self._move_slots(vid)
@@ -254,22 +259,38 @@ class PlatoonController:
         """``[e_x, e_y, e_psi]`` of truck ``vid`` under assignment ``a`` (14), (11), (12b)."""
         me, pred = states[vid], states[a.predecessor]
         d_des = self.params.spacing.desired_distance(me.v_x, a.positions_apart)
+        kappa = self._curvature(me, lane_offsets[a.lane])
         return np.array(
             [
                 pred.s - me.s - d_des,  # (14), centres of gravity
                 lane_offsets[a.lane] - me.d,  # e_y = centreline - vehicle (DESIGN.md §6)
                 # psi relative to the road: psi_des = 0, or the heading of the steady turn
-                _wrap(self._steady_heading(me) - me.psi),
+                _wrap(self._steady_heading(me, kappa) - me.psi),
             ]
         )
 
-    def _steady_sideslip(self, me: RoadState) -> float:
-        """``v_y`` of the steady turn at ``me``'s curvature (with the envelope), else 0 [m/s]."""
-        if self.params.envelope is None or me.curvature == 0.0:
-            return 0.0
-        return steady_sideslip(self.params.vehicle, me.v_x, me.curvature)
+    def _curvature(self, me: RoadState, lane_offset: float) -> float:
+        """Curvature [1/m] of the desired centreline at ``me``, the ``1 / R`` of (13b).
 
-    def _steady_heading(self, me: RoadState) -> float:
+        With the envelope, the centreline's own: ``kappa / (1 - kappa d)`` for the centreline at
+        the offset ``d`` [m] from the reference line (``me.curvature``'s, lane 0): on a 600 m
+        left curve the lane to the left of lane 0 turns on 596 m, and with the reference line's
+        curvature a truck there is asked for a yaw rate 0.6 % short of its lane's, which the
+        outer loop (no integral action) holds with a lateral bias (3 cm at 33 m/s). Without
+        the envelope the reference line's, the paper's road radius R.
+        """
+        k = me.curvature
+        if self.params.envelope is None or k == 0.0:
+            return k
+        return k / (1.0 - k * lane_offset)
+
+    def _steady_sideslip(self, me: RoadState, curvature: float) -> float:
+        """``v_y`` of the steady turn at ``curvature`` (with the envelope), else 0 [m/s]."""
+        if self.params.envelope is None or curvature == 0.0:
+            return 0.0
+        return steady_sideslip(self.params.vehicle, me.v_x, curvature)
+
+    def _steady_heading(self, me: RoadState, curvature: float) -> float:
         """Heading relative to the road of the steady turn [rad]: ``-v_y / v_x``.
 
         In a steady turn the body slips sideways (``v_y``, :func:`steady_sideslip`) and points
@@ -278,8 +299,24 @@ class PlatoonController:
         (15b) exact on a curve, and removes the lateral bias of a truck whose sideslip the
         kinematic model (17) does not know.
         """
-        v_y = self._steady_sideslip(me)
+        v_y = self._steady_sideslip(me, curvature)
         return -v_y / me.v_x if v_y and me.v_x > 1.0 else 0.0
+
+    def _steady_heading_rate(self, vid: str, t: float, lane: int, heading: float) -> float:
+        """Rate [rad/s] of truck ``vid``'s steady heading (:meth:`_steady_heading`), last step on.
+
+        Where the curvature changes (a curve's entry and exit) or the speed does, the steady
+        turn's heading relative to the road changes (by -v_y / v_x, 0.03 rad at 35 m/s on a
+        600 m curve), and ``e_psi`` (12b) with it: ``d e_psi / dt = gamma_des + rate - gamma``.
+        Added to the desired yaw rate of (13b) it keeps (15c) exact, and the body turns into the
+        curve as its sideslip builds up instead of after it, off its lane. Zero at the first step
+        of a truck and when its desired lane changed (a new centreline, not a rate).
+        """
+        last = self._steady.get(vid)
+        self._steady[vid] = (t, lane, heading)
+        if last is None or last[1] != lane or not t > last[0]:
+            return 0.0
+        return (heading - last[2]) / (t - last[0])
 
     def step(
         self,
@@ -412,6 +449,11 @@ class PlatoonController:
         manoeuvring: set[str] = set()
         for vid, a in drivable.items():
             me = all_states[vid]
+            kappa = self._curvature(me, lane_offsets[a.lane])  # of its desired centreline
+            steady_rate = 0.0
+            if p.envelope is not None:
+                heading = self._steady_heading(me, kappa)
+                steady_rate = self._steady_heading_rate(vid, t, a.lane, heading)
             x = errors[vid]
             offset, forming = self._formation_offset(vid, a, t)
             if offset:  # the outer loop sees the error against the formation's ramp
@@ -447,13 +489,13 @@ class PlatoonController:
                     x=(float(x[0]), float(x[1]), float(x[2])),
                     xhat=(me.v_x, me.v_y, me.gamma),
                     v_x_pred=all_states[a.predecessor].v_x,
-                    gamma_des=me.v_x * me.curvature,  # (13b)
+                    gamma_des=me.v_x * kappa + steady_rate,  # (13b)
                     x_min=(float(x_min[0]), float(x_min[1]), float(x_min[2])),
                     x_max=(float(x_max[0]), float(x_max[1]), float(x_max[2])),
                     neighbours=nbrs,
                     emergency_deceleration=emergency,
                     gap_manoeuvre=gap_manoeuvre,
-                    v_y_steady=self._steady_sideslip(me),
+                    v_y_steady=self._steady_sideslip(me, kappa),
                     minimal_risk=self._minimal_risk(vid),
                     actuators=me.actuators,
                 )
@@ -584,7 +626,10 @@ class PlatoonController:
             if me is None:
                 continue
             a, e = before.get(vid, (None, None))
-            heading = float(e[2]) if e is not None else _wrap(self._steady_heading(me) - me.psi)
+            if e is not None:
+                heading = float(e[2])
+            else:  # no assignment yet: relative to the steady turn of the reference line
+                heading = _wrap(self._steady_heading(me, me.curvature) - me.psi)
             bounds = road_bounds[a.lane] if road_bounds is not None and a is not None else None
             state = None
             if a is not None and a.centreline_set == 0:  # keeping its lane: a lane changer's
@@ -600,11 +645,14 @@ class PlatoonController:
                 why = mon.check(vid, reading)
                 if why:
                     lane = nearest_lane(me.d, lane_offsets)
-                    self.faults[vid] = Fault(t, why, lane)
+                    stop = (p.mrm_deceleration, p.mrm_jerk)
+                    if mon.lost_steering(vid):
+                        stop = (p.mrm_steering_deceleration, p.mrm_steering_jerk)
+                    self.faults[vid] = Fault(t, why, lane, stop)
                     self._move_slots(vid)  # a candidate does not stop beside it
                     events.append(fsm.Event(t, vid, phase, phase, (
                         f"fault: {vid} {why}; minimal-risk manoeuvre: braking to standstill in "
-                        f"lane {lane} at {p.mrm_deceleration:g} m/s^2")))  # fmt: skip
+                        f"lane {lane} at {stop[0]:g} m/s^2")))  # fmt: skip
                 continue
             spinning = me.v_x >= p.check_speed and abs(heading) > p.release_heading
             if not finite or spinning:  # nothing left to control: the driver model takes it
@@ -650,10 +698,8 @@ class PlatoonController:
 
     def _minimal_risk(self, vid: str) -> tuple[float, float] | None:
         """``(deceleration, jerk)`` of truck ``vid``'s minimal-risk stop, if it has a fault."""
-        p = self.params.supervisor
-        if vid not in self.faults or p is None:
-            return None
-        return (p.mrm_deceleration, p.mrm_jerk)
+        f = self.faults.get(vid)
+        return f.stop if f is not None else None
 
     def _minimal_risk_lane(
         self, vid: str, a: fsm.Assignment, lanes: Mapping[str, int]

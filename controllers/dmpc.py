@@ -287,6 +287,7 @@ class _QpTemplate:
         u_prev_rows: slice | None,
         n_inputs: int,
         jerk_rows: int | None = None,
+        sideslip_rows: int | None = None,
     ) -> None:
         self.n = H[0].shape[0]
         self.m = C[0].shape[0]
@@ -316,6 +317,8 @@ class _QpTemplate:
         self._bounds_of: tuple[FloatArray, FloatArray] | None = None
         # first row (DAQP layout) of the jerk bound, if any
         self.jerk_rows = None if jerk_rows is None else n + jerk_rows
+        # first row of C of the sideslip ties u2(t) + lever u3(t) = 0, if any
+        self._sideslip_rows = sideslip_rows
         self._lo_b, self._hi_b = lo_c, hi_c
 
     def _with_state_bounds(self, x_min_t: FloatArray, x_max_t: FloatArray) -> None:
@@ -337,10 +340,14 @@ class _QpTemplate:
         lin: FloatArray | None = None,
         inputs: tuple[FloatArray, ...] | None = None,
         u_prev2: FloatArray | None = None,
+        lever: float | None = None,
     ) -> tuple[FloatArray, ...]:
         """Evaluate the QP at speed ``v``; ``x_min_t``, ``x_max_t`` are the tiled state bounds.
 
         ``u_prev2``: ``u(k-2)``, for the first row of the jerk bound (none without it).
+
+        ``lever``: the sideslip lever [m] of the ties ``u2(t) + lever u3(t) = 0`` (required when
+        the template has them, see :class:`Dmpc`).
 
         ``inputs``: ``(u_min, u_max, du_min, du_max)`` of this step, replacing the sets (26)
         and (27) of the parameters for t = 0..h-1 (the terminal increment (29g) keeps them).
@@ -350,6 +357,12 @@ class _QpTemplate:
         xw = np.concatenate([x0, v * x0, (v * v) * x0])
         H = self._H.dot(w).reshape(self.n, self.n)
         C = self._C.dot(w[:2]).reshape(self.m, self.n)
+        if self._sideslip_rows is not None:
+            if lever is None:
+                raise ParameterError("lever", "this controller ties u2 to u3: give the lever [m]")
+            reps = self._n_inputs // 3
+            r = self._sideslip_rows
+            C[np.arange(r, r + reps), 3 * np.arange(reps) + 2] = lever
         g = self._G.dot(xw) + self._g_c
         if lin is not None:
             g[: lin.shape[0]] += lin
@@ -414,6 +427,17 @@ class Dmpc:
         Beyond the paper: a bound on the second difference of ``u1`` per step [m/s], i.e. the
         change of the planned acceleration within one ``tau1`` (``jerk tau1^2``), so that the
         plan has the jerk the inner loop can follow (``controllers.envelope``). ``None``: none.
+    sideslip
+        Beyond the paper (the physical envelope): the lateral speed ``u2`` of (16) is not an
+        input of its own but the sideslip of the steady turn at the planned yaw rate,
+        ``u2(t) = -lever u3(t)``, t = 0..h-1, with the lever of
+        :func:`controllers.vehicle.sideslip_lever` given to each :meth:`solve`. A truck has two
+        inputs (F_x, delta_f, DESIGN.md §6): in every steady state its ``v_y`` is the lever times
+        its yaw rate, and ``u2 = v_y - v_y,steady`` (16) relative to the road's steady turn is
+        ``lever (gamma - gamma_des) = -lever u3``. A plan with ``u2`` of its own asks the inner
+        loop for a sideslip it can only make by yawing the wrong way (README, "Trucks inside
+        the physical envelope"). The ties are equality rows of Problem 4 (hard, also in the
+        softened problem); the terminal ingredients keep the free ``u2`` of (17).
     """
 
     def __init__(
@@ -426,7 +450,9 @@ class Dmpc:
         neighbour_weight: tuple[float, float, float] | None = None,
         n_neighbours: int = 0,
         jerk_step: float | None = None,
+        sideslip: bool = False,
     ) -> None:
+        self.sideslip = sideslip
         if jerk_step is not None and not (math.isfinite(jerk_step) and jerk_step > 0):
             raise ParameterError("jerk_step", f"expected a positive number, got {jerk_step!r}")
         self.jerk_step = jerk_step
@@ -544,6 +570,11 @@ class Dmpc:
             zh = np.zeros((h, 3))
             J = np.full(h, self.jerk_step)
             add("jerk", cols(L2), cols(np.zeros((h, nu))), zh, zh, -J, J)
+        if self.sideslip:  # beyond the paper: u2(t) + lever u3(t) = 0 (the lever set per step)
+            T = np.zeros((h, nu))
+            T[np.arange(h), 3 * np.arange(h) + 1] = 1.0
+            zh = np.zeros((h, 3))
+            add("sideslip", cols(T), cols(np.zeros((h, nu))), zh, zh, np.zeros(h), np.zeros(h))
         # (29d): x_min - s_lo <= Sx x0 + Su U <= x_max + s_up, one slack per component and per
         # side (never the same one for both: relaxing x_max must not relax x_min).
         E_up = np.zeros((nu, N_SLACKS))
@@ -624,6 +655,7 @@ class Dmpc:
             if self.increments
             else None,
             jerk_rows=start.get("jerk"),
+            sideslip_rows=start.get("sideslip"),
         )
 
     def _tiled_bounds(
@@ -649,6 +681,7 @@ class Dmpc:
         *,
         soft: bool = False,
         neighbours: Sequence[FloatArray] = (),
+        lever: float | None = None,
     ) -> tuple[FloatArray, ...]:
         """The QP ``(H, g, C, lower, upper)`` of Problem 4 at this step (see ``controllers.qp``).
 
@@ -668,11 +701,13 @@ class Dmpc:
         neighbours
             Assumed trajectories of the neighbours for (38), as in :meth:`solve` (missing ones
             are filled in the same way).
+        lever
+            With ``sideslip``: the lever [m] of the ties ``u2 = -lever u3``, as in :meth:`solve`.
         """
         lin = None
         if self.n_neighbours or len(neighbours):
             _, lin = self._prepare(neighbours, float(v_x))
-        return self._data(x0, v_x, u_prev, x_bounds, soft, lin)
+        return self._data(x0, v_x, u_prev, x_bounds, soft, lin, lever=lever)
 
     def _data(
         self,
@@ -684,6 +719,7 @@ class Dmpc:
         lin: FloatArray | None,
         inputs: tuple[FloatArray, ...] | None = None,
         u_prev2: FloatArray | None = None,
+        lever: float | None = None,
     ) -> tuple[FloatArray, ...]:
         x_min_t, x_max_t = self._tiled_bounds(x_bounds)
         template = self._soft if soft else self._hard
@@ -696,6 +732,7 @@ class Dmpc:
             lin,
             inputs,
             u_prev2,
+            lever,
         )
 
     def assumed_trajectory(self) -> FloatArray | None:
@@ -794,6 +831,7 @@ class Dmpc:
         neighbours: Sequence[FloatArray] = (),
         input_bounds: tuple[FloatArray, FloatArray, FloatArray, FloatArray] | None = None,
         u_prev2: FloatArray | None = None,
+        lever: float | None = None,
     ) -> OuterResult:
         """Solve Problem 1 at one outer step, with (38) if ``n_neighbours > 0``; never raises.
 
@@ -818,6 +856,11 @@ class Dmpc:
         u_prev2
             ``u(k-2)``: with ``jerk_step``, the first second difference of ``u1`` is bounded
             against ``u(k-1)`` and it (without it, only those inside the horizon).
+        lever
+            With ``sideslip``: the sideslip lever [m] at ``v_x``
+            (:func:`controllers.vehicle.sideslip_lever`) of the ties ``u2(t) = -lever u3(t)``;
+            ``u_prev`` should satisfy the tie too, or the increment bounds of ``u2`` must leave
+            room for the difference.
 
         Returns
         -------
@@ -838,14 +881,14 @@ class Dmpc:
             trajs, lin = self._prepare(neighbours, float(v_x))
         u2 = None if u_prev2 is None else np.asarray(u_prev2, dtype=float)
         sol = self.backend.solve(
-            *self._data(x0, v_x, u_prev, x_bounds, False, lin, input_bounds, u2)
+            *self._data(x0, v_x, u_prev, x_bounds, False, lin, input_bounds, u2, lever)
         )
         iterations = sol.iterations
         slack = np.zeros(N_SLACKS)
         status, message = OuterStatus.OPTIMAL, ""
         if not sol.ok:
             sol = self.soft_backend.solve(
-                *self._data(x0, v_x, u_prev, x_bounds, True, lin, input_bounds, u2)
+                *self._data(x0, v_x, u_prev, x_bounds, True, lin, input_bounds, u2, lever)
             )
             iterations += sol.iterations
             if sol.ok:

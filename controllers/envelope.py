@@ -20,10 +20,11 @@ The envelope enters the controllers as constraints, so that what they plan is dr
 * outer loop (Problem 1): the increments of ``u1`` (a speed difference (16)) are bounded by the
   acceleration and deceleration over ``tau1``; the yaw-rate input ``u3`` by the lateral budget at
   the current speed, ``|v_x u3| <= a_lat``; ``u2`` (the lateral speed) and its increments by the
-  rest of that budget. :func:`outer_params` gives the speed-independent (most conservative, at the
-  top speed) sets that the offline terminal ingredients are computed with; :func:`outer_bounds`
-  the looser per-step sets at the current speed, which contain them, so Omega (A2, A3) stays
-  valid;
+  rest of that budget in the terminal ingredients' sets, and per step by the sideslip that the
+  planned yaw rate brings (``u2 = -lever u3``, :func:`controllers.vehicle.sideslip_lever`).
+  :func:`outer_params` gives the speed-independent (most conservative, at the top speed) sets
+  that the offline terminal ingredients are computed with; :func:`outer_bounds` the looser
+  per-step sets at the current speed, which contain them, so Omega (A2, A3) stays valid;
 * inner loop (Problem 3): :func:`inner_limits` gives the bounds of the model's net force from
   the comfort limits, the brakes, the engine's power and the top speed, and rate limits on
   ``F_x`` (the jerk) and on ``delta_f`` (the steering actuator).
@@ -40,7 +41,7 @@ from numpy.typing import NDArray
 from controllers import _checks
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams
-from controllers.vehicle import VehicleParams
+from controllers.vehicle import VehicleParams, sideslip_lever
 
 FloatArray = NDArray[np.float64]
 
@@ -48,9 +49,11 @@ FloatArray = NDArray[np.float64]
 _YAW_SHARE = 0.8
 #: Share of the lateral jerk budget a change of u3 within one tau1 may take.
 _YAW_JERK_SHARE = 0.5
-#: Largest lateral speed the outer loop plans [m/s]. A truck cannot move sideways without
-#: turning (two inputs, DESIGN.md section 6): its lateral motion comes from its heading
-#: (v_x e_psi in (15b)), and a plan that relies on u2 = v_y leaves it stuck off its centreline.
+#: Bound of the lateral speed u2 [m/s] in the speed-independent sets that the terminal
+#: ingredients are computed with (:func:`outer_params`). A truck cannot move sideways without
+#: turning (two inputs, DESIGN.md section 6): per step u2 is the sideslip that its planned yaw
+#: rate brings (``Dmpc(sideslip=True)``, :func:`outer_bounds`), and this is what the terminal
+#: law (34), whose u2 is free as in (17), may use on top of it.
 _V_Y_MAX = 0.1
 #: Time a truck may need to recover the speed it gives up to open a gap [s].
 GAP_RECOVERY_S = 4.0
@@ -163,6 +166,11 @@ def outer_bounds(
       by no more speed than its engine recovers in :data:`GAP_RECOVERY_S` (at least 1 m/s): a
       20 m gap is then opened in several seconds without a dip in speed that a power-limited
       truck needs half a minute to make up.
+    * With ``vehicle``: the lateral speed ``u2`` is the sideslip of the steady turn at the planned
+      yaw rate, ``u2 = -lever(v_x) u3`` (:func:`controllers.vehicle.sideslip_lever`; the ties are
+      ``Dmpc(sideslip=True)``'s rows), so its set and its increments' are the yaw-rate input's
+      times ``|lever|``, on top of ``base``'s (which the terminal law's own ``u2`` uses, and
+      which leave room for the lever's change with the speed between two steps).
     """
     u_min, u_max = base.input_bounds()
     du_min, du_max = base.increment_bounds()
@@ -171,6 +179,9 @@ def outer_bounds(
     u_min[2], u_max[2] = min(u_min[2], -u3), max(u_max[2], u3)
     du_min[2], du_max[2] = min(du_min[2], -du3), max(du_max[2], du3)
     if vehicle is not None:
+        lever = abs(sideslip_lever(vehicle, v_x))
+        u_min[1], u_max[1] = u_min[1] + lever * u_min[2], u_max[1] + lever * u_max[2]
+        du_min[1], du_max[1] = du_min[1] + lever * du_min[2], du_max[1] + lever * du_max[2]
         a_drive = vehicle.net_drive_force(v_x) / vehicle.m
         du_min[0] = max(du_min[0], -max(a_drive, 0.05) * base.tau1)
         if v_pred is not None:

@@ -14,6 +14,13 @@ changing speed, and the outer loop's input is a speed *difference* (16).
 The previous outer input ``u(k-1)`` (29b) is kept across everything (a new predecessor, a new
 centreline, a phase switch), so the increment bounds hold across switches (bumpless transfer).
 
+With the physical envelope (``controllers.envelope``): the outer loop's lateral speed ``u2`` is
+the sideslip of the planned yaw rate, ``u2 = -lever u3`` with the lever of
+:func:`controllers.vehicle.sideslip_lever` at the current speed and the road's yaw rate
+(``Dmpc(sideslip=True)``), so that ``v_y^r = v_y,steady + u2`` and ``gamma^r`` of (33) are a
+steady turn of the model, which the inner loop can hold; and the speed reference is kept within
+the truck's reach while its force is at a bound (:func:`within_reach`).
+
 Other topologies (Remark 6, (38), ``controllers.topology``): at an outer instant ``k`` a truck
 uses its neighbours' *assumed* trajectories ``x_j(1..h|k)``, passed in
 :attr:`TruckMeasurement.neighbours`. Timing convention: these come from the neighbours' solves
@@ -42,6 +49,7 @@ from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams, kinematic_input
 from controllers.nmpc import InnerResult, Nmpc
 from controllers.supervisor import braking_profile
+from controllers.vehicle import sideslip_lever
 
 FloatArray = NDArray[np.float64]
 
@@ -53,7 +61,9 @@ class TruckMeasurement:
     x: tuple[float, float, float]  # outer error state [e_x [m], e_y [m], e_psi [rad]]
     xhat: tuple[float, float, float]  # [v_x [m/s], v_y [m/s], gamma [rad/s]]
     v_x_pred: float  # speed of the desired predecessor [m/s]
-    gamma_des: float = 0.0  # desired yaw rate v_x / R of (13b) [rad/s]
+    # desired yaw rate v_x / R of (13b) [rad/s]; with the envelope R is the desired centreline's
+    # and the rate of the steady turn's heading is added (PlatoonController._steady_heading_rate)
+    gamma_des: float = 0.0
     # state set X_i(k) of the outer loop (Algorithm 1, step 4); None = the default centreline
     x_min: tuple[float, float, float] | None = None
     x_max: tuple[float, float, float] | None = None
@@ -184,9 +194,15 @@ class TruckController:
         self._emergency = emergency
         if self._step % self.ratio == 0 or self._u_fine is None or self.u_prev is None:
             x = np.asarray(m.x, dtype=float)
+            # u2 = -lever u3: the sideslip of the planned turn (Dmpc(sideslip=True)), if tied
+            lever = None
+            if env is not None and isinstance(self.outer, Dmpc) and self.outer.sideslip:
+                lever = float(sideslip_lever(self.inner.vehicle, v_now, m.gamma_des))
             if self.u_prev is None:  # start bumplessly from the input the state realises (16)
                 self._u_prev2 = None
                 self.u_prev = kinematic_input(m.v_x_pred, v_now, m.xhat[1], m.gamma_des, m.xhat[2])
+                if lever is not None:  # the tie's u2 at the truck's yaw rate
+                    self.u_prev[1] = -lever * self.u_prev[2]
             elif env is not None:  # anti-windup: the plan's lead over the truck's speed is bounded
                 realised = m.v_x_pred - v_now  # u1 of (16) at the truck's speed
                 self.u_prev[0] = min(max(self.u_prev[0], realised - WINDUP_LEAD),
@@ -201,7 +217,7 @@ class TruckController:
                                     gap_manoeuvre=m.gap_manoeuvre)  # fmt: skip
                 outer_result = self.outer.solve(
                     x, v_now, self.u_prev, bounds, neighbours=m.neighbours, input_bounds=sets,
-                    u_prev2=self._u_prev2,
+                    u_prev2=self._u_prev2, lever=lever,
                 )  # fmt: skip
             elif m.neighbours:
                 outer_result = self.outer.solve(
@@ -237,6 +253,9 @@ class TruckController:
             t = self.tau2 * np.arange(k, k + zeta.shape[0])
             zeta[:, 0] = np.minimum(zeta[:, 0], braking_profile(v0, *m.minimal_risk, t))
             self._mrm = (v0, k + 1)
+        if limits is not None and self._u_inner is not None:
+            zeta[:, 0] = within_reach(zeta[:, 0], m.xhat, self._u_inner[0], limits,
+                                      self.inner.vehicle.m, self.tau2)  # fmt: skip
         if limits is None:  # the paper's inner loop: the input set (7) alone
             inner_result = self.inner.solve(m.xhat, zeta)
         else:
@@ -308,6 +327,75 @@ class TruckController:
         return zeta
 
 
+def within_reach(
+    v_ref: FloatArray,
+    xhat: tuple[float, float, float],
+    F_prev: float,
+    limits: InnerLimits,
+    m: float,
+    tau2: float,
+) -> FloatArray:
+    """The speed reference ``v_x^r(0..h)`` of (33) kept within the truck's reach (anti-windup).
+
+    While the previous net force ``F_prev`` is at a bound of ``limits`` (within 0.01 m/s^2 of
+    ``F_max`` or ``F_min``: the engine's power, the top-speed governor, the deceleration limit),
+    the reference is held within the speeds that bound gives from the current speed by (2a),
+    ``v_x(t) = v_x(0) + t tau2 (F / m + v_y gamma)`` at the current ``v_y gamma``. A reference
+    beyond them cannot be followed, and the NMPC, its force saturated, would buy the missing
+    speed from the only other term of (2a) it has, ``v_y gamma``, by steering: on a curve it
+    then yaws less than the road (more, braking) and drifts out of its lane (README, "Trucks
+    inside the physical envelope"). When the force is not at its bound, as soon as the
+    reference falls inside the reach again, and while the truck drives straight
+    (:data:`TURNING_YAW_RATE`), the reference is unchanged. (The rate limits are
+    left out on purpose: a reference held at the edge of the jerk-limited reach is followed at
+    the full jerk until it is reached, and overshoots; measured, a 2 m/s undershoot at the end
+    of a gap closing.)
+
+    Parameters
+    ----------
+    v_ref
+        ``v_x^r(0..h)`` [m/s].
+    xhat
+        ``[v_x, v_y, gamma]`` now [m/s, m/s, rad/s].
+    F_prev
+        The previous net force command [N].
+    limits
+        The inner loop's bounds at this step.
+    m
+        Mass [kg].
+    tau2
+        Inner sampling period [s].
+
+    Returns
+    -------
+    ndarray
+        The reference speeds [m/s].
+    """
+    tol = _SATURATED * m
+    v_x, v_y, gamma = xhat
+    steps = tau2 * np.arange(v_ref.shape[0])
+    if abs(gamma) < TURNING_YAW_RATE:  # driving straight: no v_y gamma to buy speed from
+        return v_ref
+    if F_prev >= limits.F_max - tol:
+        out: FloatArray = np.minimum(v_ref, v_x + steps * (limits.F_max / m + v_y * gamma))
+        return out
+    if F_prev <= limits.F_min + tol:
+        out = np.maximum(v_ref, v_x + steps * (limits.F_min / m + v_y * gamma))
+        return out
+    return v_ref
+
+
+#: Yaw rate below which a truck drives straight for :func:`within_reach` [rad/s] (a 4 km radius
+#: at 20 m/s): there (2a)'s v_y gamma offers the NMPC no speed to buy, and the reference is left
+#: alone. Held at the reach on a straight road too, a platoon accelerating behind a leader at
+#: its engines' limit passed on 1.26 of its predecessors' spacing errors (> 1.1); left alone,
+#: 1.07. (Even 0.5 m/s beyond the reach lets the NMPC trade yaw for speed on a curve.)
+TURNING_YAW_RATE = 0.005
+#: A net force within this acceleration of its bound is at the bound [m/s^2]; the same for the
+#: reference's reach and for the limits a command reports (:func:`_binding`).
+_SATURATED = 0.01
+
+
 def _binding(limits: InnerLimits, F_net: float, m: float) -> tuple[str, ...]:
     """The limits on the drive force that the command is at (within 0.01 m/s^2)."""
-    return limits.active if F_net >= limits.F_max - 0.01 * m else ()
+    return limits.active if F_net >= limits.F_max - _SATURATED * m else ()

@@ -20,7 +20,8 @@ first check that fails is the truck's fault, reported once with its figures:
 * ``solver_failures`` consecutive inner or outer solver failures (fallbacks).
 
 A faulted truck performs the minimal-risk manoeuvre: it brakes to standstill in the lane it is
-in, at ``mrm_deceleration`` reached with ``mrm_jerk`` (inside the envelope), keeping its lane
+in, at ``mrm_deceleration`` reached with ``mrm_jerk`` (inside the envelope; a truck whose
+steering failed at ``mrm_steering_deceleration`` and ``mrm_steering_jerk``), keeping its lane
 with its own loops, and braking harder if the vehicle ahead needs it (collision avoidance). The
 platoon's manoeuvres stop (``controllers.decision``). A faulted truck whose heading error
 exceeds ``release_heading`` (it spins) or whose state is not finite is handed back to the
@@ -61,11 +62,16 @@ class FaultParams:
     check_speed: float = 3.0  # heading and slip are checked above this speed [m/s]
     mrm_deceleration: float = 2.0  # the minimal-risk manoeuvre's deceleration [m/s^2]
     mrm_jerk: float = 2.5  # its jerk [m/s^3] (ISO 15622's)
+    # a truck that cannot steer stops as fast as the envelope lets it, to leave its lane by
+    # as little as it can: on an arc of radius R it drifts s^2 / (2 R) over its stop's s [m]
+    mrm_steering_deceleration: float = 3.5  # [m/s^2] (ISO 15622's d_max)
+    mrm_steering_jerk: float = 5.0  # [m/s^3]
     release_heading: float = 0.8  # beyond this a faulted truck goes to the driver model [rad]
 
     def __post_init__(self) -> None:
         positive = ("heading_max", "slip_max", "road_margin", "force_deviation", "steer_deviation",
-                    "deviation_time", "mrm_deceleration", "mrm_jerk")  # fmt: skip
+                    "deviation_time", "mrm_deceleration", "mrm_jerk", "mrm_steering_deceleration",
+                    "mrm_steering_jerk")  # fmt: skip
         for name in positive:
             _checks.positive(name, getattr(self, name))
         _checks.nonnegative("check_speed", self.check_speed)
@@ -100,6 +106,7 @@ class _Track:
     twin: tuple[float, float] | None = None  # what healthy actuators would deliver now
     deviating: float = 0.0  # how long the actuators have deviated [s]
     failures: int = 0  # consecutive failed solves
+    steering: bool = False  # the fault found is the steering's
 
 
 class FaultMonitor:
@@ -177,9 +184,15 @@ class FaultMonitor:
             return (f"drive/brake force {r.actuators[0] / 1e3:.1f} kN where the commands give "
                     f"{tr.twin[0] / 1e3:.1f} kN for {tr.deviating:.2f} s (force_deviation "
                     f"{p.force_deviation:g} m/s^2)")  # fmt: skip
+        tr.steering = True
         return (f"steering angle {r.actuators[1]:+.3f} rad where the commands give "
                 f"{tr.twin[1]:+.3f} rad for {tr.deviating:.2f} s (steer_deviation "
                 f"{p.steer_deviation:g} rad)")  # fmt: skip
+
+    def lost_steering(self, vid: str) -> bool:
+        """Whether the fault found on truck ``vid`` is its steering's."""
+        tr = self._tracks.get(vid)
+        return tr is not None and tr.steering
 
     def commanded(self, vid: str, command: tuple[float, float], v_x: float) -> None:
         """Advance truck ``vid``'s actuator twin over one step with the command it was sent."""

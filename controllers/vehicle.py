@@ -63,6 +63,7 @@ __all__ = [
     "plant_step",
     "pose_rates",
     "rk4_step",
+    "sideslip_lever",
     "slip_angles",
     "steady_sideslip",
 ]
@@ -278,20 +279,78 @@ class VehicleParams:
         return self.drive_force_limit(v_x) - self.resistance(v_x)
 
 
-def steady_sideslip(p: VehicleParams, v_x: float, curvature: float) -> float:
-    """Lateral speed ``v_y`` [m/s] of a steady turn of ``curvature`` [1/m] at ``v_x`` [m/s].
+def _steady_rear_slip(p: VehicleParams, v_x: Any, gamma: Any) -> tuple[Any, Any]:
+    """Rear slip angle [rad] of the steady turn at ``(v_x, gamma)`` and the slope of (4) there.
 
-    The linear single-track model (2) with the Magic Formula's slope at zero slip
-    ``C_r = B_r C_r D_r`` as the rear cornering stiffness: in a steady turn
-    ``gamma = v_x kappa``, the rear axle carries ``m a_y l_f / (l_f + l_r)`` of the centripetal
-    force (``a_y = v_x^2 kappa``) at the slip angle ``alpha_r = (l_r gamma - v_y) / v_x`` (5b),
-    so ``v_y = l_r gamma - v_x m a_y l_f / ((l_f + l_r) C_r)``. An 18 t truck at 25 m/s on a
-    500 m curve slips sideways at about 0.4 m/s: its body points into the curve.
+    In a steady turn of (2) (``v_y_dot = gamma_dot = 0``) the axles carry the centripetal force
+    ``m v_x gamma`` in the ratio (2c) gives, the rear ``F_yr = m v_x gamma l_f / (l_f + l_r)``;
+    the Magic Formula (4) is inverted for it by Newton's method from the linear guess
+    ``F_yr / (B_r C_r D_r)`` (it rises monotonically up to its peak; a force beyond the peak, a
+    turn the tyres cannot hold, is given the peak's slip angle). Elementwise on arrays.
+    """
+    B, C, D, E = p.B_r, p.C_r, p.D_r, p.E_r
+    force = p.m * v_x * gamma * p.l_f / (p.l_f + p.l_r)
+    peak = _rear_peak_slip(B, C, D, E)
+    held = 0.999 * float(magic_formula(peak, B, C, D, E))  # just below the peak force
+    force = np.clip(force, -held, held)
+    alpha = force / (B * C * D)
+    for _ in range(_NEWTON_STEPS):
+        value, slope = _mf_and_slope(alpha, B, C, D, E)
+        alpha = np.clip(alpha - (value - force) / slope, -peak, peak)
+    return alpha, _mf_and_slope(alpha, B, C, D, E)[1]
+
+
+def _mf_and_slope(alpha: Any, B: float, C: float, D: float, E: float) -> tuple[Any, Any]:
+    """The Magic Formula (3)-(4) (corrected sign) and its derivative in ``alpha`` [N, N/rad]."""
+    Ba = B * alpha
+    phi = Ba - E * (Ba - np.arctan(Ba))
+    dphi = B - E * (B - B / (1.0 + Ba * Ba))
+    arg = C * np.arctan(phi)
+    return D * np.sin(arg), D * np.cos(arg) * C / (1.0 + phi * phi) * dphi
+
+
+#: Newton steps of the inverted Magic Formula (from the linear guess: 1e-12 rad after four).
+_NEWTON_STEPS = 5
+
+
+@lru_cache(maxsize=8)
+def _rear_peak_slip(B: float, C: float, D: float, E: float) -> float:
+    """:func:`peak_slip_angle`, once per set of factors (it is found numerically)."""
+    return peak_slip_angle(B, C, D, E)
+
+
+def sideslip_lever(p: VehicleParams, v_x: Any, gamma: Any = 0.0) -> Any:
+    """``d v_y / d gamma`` [m] of the steady turns of (2)-(5) at ``v_x`` [m/s], ``gamma`` [rad/s].
+
+    The lever of the sideslip: in a steady turn (``v_y_dot = gamma_dot = 0``) the rear axle
+    carries ``F_yr = m v_x gamma l_f / (l_f + l_r)`` at the slip angle
+    ``alpha_r = (l_r gamma - v_y) / v_x`` (5b), so ``v_y = l_r gamma - v_x alpha_r(F_yr)`` and
+
+        d v_y / d gamma = l_r - m v_x^2 l_f / ((l_f + l_r) C_r(alpha_r)),
+
+    ``C_r(alpha_r)`` the slope of (4) there (``B_r C_r D_r`` at ``gamma = 0``). Slowly the rear
+    axle rolls without slip (``v_y = l_r gamma``, the kinematic turn); above
+    ``sqrt(l_r (l_f + l_r) C_r / (m l_f))`` (9.7 m/s for the default 18 t truck) the lever is
+    negative: the rear slips outwards and the centre of gravity with it, -12.9 m at 30 m/s. A
+    two-input truck has no lateral speed of its own: near a steady turn, a change of its yaw
+    rate changes its ``v_y`` by this lever. ``v_x`` and ``gamma`` may be numbers or arrays.
+    """
+    _, slope = _steady_rear_slip(p, v_x, gamma)
+    return p.l_r - p.m * v_x * v_x * p.l_f / ((p.l_f + p.l_r) * slope)
+
+
+def steady_sideslip(p: VehicleParams, v_x: float, curvature: float) -> float:
+    """Lateral speed ``v_y`` [m/s] of the steady turn of (2)-(5) of ``curvature`` [1/m] at ``v_x``.
+
+    The yaw rate is ``gamma = v_x kappa`` and ``v_y = l_r gamma - v_x alpha_r`` with the rear
+    slip angle that carries the rear axle's share of the centripetal force (the Magic Formula
+    (4) inverted, :func:`sideslip_lever`): the steady state of the NMPC's model (2), so that the
+    reference (33) built on it can be held exactly. An 18 t truck at 25 m/s on a 500 m curve
+    slips sideways at about 0.4 m/s: its body points into the curve.
     """
     gamma = v_x * curvature
-    a_y = v_x * gamma
-    stiffness = p.B_r * p.C_r * p.D_r
-    return p.l_r * gamma - v_x * p.m * a_y * p.l_f / ((p.l_f + p.l_r) * stiffness)
+    alpha, _ = _steady_rear_slip(p, v_x, gamma)
+    return float(p.l_r * gamma - v_x * alpha)
 
 
 #: Names accepted by :meth:`VehicleParams.preset` (``[vehicle] preset`` in a scenario).

@@ -89,7 +89,7 @@ from controllers.nmpc import InnerLoopParams, InnerResult, InnerStatus, Nmpc
 from controllers.plant import TruckPlant
 from controllers.qp import DEFAULT_BACKEND, INF, backend_names
 from controllers.terminal import TerminalIngredients, gamma_h, terminal_ingredients
-from controllers.vehicle import VehicleParams
+from controllers.vehicle import VehicleParams, sideslip_lever
 from platoon_cosim.config import ControllerConfig
 
 FloatArray = NDArray[np.float64]
@@ -693,12 +693,11 @@ class InnerReference:
 def _understeer_lever(v_x: FloatArray, p: VehicleParams) -> FloatArray:
     """``v_y / gamma`` in steady cornering of the linearised single-track model (2), (5) [m].
 
-    From ``v_y_dot = gamma_dot = 0``: ``F_yr = m v_x gamma l_f / (l_f + l_r)`` and, with the rear
-    cornering stiffness ``k_r = B_r C_r D_r`` (the Magic Formula's slope at 0),
-    ``v_y = l_r gamma - v_x F_yr / k_r``.
+    :func:`controllers.vehicle.sideslip_lever`: from ``v_y_dot = gamma_dot = 0``,
+    ``F_yr = m v_x gamma l_f / (l_f + l_r)`` and, with the rear cornering stiffness
+    ``k_r = B_r C_r D_r`` (the Magic Formula's slope at 0), ``v_y = l_r gamma - v_x F_yr / k_r``.
     """
-    stiffness = p.B_r * p.C_r * p.D_r
-    out: FloatArray = p.l_r - p.m * v_x**2 * p.l_f / ((p.l_f + p.l_r) * stiffness)
+    out: FloatArray = sideslip_lever(p, v_x)
     return out
 
 

@@ -140,6 +140,13 @@ class Recorder:
             columns=EVENT_COLUMNS,
         )
 
+    def _collision(self, c: Any) -> dict[str, Any]:
+        """One collision involving a platoon vehicle, for ``summary.json``."""
+        ours = self._platoon
+        both = c.collider in ours and c.victim in ours
+        return {"t": c.time, "collider": c.collider, "victim": c.victim, "type": c.type,
+                "lane": c.lane, "both_platoon": both}  # fmt: skip
+
     def platoon_collisions(self) -> list[Any]:
         """Collisions that involve a platoon vehicle."""
         ours = self._platoon
@@ -192,6 +199,7 @@ class Recorder:
             "wall_time_controllers_s": self.control_s,
             "collisions_platoon": len(self.platoon_collisions()),
             "collisions_total": len(self.collisions),
+            "collisions": [self._collision(c) for c in self.platoon_collisions()],
             "min_gap_m": float(ts["gap"].min()) if not ts.empty else None,
             "phases": phases,
             "settled_from_s": settled_from,

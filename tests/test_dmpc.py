@@ -885,3 +885,55 @@ def test_closed_loop_lpv_helper_matches_the_loop_of_these_tests(dmpcs: dict[str,
     np.testing.assert_allclose(run.u, np.array([r.u0 for r in results]), atol=1e-12)
     assert run.status == tuple(r.status for r in results)
     np.testing.assert_allclose(run.v_x, V_LEADER - run.u[:, 0])
+
+
+# -- the sideslip ties of the physical envelope (Dmpc(sideslip=True)) ---------------------------
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_sideslip_ties_the_lateral_speed_to_the_yaw_rate(
+    params: OuterLoopParams, terminal: TerminalIngredients, backend: str
+) -> None:
+    """u2(t) = -lever u3(t) over the whole plan (hard rows, also in the softened problem), and
+    the plan then reaches the centreline through the heading alone; the paper's problem is
+    unchanged without the ties."""
+    lever = -12.9  # the default truck at 30 m/s [m]
+    d = Dmpc(params, terminal, backend=backend, sideslip=True)
+    for x0 in (np.array([0.0, 0.3, 0.0]), CASE_2[0]):  # CASE_2 starts infeasible: softened
+        u_prev = np.array([0.0, -lever * 0.01, 0.01])
+        r = d.solve(x0, 30.0, u_prev, lever=lever)
+        assert r.status is not OuterStatus.FALLBACK
+        np.testing.assert_allclose(r.u[:, 1], -lever * r.u[:, 2], atol=1e-7)
+    # on the model (15b) with the tie, e_y' = v e_psi + lever u3: the plan still converges
+    x = np.array([0.0, 0.3, 0.0])
+    u = np.array([0.0, 0.0, 0.0])
+    d.reset()
+    for _ in range(40):
+        u = d.solve(x, 30.0, u, lever=lever).u0
+        x = A_matrix(30.0, params.tau1) @ x + B_matrix(params.tau1) @ u
+    assert abs(x[1]) < 0.01 and abs(x[2]) < 1e-3
+    with pytest.raises(ParameterError, match="lever"):
+        d.solve(x, 30.0, u)
+
+
+def test_without_sideslip_the_problem_is_the_papers(
+    params: OuterLoopParams, terminal: TerminalIngredients, dmpc: Dmpc
+) -> None:
+    """The ties are h extra rows u2(t) + lever u3(t) = 0; cost and all other rows are those of
+    the controller without them (the paper's Problem 4)."""
+    x0, u_prev = CASE_1
+    H, g, C, lo, hi = dmpc.qp_data(x0, 12.0, u_prev)
+    tied = Dmpc(params, terminal, sideslip=True)
+    H2, g2, C2, lo2, hi2 = tied.qp_data(x0, 12.0, u_prev, lever=2.0)
+    h, n = params.h, 3 * params.h
+    extra = np.array([not any(np.array_equal(row, r) for r in C) for row in C2])
+    assert extra.sum() == h
+    ties = C2[extra]
+    np.testing.assert_array_equal(ties[:, 1::3], np.eye(h))
+    np.testing.assert_array_equal(ties[:, 2::3], 2.0 * np.eye(h))
+    np.testing.assert_array_equal(ties[:, 0::3], np.zeros((h, h)))
+    rows = np.flatnonzero(extra) + n  # the bounds' layout: z first, then the rows of C
+    assert np.all(lo2[rows] == 0.0) and np.all(hi2[rows] == 0.0)
+    np.testing.assert_array_equal(C2[~extra], C)
+    np.testing.assert_array_equal(np.delete(lo2, rows), lo)
+    np.testing.assert_array_equal(np.delete(hi2, rows), hi)
+    np.testing.assert_array_equal(H, H2)
+    np.testing.assert_array_equal(g, g2)

@@ -153,3 +153,23 @@ def test_a_leader_faster_than_the_top_speed_is_reported():
     assert [r for r in reasons if r.startswith("limit: V1 held at its top speed")] != []
     # governed back to v_x_max, not accelerating after the leader
     assert max(forces) <= TRUCK.resistance(35.5)
+
+
+def test_the_lateral_speed_follows_the_yaw_rate_with_the_truck():
+    """With the truck, u2 = -lever u3 (Dmpc(sideslip=True)): its sets are the yaw-rate input's
+    times |lever| on top of the terminal ingredients' own, and stay within Table III's."""
+    from controllers.vehicle import sideslip_lever
+
+    base = outer_params(TABLE_III, ENV, TRUCK.v_x_max)
+    for v in (0.5, 9.7, 20.0, 30.0, 35.0):
+        u_min, u_max, du_min, du_max = outer_bounds(base, ENV, v, TABLE_III, TRUCK, v)
+        lever = abs(float(sideslip_lever(TRUCK, v)))
+        assert u_max[1] == pytest.approx(base.u_max[1] + lever * u_max[2])
+        assert u_min[1] == pytest.approx(base.u_min[1] + lever * u_min[2])
+        assert du_max[1] == pytest.approx(base.du_max[1] + lever * du_max[2])
+        assert du_min[1] == pytest.approx(base.du_min[1] + lever * du_min[2])
+        assert TABLE_III.du_min[1] <= du_min[1] and du_max[1] <= TABLE_III.du_max[1]
+        assert TABLE_III.u_min[1] <= u_min[1] and u_max[1] <= TABLE_III.u_max[1]
+    u_min, u_max, du_min, du_max = outer_bounds(base, ENV, 30.0, TABLE_III)  # no truck: base's
+    assert (u_min[1], u_max[1], du_min[1], du_max[1]) == (
+        base.u_min[1], base.u_max[1], base.du_min[1], base.du_max[1])  # fmt: skip

@@ -79,7 +79,10 @@ def min_gap_behind(run: Run, vid: str) -> float:
 @pytest.mark.parametrize("name", list(CASES))
 def test_no_platoon_collision_and_events_counted(runs, name):
     run = runs[name]
-    assert run.summary["collisions_platoon"] == 0, name
+    if name == "steering-stuck-in-lane-change":  # it cannot keep its lane: none among the trucks
+        assert not [c for c in run.summary["collisions"] if c["both_platoon"]], name
+    else:
+        assert run.summary["collisions_platoon"] == 0, name
     counts = run.summary["envelope"]["events"]
     assert counts["injected_fault"] == 1
     assert counts["fault"] == len(run.reasons("fault: "))
@@ -129,7 +132,10 @@ def test_a_stuck_steering_in_a_lane_change_aborts_it_and_the_follower_keeps_clea
     run = runs["steering-stuck-in-lane-change"]
     t_f = fault_time(run, "V2")
     assert 50.0 < t_f <= 51.5
-    assert run.reasons("fault: V2 ")["reason"].iloc[0].startswith("fault: V2 steering angle")
+    why = run.reasons("fault: V2 ")["reason"].iloc[0]
+    assert why.startswith("fault: V2 steering angle") and why.endswith(
+        f"at {MRM.mrm_steering_deceleration:g} m/s^2"
+    )  # it stops as fast as the envelope lets it
     abort = run.reasons("abort: cut-in of V2 behind V1 stopped by the fault of V2")
     assert len(abort) == 1
     # V3 behind V2's slot follows the faulted truck as soon as it may drift into its lane

@@ -122,3 +122,26 @@ def test_remark_6_weights_are_checked():
         CoordinatorParams(
             topology=TopologyParams(Topology.TWO_PREDECESSOR_FOLLOWING, F=(1.0, 1.0, 1.0))
         )
+
+
+def test_speed_reference_within_the_trucks_reach():
+    """hierarchical.within_reach: unchanged unless the force is at a bound; at the drive's bound
+    the reference is at most the full-force ramp from the truck's speed, with the v_y gamma of
+    (2a), at the brakes' bound at least the full-brake ramp."""
+    from controllers.envelope import EnvelopeParams, inner_limits
+    from controllers.hierarchical import within_reach
+
+    truck = VehicleParams.default_truck()
+    lim = inner_limits(truck, EnvelopeParams(), 33.0)
+    m, tau2 = truck.m, 0.05
+    xhat = (33.0, -0.9, 0.055)
+    ahead = 33.5 + 0.5 * tau2 * np.arange(6)  # a plan 0.5 m/s ahead, accelerating at 0.5 m/s^2
+    np.testing.assert_array_equal(within_reach(ahead, xhat, 0.5 * lim.F_max, lim, m, tau2), ahead)
+    held = within_reach(ahead, xhat, lim.F_max, lim, m, tau2)
+    ramp = 33.0 + tau2 * np.arange(6) * (lim.F_max / m - 0.9 * 0.055)
+    np.testing.assert_allclose(held, ramp)
+    below = ahead - 1.0  # inside the reach: unchanged even at the bound
+    np.testing.assert_array_equal(within_reach(below, xhat, lim.F_max, lim, m, tau2), below)
+    behind = 31.0 - 4.0 * tau2 * np.arange(6)  # braking at 4 m/s^2, beyond d_max
+    held = within_reach(behind, xhat, lim.F_min, lim, m, tau2)
+    np.testing.assert_allclose(held, 33.0 + tau2 * np.arange(6) * (lim.F_min / m - 0.9 * 0.055))

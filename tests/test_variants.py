@@ -202,12 +202,6 @@ def test_sweep_manoeuvre_ends(runs, variant):
     assert reason, outcome
 
 
-#: The lateral limit cycle at high speed (about 0.1 m, u2 at its bound; being fixed).
-LATERAL_LIMIT_CYCLE = pytest.mark.xfail(
-    strict=True, reason="lateral limit cycle of about 0.1 m at 28-35 m/s (open, #9)"
-)
-
-
 @sweep
 def test_sweep_envelope(runs, variant):
     problems = envelope_problems(runs.get(variant).summary)
@@ -310,7 +304,6 @@ def test_six_members_string_stability(runs):
 
 
 # -- 5. the curve's bias ---------------------------------------------------------------------------
-@LATERAL_LIMIT_CYCLE
 def test_curve_bias(runs):
     """Once settled on the arc (15 s after the last member entered it, until 5 s before the
     first leaves it), every member within half of e_y^s of its centreline."""

@@ -590,3 +590,45 @@ def test_peak_slip_angle_is_the_argmax_of_the_magic_formula():
     assert a == pytest.approx(0.209, abs=1e-3)  # the README's figure
     grid = np.linspace(0.0, 1.5, 30001)
     assert abs(grid[np.argmax(magic_formula(grid, p.B_f, p.C_f, p.D_f, p.E_f))] - a) < 1e-4
+
+
+@BOTH
+@pytest.mark.parametrize("v", [2.0, 9.0, 20.0, 35.0])
+@pytest.mark.parametrize("radius", [600.0, 200.0, -300.0])
+def test_steady_sideslip_is_a_steady_turn_of_the_model(p: VehicleParams, v: float, radius: float
+                                                       ) -> None:  # fmt: skip
+    """vehicle.steady_sideslip: with gamma = v kappa there is a steer angle at which (2b) and
+    (2c) both vanish (the Magic Formula inverted, not linearised), in both directions; and the
+    lever is the slope of these turns in gamma, the linear single-track one at gamma = 0."""
+    from scipy.optimize import brentq
+
+    from controllers.vehicle import sideslip_lever, steady_sideslip
+
+    kappa = 1.0 / radius
+    gamma = v * kappa
+    v_y = steady_sideslip(p, v, kappa)
+    assert abs(p.m * v * gamma) < 0.9 * (p.D_f + p.D_r)  # a turn the tyres can hold
+    delta = brentq(lambda d: float(dynamics([v, v_y, gamma], [0.0, d], p)[2]), -0.5, 0.5)
+    rates = dynamics([v, v_y, gamma], [0.0, delta], p)
+    assert abs(rates[1]) < 1e-9 and abs(rates[2]) < 1e-9
+    h = 1e-6
+    slope = (steady_sideslip(p, v, kappa + h / v) - steady_sideslip(p, v, kappa - h / v)) / (2 * h)
+    assert float(sideslip_lever(p, v, gamma)) == pytest.approx(slope, rel=1e-5, abs=1e-8)
+    stiffness = p.B_r * p.C_r * p.D_r
+    linear = p.l_r - p.m * v * v * p.l_f / ((p.l_f + p.l_r) * stiffness)
+    assert float(sideslip_lever(p, v)) == pytest.approx(linear, rel=1e-12)
+    np.testing.assert_allclose(sideslip_lever(p, np.array([v, 2 * v])),
+                               [linear, float(sideslip_lever(p, 2 * v))])  # fmt: skip
+
+
+def test_sideslip_lever_changes_sign_where_the_rear_starts_to_slip() -> None:
+    """The kinematic lever l_r at standstill, zero at sqrt(l_r L C_r / (m l_f)) (9.7 m/s for the
+    default truck), -12.9 m at 30 m/s (the README's figure)."""
+    from controllers.vehicle import sideslip_lever
+
+    p = VehicleParams.default_truck()
+    assert float(sideslip_lever(p, 0.0)) == pytest.approx(p.l_r)
+    v0 = math.sqrt(p.l_r * (p.l_f + p.l_r) * p.B_r * p.C_r * p.D_r / (p.m * p.l_f))
+    assert v0 == pytest.approx(9.7, abs=0.05)
+    assert float(sideslip_lever(p, v0)) == pytest.approx(0.0, abs=1e-9)
+    assert float(sideslip_lever(p, 30.0)) == pytest.approx(-12.9, abs=0.05)
