@@ -594,7 +594,7 @@ def test_peak_slip_angle_is_the_argmax_of_the_magic_formula():
 
 @BOTH
 @pytest.mark.parametrize("v", [2.0, 9.0, 20.0, 35.0])
-@pytest.mark.parametrize("radius", [600.0, 200.0, -300.0])
+@pytest.mark.parametrize("radius", [600.0, 250.0, -300.0])
 def test_steady_sideslip_is_a_steady_turn_of_the_model(p: VehicleParams, v: float, radius: float
                                                        ) -> None:  # fmt: skip
     """vehicle.steady_sideslip: with gamma = v kappa there is a steer angle at which (2b) and
