@@ -28,6 +28,7 @@ import hashlib
 import json
 import os
 import tempfile
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -151,7 +152,11 @@ def solve_problem2(
         constraints.append(0.5 * (lmi + lmi.T) >> 0)
     problem = cp.Problem(cp.Maximize(cp.log_det(Y)), constraints)
     try:
-        problem.solve(solver=cp.CLARABEL)
+        with warnings.catch_warnings():
+            # an inaccurate optimum is accepted below and checked against (34) exactly by
+            # _enforce_34, so cvxpy's warning says nothing the user must act on
+            warnings.filterwarnings("ignore", "Solution may be inaccurate", UserWarning)
+            problem.solve(solver=cp.CLARABEL)
     except cp.SolverError as e:  # pragma: no cover - backend failure
         raise SolverError(f"Problem 2 (LMI): the conic solver failed: {e}") from e
     if problem.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or Y.value is None:
