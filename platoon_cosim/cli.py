@@ -9,14 +9,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import shutil
 import sys
 from collections.abc import Sequence
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from controllers.qp import DEFAULT_BACKEND
 from platoon_cosim import __version__
-from platoon_cosim.errors import PlatoonError
+from platoon_cosim.errors import PlatoonError, UsageError
 
 PROG = "platoon-cosim"
 
@@ -114,8 +117,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
-#: The bundled scenarios (a folder each) and the default one.
-SCENARIOS_DIR = Path(__file__).resolve().parent.parent / "sumo_scenarios"
+#: The bundled scenarios (a folder each; package data, wherever the package is installed) and the
+#: default one.
+SCENARIOS_DIR = Path(str(resources.files("sumo_scenarios")))
 DEFAULT_SCENARIO = "cut_in_constant_speed"
 
 
@@ -136,7 +140,30 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
                           for m in s.manoeuvres) or "vehicle-following"  # fmt: skip
         default = "  (default)" if folder.name == DEFAULT_SCENARIO else ""
         print(f"{folder.name:24s} {len(s.members)} trucks behind {s.leader}, {kinds}; "
-              f"{s.sumocfg.relative_to(SCENARIOS_DIR.parent)}{default}")  # fmt: skip
+              f"{s.sumocfg}{default}")  # fmt: skip
+    return 0
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    """``platoon-cosim init DIR [--from NAME]``: a bundled scenario copied into DIR to edit."""
+    names = {p.name: p for p in bundled_scenarios()}
+    source = names.get(args.source)
+    if source is None:
+        raise UsageError(f"--from {args.source!r}: no such bundled scenario; expected one of "
+                         f"{', '.join(sorted(names))}")  # fmt: skip
+    target: Path = args.dir
+    if target.exists() and (not target.is_dir() or any(target.iterdir())):
+        raise UsageError(f"{target}: exists and is not an empty folder; choose a new one")
+    partial = target.with_name(f".{target.name}.partial-init")
+    shutil.rmtree(partial, ignore_errors=True)
+    try:  # copied aside, then moved into place: never half a scenario
+        shutil.copytree(source, partial, ignore=shutil.ignore_patterns("__pycache__"))
+        if target.exists():
+            target.rmdir()
+        partial.rename(target)
+    finally:
+        shutil.rmtree(partial, ignore_errors=True)
+    print(f"{target}: a copy of {args.source}; run it with: {PROG} run {target}")
     return 0
 
 
@@ -222,6 +249,11 @@ def build_parser() -> argparse.ArgumentParser:
     run.set_defaults(func=cmd_run)
     scen = sub.add_parser("scenarios", help="list the bundled scenarios")
     scen.set_defaults(func=cmd_scenarios)
+    init = sub.add_parser("init", help="copy a bundled scenario into a new folder to edit")
+    init.add_argument("dir", type=Path, metavar="DIR", help="the new scenario folder")
+    init.add_argument("--from", dest="source", default=DEFAULT_SCENARIO, metavar="NAME",
+                      help=f"the bundled scenario (default: {DEFAULT_SCENARIO})")  # fmt: skip
+    init.set_defaults(func=cmd_init)
 
     bench = sub.add_parser(
         "bench", help="time the DMPC and NMPC solvers on this machine (short runs, < 1 min)"
@@ -253,5 +285,11 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 def console() -> None:
-    """Console-script wrapper: exit with :func:`main`'s status."""
-    sys.exit(main())
+    """Console-script wrapper: exit with :func:`main`'s status (quietly into a closed pipe)."""
+    try:
+        status = main()
+        sys.stdout.flush()
+    except BrokenPipeError:  # `platoon-cosim scenarios | head`: the reader has gone
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        status = 0
+    sys.exit(status)

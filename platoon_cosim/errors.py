@@ -6,7 +6,10 @@ from pathlib import Path
 
 from controllers.errors import ParameterError, PlatoonError, SolverError
 
-__all__ = ["ParameterError", "PlatoonError", "ScenarioError", "SimulationError", "SolverError"]
+__all__ = [
+    "ParameterError", "PlatoonError", "ScenarioError", "SimulationError", "SolverError",
+    "UsageError",
+]  # fmt: skip
 
 
 class ScenarioError(PlatoonError, ValueError):
@@ -28,6 +31,10 @@ class ScenarioError(PlatoonError, ValueError):
         self.message = message
         where = f"{self.path}: {key}: " if key else f"{self.path}: "
         super().__init__(where + message)
+
+
+class UsageError(PlatoonError, ValueError):
+    """A command line asks for something that cannot be done (a folder that exists, a name)."""
 
 
 class SimulationError(PlatoonError, RuntimeError):

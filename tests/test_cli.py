@@ -206,3 +206,32 @@ def test_run_refuses_a_scenario_the_trucks_cannot_drive(tmp_path, old, new, mess
     assert line.startswith(f"platoon-cosim: error: {toml}: "), line
     assert re.search(message, line), line
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scenario"]  # no out/, no out/NAME
+
+
+def test_init_copies_a_bundled_scenario_that_loads(tmp_path, capsys):
+    from platoon_cosim.scenario import load_scenario
+
+    assert main(["init", str(tmp_path / "mine"), "--from", "cut_out_varying_speed"]) == 0
+    assert f"run it with: platoon-cosim run {tmp_path / 'mine'}" in capsys.readouterr().out
+    assert load_scenario(tmp_path / "mine").name == "mine"
+    (tmp_path / "empty").mkdir()
+    assert main(["init", str(tmp_path / "empty")]) == 0  # an empty folder is fine
+    assert (tmp_path / "empty" / "platoon.toml").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [(["--from", "nope"], "--from 'nope': no such bundled scenario; expected one of "),
+     ([], "exists and is not an empty folder")],
+)  # fmt: skip
+def test_init_refuses_without_writing(tmp_path, capsys, args, message):
+    target = tmp_path / "there"
+    if not args:
+        target.mkdir()
+        (target / "keep.txt").write_text("mine")
+    assert main(["init", str(target), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("platoon-cosim: error: ") and message in err and "Traceback" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["there"] if not args else [])
+    if not args:
+        assert [p.name for p in target.iterdir()] == ["keep.txt"]
