@@ -69,6 +69,8 @@ class LoopState:
     fired: set[int] = field(default_factory=set)  # manoeuvres already triggered
     road_bounds: list[tuple[float, float]] | None = None  # (23) per lane, from the network
     removed: set[str] = field(default_factory=set)
+    # SUMO's leader of each controlled truck in its lane at this step: (id, bumper gap [m])
+    leaders: dict[str, tuple[str, float] | None] = field(default_factory=dict)
 
 
 def road_bounds(road: Road, width: float) -> list[tuple[float, float]]:
@@ -170,7 +172,7 @@ def run_loop(
             if st.controller is not None and scenario.leader in step.vehicles:
                 t_ctrl0 = time.perf_counter()
                 out, states = _control_step(scenario, st, step, road, lanes, sumo, t)
-                rec.record(t, out, states, st.plants, step)  # the plant states at t
+                rec.record(t, out, states, st.plants, step, st.leaders)  # the plant states at t
                 phase = out.decision.phase.value
                 for vid in out.released:  # the supervisor gives it up: SUMO drives it
                     sumo.release(vid)
@@ -297,11 +299,15 @@ def _control_step(
             st.fired.add(i)
             requests.append(m.request)
     lead, follow = _target_neighbours(scenario, ctrl, states, lanes, sumo, requests)
-    # the vehicle ahead of each controlled truck outside the platoon's lane, in its own lane
+    # SUMO's leader of each controlled truck in its own lane (sublane-aware), for the recorded
+    # gaps; outside the platoon's lane it is an obstacle for collision avoidance
+    st.leaders = {}
     obstacles = {}
     for vid in ctrl.trucks:
-        if vid in states and step.vehicles[vid].lane_index != lane:
-            ahead = sumo.leader(vid, OBSTACLE_RANGE_M)
+        if vid not in states:
+            continue
+        st.leaders[vid] = ahead = sumo.leader(vid, OBSTACLE_RANGE_M)
+        if step.vehicles[vid].lane_index != lane:
             if ahead is not None and ahead[0] not in states and ahead[0] in step.vehicles:
                 obstacles[ahead[0]] = _sumo_road_state(road, step.vehicles[ahead[0]], scenario)
     out = ctrl.step(

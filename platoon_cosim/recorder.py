@@ -30,7 +30,7 @@ TIMESERIES_COLUMNS = [
     "t", "vehicle", "phase", "predecessor", "lane_target", "x", "y", "psi", "v_x", "v_y",
     "gamma", "F_x", "delta_f", "e_x", "e_y", "e_psi", "v_x_ref", "v_y_ref", "gamma_ref", "gap",
     "outer_solve_s", "inner_solve_s", "fallback", "F_x_applied", "delta_f_applied", "kappa",
-    "manoeuvring",
+    "manoeuvring", "lane_gap",
 ]  # fmt: skip
 #: Columns of ``events.csv``.
 EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason"]
@@ -93,6 +93,7 @@ class Recorder:
         states: dict[str, RoadState],
         plants: dict[str, np.ndarray],
         step: SumoStep,
+        leaders: dict[str, tuple[str, float] | None] | None = None,
     ) -> None:
         """One row per controlled truck at ``t`` (plant state at ``t``, before integrating)."""
         self.record_sumo(t, step)
@@ -116,12 +117,14 @@ class Recorder:
                 self.outer_u.setdefault(vid, []).append((t, outer.u0.copy()))
                 self.softened += outer.status is OuterStatus.SOFTENED
             z = cmd.zeta[0]
+            ahead = (leaders or {}).get(vid)
+            lane_gap = ahead[1] if ahead is not None else math.nan
             self.rows.append((
                 t, vid, d.phase.value, a.predecessor, a.lane, p[0], p[1], p[2], p[3], p[4], p[5],
                 cmd.F_x, cmd.delta_f, e[0], e[1], e[2], z[0], z[1], z[2], gap,
                 outer.solve_time_s if outer is not None else math.nan,
                 cmd.inner.solve_time_s, fallback, p[6], p[7], me.curvature,  # p[6:8]: the actuators
-                vid in out.manoeuvring,
+                vid in out.manoeuvring, lane_gap,
             ))  # fmt: skip
 
     def finish(self, wall_s: float) -> None:
@@ -200,7 +203,8 @@ class Recorder:
             "collisions_platoon": len(self.platoon_collisions()),
             "collisions_total": len(self.collisions),
             "collisions": [self._collision(c) for c in self.platoon_collisions()],
-            "min_gap_m": float(ts["gap"].min()) if not ts.empty else None,
+            # to the vehicle ahead in the same lane (a candidate beside its slot is no gap)
+            "min_gap_m": _finite_min(ts["lane_gap"]) if not ts.empty else None,
             "phases": phases,
             "settled_from_s": settled_from,
             "spacing_error_settled": stats("e_x"),
@@ -235,3 +239,10 @@ class Recorder:
         summary = self.summary()
         atomic_write_text(folder / "summary.json", json.dumps(summary, indent=2) + "\n")
         return summary
+
+
+def _finite_min(values: pd.Series) -> float | None:
+    """The smallest finite value, or ``None`` when there is none."""
+    v = values.to_numpy(dtype=float)
+    v = v[np.isfinite(v)]
+    return float(v.min()) if v.size else None

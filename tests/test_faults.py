@@ -153,10 +153,13 @@ def test_a_spinning_truck_is_handed_back_to_sumo(runs):
     t_r = float(released["t"].iloc[0])
     assert t_r - fault_time(run, "V1") < 1.0
     assert run.ts[(run.ts["vehicle"] == "V1") & (run.ts["t"] > t_r)].empty  # no longer ours
-    # the run carries on with the others, which keep clear of it
+    # the run carries on with the others, which keep clear of it: SUMO puts the spun truck
+    # 5.6 m ahead of V2 in its lane, closing at 6 m/s; V2's collision avoidance (an emergency
+    # braking event) stops short of it
     after = run.ts[run.ts["t"] > t_r + 10.0]
     assert set(after["vehicle"]) == {"V2", "V3"}
-    assert run.summary["min_gap_m"] >= STANDSTILL_GAP
+    assert len(run.reasons("emergency braking: V2")) >= 1
+    assert run.summary["min_gap_m"] > 0.3
 
 
 def test_a_small_gust_is_no_fault(runs):
