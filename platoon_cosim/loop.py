@@ -69,6 +69,7 @@ class LoopState:
     fired: set[int] = field(default_factory=set)  # manoeuvres already triggered
     road_bounds: list[tuple[float, float]] | None = None  # (23) per lane, from the network
     removed: set[str] = field(default_factory=set)
+    driven: set[str] = field(default_factory=set)  # trucks whose poses this loop pushed last step
     # SUMO's leader of each controlled truck in its lane at this step: (id, bumper gap [m])
     leaders: dict[str, tuple[str, float] | None] = field(default_factory=dict)
 
@@ -147,6 +148,9 @@ def run_loop(
             rec.add_sumo_time(time.perf_counter() - t_sumo0)
             t = step.time
             _handle_arrivals(step, st, rec, scenario)
+            # trucks not driven at the last step: SUMO moved them in this one, follow SUMO
+            for vid in [v for v in st.plants if v not in st.driven]:
+                _sync_plant(st, plant, scenario, step, vid)
             for vid in step.departed:
                 if vid in controlled and vid in step.vehicles:
                     sumo.take_over(vid)
@@ -190,12 +194,10 @@ def run_loop(
                         vid, nx[0], nx[1], nx[2], nx[3], cog_to_front(scenario, st.lengths[vid])
                     )
                 rec.add_control_time(time.perf_counter() - t_ctrl0)
-                uncontrolled = [v for v in st.plants if v not in out.commands]
+                st.driven = {v for v in out.commands if v in st.plants}
             else:
                 rec.record_sumo(t, step)
-                uncontrolled = list(st.plants)
-            for vid in uncontrolled:  # not driven this step: SUMO moved it, follow SUMO
-                _sync_plant(st, plant, scenario, step, vid)
+                st.driven = set()
             if progress is not None:
                 progress(t)
             if stop is not None and t >= stop - 1e-9:

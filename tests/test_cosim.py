@@ -117,6 +117,26 @@ def test_background_traffic_present_and_moving(run):
 
 def test_fcd_equals_the_plant_poses(run):
     _, scenario, out, _ = run
+    assert_fcd_equals_the_plant(scenario, out)
+
+
+def test_fcd_equals_the_plant_at_a_delayed_take_over(tmp_path):
+    """Trucks that SUMO inserts with its insertion checks depart late, one by one, and are
+    driven by SUMO until the last member is there; their plant follows SUMO until the step the
+    controllers take them over, that step included (it lagged one step, 1 m at 20 m/s)."""
+    folder = tmp_path / "checked"
+    shutil.copytree(ROOT / "cut_in_constant_speed", folder)
+    routes = folder / "routes.rou.xml"
+    routes.write_text(routes.read_text().replace(' insertionChecks="none"', ""))
+    out = tmp_path / "out"
+    run_cli(folder, out, 10.0)
+    ts = pd.read_parquet(out / "timeseries.parquet")
+    assert ts["t"].min() > 0.5  # the take-over was delayed
+    assert_fcd_equals_the_plant(load_scenario(folder), out)
+
+
+def assert_fcd_equals_the_plant(scenario, out: Path) -> None:
+    """SUMO's fcd position of every controlled truck is its plant pose at every recorded row."""
     ts = pd.read_parquet(out / "timeseries.parquet")
     fcd = {}
     for step in ET.parse(out / "fcd.xml").getroot().iter("timestep"):
