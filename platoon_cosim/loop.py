@@ -204,6 +204,12 @@ def run_loop(
                 break
             if step.finished:
                 break
+    for i, m in enumerate(scenario.manoeuvres):  # never silent: a request that never came
+        if i not in st.fired:
+            req = m.request
+            why = (f"trigger: manoeuvre[{i}] ({req.kind.value} of {req.vehicle}) "
+                   f"{m.trigger.describe()} never fired; the run ended at {t:g} s")  # fmt: skip
+            rec.event(fsm.Event(t, req.vehicle, "", "", why))
     rec.finish(time.perf_counter() - wall0)
     return rec
 

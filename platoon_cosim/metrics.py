@@ -100,6 +100,7 @@ EVENT_PREFIXES = {
     "fault:": "fault",
     "emergency braking:": "emergency_braking",
     "injected:": "injected_fault",
+    "trigger:": "trigger_not_fired",
 }
 
 
@@ -582,7 +583,7 @@ def event_counts(events: pd.DataFrame | None, vehicles: list[str] | None = None)
     -------
     dict
         ``overall``: ``{"limit": n, "abort": n, "fault": n, "emergency_braking": n,
-        "injected_fault": n}``;
+        "injected_fault": n, "trigger_not_fired": n}``;
         ``per_truck``: the same by truck id (the given ``vehicles`` and every event's vehicle).
     """
     zero = dict.fromkeys(EVENT_PREFIXES.values(), 0)

@@ -87,6 +87,10 @@ class TimeTrigger:
         """Whether the trigger fires in the step that ends at ``t``."""
         return t - step < self.time <= t + 1e-9
 
+    def describe(self) -> str:
+        """The trigger as ``platoon.toml`` writes it."""
+        return f"{{ time = {self.time:g} }}"
+
 
 #: Triggers a manoeuvre may have. SUMO-event triggers (induction loops, ramps) slot in here.
 Trigger = TimeTrigger

@@ -308,3 +308,15 @@ def test_acceleration_weight_removes_the_speed_undershoot(tmp_path):
         undershoot[name] = 20.0 - ts.loc[ts["vehicle"] == "V2", "v_x"].min()
     assert undershoot["default"] < 0.2
     assert undershoot["table_iii"] > 1.0
+
+
+def test_a_trigger_that_never_fires_is_an_event(tmp_path):
+    """The default scenario's cut-in is due at 40 s; a run that ends at 10 s says so."""
+    out = tmp_path / "out"
+    summary = run_cli(ROOT / "cut_in_constant_speed", out, 10.0)
+    events = pd.read_csv(out / "events.csv")
+    unfired = events[events["reason"].str.startswith("trigger: ")]
+    assert unfired["reason"].tolist() == [
+        "trigger: manoeuvre[0] (cut-in of V2) { time = 40 } never fired; the run ended at 9.95 s"
+    ]
+    assert summary["envelope"]["events"]["trigger_not_fired"] == 1

@@ -319,9 +319,9 @@ def test_event_counts():
     )
     c = metrics.event_counts(ev, ["V1", "V2", "V3", "V4"])
     assert c["overall"] == {"limit": 3, "abort": 1, "fault": 1, "emergency_braking": 1,
-                            "injected_fault": 0}  # fmt: skip
+                            "injected_fault": 0, "trigger_not_fired": 0}  # fmt: skip
     assert c["per_truck"]["V1"] == {"limit": 2, "abort": 0, "fault": 0, "emergency_braking": 0,
-                                    "injected_fault": 0}  # fmt: skip
+                                    "injected_fault": 0, "trigger_not_fired": 0}  # fmt: skip
     assert c["per_truck"]["V2"]["abort"] == 1 and c["per_truck"]["V3"]["fault"] == 1
     assert c["per_truck"]["V3"]["emergency_braking"] == 1
     assert c["per_truck"]["V4"] == dict.fromkeys(c["overall"], 0)
