@@ -176,6 +176,7 @@ class PlatoonController:
         self._settling: dict[str, float | None] = {}
         # each truck's last steady heading: (t [s], desired lane, heading [rad]), for its rate
         self._steady: dict[str, tuple[float, int, float]] = {}
+        self._sideslips: dict[tuple[float, float], float] = {}  # (v_x, kappa) -> v_y, this step
 
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
@@ -285,10 +286,18 @@ class PlatoonController:
         return k / (1.0 - k * lane_offset)
 
     def _steady_sideslip(self, me: RoadState, curvature: float) -> float:
-        """``v_y`` of the steady turn at ``curvature`` (with the envelope), else 0 [m/s]."""
+        """``v_y`` of the steady turn at ``curvature`` (with the envelope), else 0 [m/s].
+
+        Solved once per speed and curvature and step (the error state, the heading and the
+        reference of one truck all ask for it): :func:`steady_sideslip` inverts the Magic Formula.
+        """
         if self.params.envelope is None or curvature == 0.0:
             return 0.0
-        return steady_sideslip(self.params.vehicle, me.v_x, curvature)
+        key = (me.v_x, curvature)
+        v_y = self._sideslips.get(key)
+        if v_y is None:
+            v_y = self._sideslips[key] = steady_sideslip(self.params.vehicle, me.v_x, curvature)
+        return v_y
 
     def _steady_heading(self, me: RoadState, curvature: float) -> float:
         """Heading relative to the road of the steady turn [rad]: ``-v_y / v_x``.
@@ -359,6 +368,7 @@ class PlatoonController:
             lane inside the road (23); intersected with the per-centreline bounds of (24).
         """
         intruders = dict(intruders or {})
+        self._sideslips.clear()  # the steady turns of this step's states
         all_states = dict(states)
         for oid, ost in (obstacles or {}).items():
             all_states.setdefault(oid, ost)
