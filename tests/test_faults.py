@@ -79,10 +79,7 @@ def min_gap_behind(run: Run, vid: str) -> float:
 @pytest.mark.parametrize("name", list(CASES))
 def test_no_platoon_collision_and_events_counted(runs, name):
     run = runs[name]
-    if name == "steering-stuck-in-lane-change":  # it cannot keep its lane: none among the trucks
-        assert not [c for c in run.summary["collisions"] if c["both_platoon"]], name
-    else:
-        assert run.summary["collisions_platoon"] == 0, name
+    assert run.summary["collisions_platoon"] == 0, run.summary["collisions"]
     counts = run.summary["envelope"]["events"]
     assert counts["injected_fault"] == 1
     assert counts["fault"] == len(run.reasons("fault: "))
