@@ -242,7 +242,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     check_output_dir(out, force=args.force)
     show = not args.quiet and _sys.stderr.isatty()
     summary = run_scenario(scenario, out, end=args.end, seed=args.seed, gui=args.gui,
-                           csv=args.csv, force=args.force, progress=show)  # fmt: skip
+                           csv=args.csv, force=args.force, progress=show,
+                           figures=not args.no_figures)  # fmt: skip
     if not args.quiet:
         print(f"{scenario.name}: {summary['sim_time_s']:.1f} s simulated in "
               f"{summary['wall_time_s']:.1f} s ({summary['real_time_factor']:.1f}x real time); "
@@ -342,6 +343,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--csv", action="store_true", help="also write timeseries.csv")
     run.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
     run.add_argument("--force", action="store_true", help="replace an existing output folder")
+    run.add_argument("--no-figures", action="store_true",
+                     help="skip run.png and timing.png (about a second)")  # fmt: skip
     run.set_defaults(func=cmd_run)
     batch = sub.add_parser("batch", help="run a study's variants in parallel (Dask), resumably")
     batch.add_argument("study", type=Path, metavar="STUDY.toml", help="the study file")
