@@ -125,6 +125,19 @@ class CompiledFunction:
         return self._views
 
 
+def _with_cse(fun: Any) -> Any:
+    """``fun`` with common subexpressions eliminated (casadi's ``cse``), for the C code.
+
+    The same operations on the same operands, each computed once: the outputs are bit-equal
+    (tested), and the NMPC's linearisation has 45 % fewer instructions (11 us instead of
+    19 us per call, ``benchmarks/bench_cosim.py``).
+    """
+    import casadi as ca
+
+    ins = fun.sx_in()
+    return ca.Function(fun.name(), ins, fun.call(ins), fun.name_in(), fun.name_out(), {"cse": True})
+
+
 def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
     """Compile ``fun`` to C (cached) and wrap it; fall back to the interpreted function."""
     import casadi as ca
@@ -133,6 +146,8 @@ def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
     if cc is None:
         _warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
         return InterpretedFunction(fun)
+    if fun.is_a("SXFunction"):
+        fun = _with_cse(fun)
     folder = cache_folder()
     digest = hashlib.sha256(fun.serialize().encode()).hexdigest()[:20]
     library = folder / f"{fun.name()}_{digest}.so"

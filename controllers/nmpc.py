@@ -214,6 +214,12 @@ class Nmpc:
         self._limited = False  # the last solve had the envelope's limits
         # step t + 1 of each entry of U: how many rate steps u(t) is from the previous command
         self._steps_ahead = np.repeat(np.arange(1.0, h + 1), 2)
+        # work buffers of _limits (the bounds it sets are copied into _bounds_lo/_hi)
+        self._U_lo_buf, self._U_hi_buf = np.empty(2 * h), np.empty(2 * h)
+        self._p_buf, self._reach_buf, self._rate_full_buf = (np.empty(2 * h) for _ in range(3))
+        self._rate_buf = np.empty(self._n_rate)
+        # the last line-search evaluation: (U, outputs of ``_eval``), see ``_evaluate``
+        self._last_eval: tuple[FloatArray, list[FloatArray]] | None = None
         self._ipopt: Any = None
         self._ipopt_lam: tuple[Any, Any] | None = None
 
@@ -293,10 +299,17 @@ class Nmpc:
         wrap = codegen.fast_function if compiled else InterpretedFunction
         return wrap(lin), wrap(evaluate)
 
-    def _evaluate(self, x0: FloatArray, U: FloatArray, Z: FloatArray) -> tuple[float, FloatArray]:
-        """``r^T r`` (the cost (45) / cost_scale) and a copy of ``xhat(1..h)`` for ``U``."""
-        c, X, _, _ = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
-        return float(c[0, 0]), X.ravel().copy()
+    def _evaluate(self, x0: FloatArray, U: FloatArray, Z: FloatArray) -> float:
+        """``r^T r`` (the cost (45) / cost_scale) for ``U``; keeps the evaluation of ``U``.
+
+        :meth:`solve` reports the evaluation of the sequence it returns; when that is the last
+        one evaluated here (the accepted line-search trial), it is not evaluated again.
+        """
+        out = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
+        # the outputs are the compiled function's buffers, valid until its next call: solve()
+        # reads them before any other evaluation (of this or another truck) can come
+        self._last_eval = (U, out)
+        return float(out[0][0, 0])
 
     def reset(self) -> None:
         """Forget the warm start."""
@@ -311,24 +324,39 @@ class Nmpc:
 
     # -- solve -------------------------------------------------------------------------------
     def _limits(self, limits: InnerLimits) -> None:
-        """Per-step input bounds and rate limits (scaled units) from the envelope's limits."""
-        h, tau2 = self.params.h, self.params.tau2
-        m = self.vehicle.m
-        lo = np.array([max(limits.F_min, self.vehicle.F_x_min) / m, self.vehicle.delta_f_min])
-        hi = np.array([min(limits.F_max, self.vehicle.F_x_max) / m, self.vehicle.delta_f_max])
-        hi = np.maximum(hi, lo)
-        step = np.array([limits.F_rate / m, limits.delta_rate]) * tau2
-        U_lo, U_hi = np.tile(lo, h), np.tile(hi, h)
+        """Per-step input bounds and rate limits (scaled units) from the envelope's limits.
+
+        In scalars per input and one array operation per bound: this runs every step of every
+        truck (the same numbers as tiling the per-step vectors over the horizon).
+        """
+        veh, tau2 = self.vehicle, self.params.tau2
+        m = veh.m
+        lo_F, lo_d = max(limits.F_min, veh.F_x_min) / m, veh.delta_f_min
+        hi_F, hi_d = max(min(limits.F_max, veh.F_x_max) / m, lo_F), max(veh.delta_f_max, lo_d)
+        step_F, step_d = limits.F_rate / m * tau2, limits.delta_rate * tau2
+        U_lo, U_hi, rate = self._U_lo_buf, self._U_hi_buf, self._rate_buf
+        U_lo[0::2], U_lo[1::2], U_hi[0::2], U_hi[1::2] = lo_F, lo_d, hi_F, hi_d
+        rate[0::2], rate[1::2] = step_F, step_d
         if limits.u_prev is not None:
             # u(t) within (t + 1) steps of the previous command; out of [lo, hi] (a bound that
             # moved) it heads back into it at the full rate.
-            p = np.tile(np.array(limits.u_prev) / self._scale, h)
-            reach = self._steps_ahead * np.tile(step, h)
-            U_lo, U_hi = np.maximum(U_lo, p - reach), np.minimum(U_hi, p + reach)
+            p = self._p_buf
+            p[0::2], p[1::2] = limits.u_prev[0] / m, limits.u_prev[1] / self._scale[1]
+            reach = self._reach_buf
+            np.multiply(self._steps_ahead, self._rate_full(step_F, step_d), out=reach)
+            np.maximum(U_lo, p - reach, out=U_lo)
+            np.minimum(U_hi, p + reach, out=U_hi)
             stuck = U_lo > U_hi
-            U_lo[stuck] = U_hi[stuck] = np.where(p > U_hi, p - reach, p + reach)[stuck]
-        self._set_bounds(U_lo, U_hi, np.tile(step, h - 1))
+            if stuck.any():
+                U_lo[stuck] = U_hi[stuck] = np.where(p > U_hi, p - reach, p + reach)[stuck]
+        self._set_bounds(U_lo, U_hi, rate)
         self._limited = True
+
+    def _rate_full(self, step_F: float, step_d: float) -> FloatArray:
+        """The per-step rate limits over all h steps (scaled units)."""
+        full = self._rate_full_buf
+        full[0::2], full[1::2] = step_F, step_d
+        return full
 
     def _set_bounds(self, U_lo: FloatArray, U_hi: FloatArray, rate: FloatArray) -> None:
         """The simple bounds of U and the bounds ``+-rate`` of its changes, for both solvers."""
@@ -383,7 +411,11 @@ class Nmpc:
             status = InnerStatus.FALLBACK
             self.fallbacks += 1
         self._U = U
-        c, X, tv, excess = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
+        last, self._last_eval = self._last_eval, None
+        if last is not None and last[0] is U:
+            c, X, tv, excess = last[1]
+        else:
+            c, X, tv, excess = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
         xs = self._xs.copy()
         xs[0] = x0
         xs[1:] = X.reshape(h, 3)
@@ -426,7 +458,7 @@ class Nmpc:
             step, slope = 1.0, float(g @ d)
             while step > 1e-4:
                 trial = U + step * d
-                c_t, _ = self._evaluate(x0, trial, Z)
+                c_t = self._evaluate(x0, trial, Z)
                 if c_t <= cost + 1e-4 * step * slope:
                     break
                 step *= 0.5

@@ -102,7 +102,10 @@ def test_prediction_is_the_plant_model(inner):
              rng.uniform(veh.delta_f_min, veh.delta_f_max, inner.h)]
         )  # fmt: skip
         zeta = np.zeros((inner.h + 1, 3))
-        _, X = nmpc._evaluate(x0, (U / np.array([veh.m, 1.0])).ravel(), zeta.ravel())
+        _, X, _, _ = nmpc._eval(
+            x0, (U / np.array([veh.m, 1.0])).ravel(), zeta.ravel(), nmpc._xs_lo, nmpc._xs_hi
+        )
+        X = X.ravel()
         x = x0
         for t in range(inner.h):
             x = rk4_step(lambda s, u: dynamics(s, u, veh), x, U[t], inner.tau2, inner.n_substeps)
