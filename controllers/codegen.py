@@ -138,34 +138,56 @@ def _with_cse(fun: Any) -> Any:
     return ca.Function(fun.name(), ins, fun.call(ins), fun.name_in(), fun.name_out(), {"cse": True})
 
 
-def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
-    """Compile ``fun`` to C (cached) and wrap it; fall back to the interpreted function."""
+def compile_library(funs: list[Any], name: str, sources: tuple[Path, ...] = ()) -> Path:
+    """Generate ``funs`` to C, compile them with ``sources`` into one shared library (cached).
+
+    The library is named by ``name`` and a hash of the functions and of the sources' text, in
+    :func:`cache_folder`; it is built in a temporary folder and moved there whole, so a
+    concurrent process never loads a half-written file.
+
+    Raises
+    ------
+    OSError, subprocess.CalledProcessError
+        If there is no C compiler, or compiling fails.
+    """
     import casadi as ca
 
     cc = c_compiler()
     if cc is None:
+        raise OSError("no C compiler found")
+    funs = [_with_cse(f) if f.is_a("SXFunction") else f for f in funs]
+    digest = hashlib.sha256()
+    for f in funs:
+        digest.update(f.serialize().encode())
+    for src in sources:
+        digest.update(src.read_bytes())
+    folder = cache_folder()
+    library = folder / f"{name}_{digest.hexdigest()[:20]}.so"
+    if library.exists():
+        return library
+    folder.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=folder) as tmp:
+        gen = ca.CodeGenerator(f"{name}.c")
+        for f in funs:
+            gen.add(f)
+        c_file = gen.generate(tmp + os.sep)
+        tmp_lib = Path(tmp) / library.name
+        subprocess.run(
+            [cc, "-O2", "-fPIC", "-shared", c_file, *map(str, sources), "-o", str(tmp_lib), "-lm"],
+            check=True,
+            capture_output=True,
+        )
+        os.replace(tmp_lib, library)
+    return library
+
+
+def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
+    """Compile ``fun`` to C (cached) and wrap it; fall back to the interpreted function."""
+    if c_compiler() is None:
         _warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
         return InterpretedFunction(fun)
-    if fun.is_a("SXFunction"):
-        fun = _with_cse(fun)
-    folder = cache_folder()
-    digest = hashlib.sha256(fun.serialize().encode()).hexdigest()[:20]
-    library = folder / f"{fun.name()}_{digest}.so"
     try:
-        if not library.exists():
-            folder.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=folder) as tmp:
-                gen = ca.CodeGenerator(f"{fun.name()}.c")
-                gen.add(fun)
-                c_file = gen.generate(tmp + os.sep)
-                tmp_lib = Path(tmp) / library.name
-                subprocess.run(
-                    [cc, "-O2", "-fPIC", "-shared", c_file, "-o", str(tmp_lib), "-lm"],
-                    check=True,
-                    capture_output=True,
-                )
-                os.replace(tmp_lib, library)
-        return CompiledFunction(fun, library)
+        return CompiledFunction(fun, compile_library([fun], fun.name()))
     except (OSError, subprocess.CalledProcessError, ValueError) as e:
         _warn_once("compiling %s failed (%s): interpreted casadi functions", fun.name(), e)
         return InterpretedFunction(fun)

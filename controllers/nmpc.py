@@ -51,6 +51,7 @@ from controllers import _checks, codegen
 from controllers.codegen import InterpretedFunction
 from controllers.envelope import InnerLimits
 from controllers.errors import ParameterError
+from controllers.gauss_newton import STATUS, GaussNewtonKernel
 from controllers.vehicle import VehicleParams, dynamics, peak_slip_angle, rk4_step, slip_angles
 
 FloatArray = NDArray[np.float64]
@@ -59,7 +60,7 @@ log = logging.getLogger(__name__)
 SOLVERS = ("gauss-newton", "ipopt")
 
 #: Gauss-Newton functions by (model, weights, Gamma_h, compiled): see ``Nmpc.__init__``.
-_FUNCTIONS: dict[tuple[Any, ...], tuple[Any, Any]] = {}
+_FUNCTIONS: dict[tuple[Any, ...], tuple[Any, Any, GaussNewtonKernel | None]] = {}
 #: A bound that does not bind (DAQP's infinity).
 _UNBOUNDED = 1e30
 
@@ -202,12 +203,15 @@ class Nmpc:
                compiled and codegen.c_compiler() is not None)  # fmt: skip
         if key not in _FUNCTIONS:
             _FUNCTIONS[key] = self._build_functions(compiled)
-        self._lin, self._eval = _FUNCTIONS[key]
+        self._lin, self._eval, self._kernel = _FUNCTIONS[key]
         # bounds of the stacked constrained quantities [U; xhat(1..h); alpha(0..h-1); changes of
         # U], and of xhat(1..h) alone for the reported violation: inputs of the two functions
         self._bounds_lo = np.concatenate([self._U_lo, self._X_lo])
         self._bounds_hi = np.concatenate([self._U_hi, self._X_hi])
         self._xs_lo, self._xs_hi = np.tile(self._x_min, h), np.tile(self._x_max, h)
+        # the C iterations read these four in place (they are only ever updated in place)
+        self._bound_ptrs = (self._bounds_lo.ctypes.data, self._bounds_hi.ctypes.data,
+                            self._xs_lo.ctypes.data, self._xs_hi.ctypes.data)  # fmt: skip
         self._xs = np.empty((h + 1, 3))
         self._U: FloatArray | None = None  # previous solution (scaled)
         self._U_lo0, self._U_hi0 = self._U_lo, self._U_hi  # (7) alone
@@ -252,7 +256,7 @@ class Nmpc:
         r.append(ca.mtimes(Lh, x - Z[3 * h : 3 * h + 3]))  # ||xhat_e(h)||_{Gamma_h}
         return ca.vertcat(*r), ca.vertcat(*xs[1:]), ca.vertcat(*slips)
 
-    def _build_functions(self, compiled: bool) -> tuple[Any, Any]:
+    def _build_functions(self, compiled: bool) -> tuple[Any, Any, GaussNewtonKernel | None]:
         """The two functions of a Gauss-Newton step, compiled to C when asked (and possible).
 
         ``lin(x0, U, Z, lo, hi)``, the QP at the clipped guess ``Uc = clip(U, lo_U, hi_U)``:
@@ -297,7 +301,10 @@ class Nmpc:
              ca.mmax(ca.fmax(X - xs_hi, xs_lo - X))],
         )  # fmt: skip
         wrap = codegen.fast_function if compiled else InterpretedFunction
-        return wrap(lin), wrap(evaluate)
+        kernel = None
+        if compiled:
+            kernel = GaussNewtonKernel.build(lin, evaluate, (n_u, n_g, self._n_rate, h))
+        return wrap(lin), wrap(evaluate), kernel
 
     def _evaluate(self, x0: FloatArray, U: FloatArray, Z: FloatArray) -> float:
         """``r^T r`` (the cost (45) / cost_scale) for ``U``; keeps the evaluation of ``U``.
@@ -398,6 +405,8 @@ class Nmpc:
             self._set_bounds(self._U_lo0, self._U_hi0, np.full(self._n_rate, _UNBOUNDED))
             self._limited = False
         guess = self._initial_guess()
+        if self._kernel is not None and self.params.solver == "gauss-newton":
+            return self._solve_compiled(t0, x0, guess, Z)
         try:
             if self.params.solver == "ipopt":
                 U, iterations, status = self._solve_ipopt(x0, guess, Z)
@@ -428,6 +437,46 @@ class Nmpc:
             cost=float(c[0, 0]) * self._cost_scale,
             state_violation=max(float(excess[0, 0]), 0.0),
             terminal_value=float(tv[0, 0]),
+        )
+
+    def _solve_compiled(
+        self, t0: float, x0: FloatArray, guess: FloatArray, Z: FloatArray
+    ) -> InnerResult:
+        """:meth:`solve`'s Gauss-Newton iterations in one C call (:mod:`controllers.gauss_newton`).
+
+        The same numbers as :meth:`_solve_gauss_newton` followed by the evaluation of the
+        solution (tested); a failed solve falls back in the same way.
+        """
+        kernel = self._kernel
+        assert kernel is not None
+        h = self.params.h
+        U = kernel.solve(x0, guess, Z, self._bound_ptrs, self.params.max_iterations,
+                         self.params.tolerance)  # fmt: skip
+        out = kernel.out
+        status = InnerStatus(STATUS[int(out[4])]) if U is not None else InnerStatus.FALLBACK
+        iterations = int(out[3]) if U is not None else 0
+        xs = self._xs.copy()
+        xs[0] = x0
+        if status is InnerStatus.FALLBACK:
+            U = np.clip(guess, self._U_lo, self._U_hi)
+            self.fallbacks += 1
+            c, X, tv, excess = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
+            cost, tv_, exc = float(c[0, 0]), float(tv[0, 0]), float(excess[0, 0])
+            xs[1:] = X.reshape(h, 3)
+        else:
+            cost, tv_, exc = float(out[0]), float(out[1]), float(out[2])
+            xs[1:] = kernel.X.reshape(h, 3)
+        assert U is not None
+        self._U = U
+        return InnerResult(
+            u=U.reshape(h, 2) * self._scale,
+            x=xs,
+            status=status,
+            solve_time_s=time.perf_counter() - t0,
+            iterations=iterations,
+            cost=cost * self._cost_scale,
+            state_violation=max(exc, 0.0),
+            terminal_value=tv_,
         )
 
     def _solve_gauss_newton(

@@ -165,3 +165,44 @@ def test_bad_inner_parameters(changes, field):
     with pytest.raises(ParameterError) as e:
         InnerLoopParams(**changes)
     assert e.value.field == field
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_compiled_iterations_equal_the_python_ones(inner, iterations):
+    """gauss_newton.c runs the Python iterations operation for operation: the same results."""
+    from controllers.envelope import InnerLimits
+
+    if codegen.c_compiler() is None:
+        pytest.skip("no C compiler")  # pragma: no cover - CI has gcc
+    veh = VehicleParams.default_truck()
+    params = dataclasses.replace(inner, max_iterations=iterations)
+    fast, slow = (Nmpc(veh, params, gamma_h(params, veh)) for _ in range(2))
+    assert fast._kernel is not None
+    slow._kernel = None  # the Python iterations
+    rng = np.random.default_rng(3)
+    x0 = np.array([20.0, 0.0, 0.0])
+    statuses = set()
+    for k in range(300):
+        zeta = np.tile([20.0 + 3.0 * np.sin(k / 20.0), 0.0, 0.05 * np.sin(k / 7.0)],
+                       (params.h + 1, 1))  # fmt: skip
+        if k % 50 == 25:  # a state bound (8) infeasible from here: v_y beyond its bound
+            x = np.array([x0[0], 1.5 * veh.v_y_max, x0[2]])
+        else:
+            x = x0
+        u_prev = (rng.uniform(-5e4, 5e4), rng.uniform(-0.01, 0.01)) if k % 3 else None
+        limits = InnerLimits(-8e4, 4e4, 2.5e4, 0.3, u_prev) if k % 2 else None
+        a, b = fast.solve(x, zeta, limits), slow.solve(x, zeta, limits)
+        np.testing.assert_array_equal(a.u, b.u)
+        np.testing.assert_array_equal(a.x, b.x)
+        assert (a.status, a.iterations, a.cost, a.state_violation, a.terminal_value) == (
+            b.status,
+            b.iterations,
+            b.cost,
+            b.state_violation,
+            b.terminal_value,
+        )
+        statuses.add(a.status)
+        x0 = a.x[1] + rng.normal(0.0, [0.05, 0.005, 0.001])
+    assert InnerStatus.STATE_SOFTENED in statuses  # the second QP, without (8)
+    if iterations > 1:
+        assert InnerStatus.ITERATION_LIMIT in statuses
