@@ -12,6 +12,12 @@ co-simulation starts SUMO with (sublane model, outputs, seed, end), run by the `
 SUMO's own drivers for the trucks too, timed in this process. Its real-time factor bounds what any
 controller implementation can reach; the co-simulation's is printed as a ratio of it.
 
+After that table, :func:`option_costs` prints what SUMO's options cost SUMO alone, on the default
+scenario and the 20-truck case: (a) the co-simulation's default command line, (b) the sublane
+model off, (c) no outputs, (d) the fcd of every vehicle, (e) the study outputs, (f) the
+background drivers' action-step length 1.0 s (SUMO alone: every vehicle's), each as wall time
+and ratio to (a), all measured in the same process (``--json``: under ``"sumo_options"``).
+
 Usage: ``python benchmarks/bench_cosim.py [--json] [--end T]``.
 """
 
@@ -58,19 +64,69 @@ def truck_steps(out: Path) -> int:
     return len(pd.read_parquet(out / "timeseries.parquet", columns=["t"]))
 
 
-def sumo_alone(scenario: Path, out: Path, end: float | None) -> float:
-    """Wall time [s] of SUMO alone on ``scenario``, with the co-simulation's own command line."""
+def cosim_command(scenario: Path, out: Path | None, end: float | None, **options: Any) -> list[str]:
+    """The SUMO command line of the co-simulation of ``scenario`` (``options``: the adapter's)."""
     from platoon_cosim.loop import SUMO_ARGS
     from platoon_cosim.scenario import load_scenario
     from platoon_cosim.sumo_adapter import SumoAdapter
 
-    sumocfg = next(scenario.glob("*.sumocfg"))
-    stop = end if end is not None else load_scenario(sumocfg).end  # as the co-simulation's
-    cmd = SumoAdapter(sumocfg, seed=1, end=stop, output_dir=out, extra_args=SUMO_ARGS).command()
-    out.mkdir(parents=True)
+    sc = load_scenario(next(scenario.glob("*.sumocfg")))
+    stop = end if end is not None else sc.end  # as the co-simulation's
+    extra = (*SUMO_ARGS, *options.pop("extra_args", ()))
+    return SumoAdapter(sc.sumocfg, seed=1, end=stop, output_dir=out, extra_args=extra,
+                       watch=(sc.leader, *sc.controlled), **options).command()  # fmt: skip
+
+
+def time_sumo(cmd: list[str], out: Path | None) -> float:
+    """Wall time [s] of the ``sumo`` binary with ``cmd``."""
+    if out is not None:
+        out.mkdir(parents=True)
     t0 = time.perf_counter()
     subprocess.run(cmd, check=True, capture_output=True)
     return time.perf_counter() - t0
+
+
+def sumo_alone(scenario: Path, out: Path, end: float | None) -> float:
+    """Wall time [s] of SUMO alone on ``scenario``, with the co-simulation's own command line."""
+    return time_sumo(cosim_command(scenario, out, end), out)
+
+
+#: :func:`option_costs`' variants: label -> (SumoAdapter options, with an output folder).
+OPTIONS: dict[str, tuple[dict[str, Any], bool]] = {
+    "(a) co-simulation default": ({}, True),
+    "(b) sublane model off": ({"extra_args": ("--lateral-resolution", "-1")}, True),
+    "(c) no outputs": ({}, False),
+    "(d) fcd of all vehicles": ({"fcd": "all"}, True),
+    "(e) study outputs": ({"study_outputs": True}, True),
+    "(f) action step 1.0 s": ({"action_step_length": 1.0}, True),
+}
+
+
+def option_costs(end: float | None = None) -> dict[str, dict[str, dict[str, float]]]:
+    """SUMO alone under each of :data:`OPTIONS`: wall time [s] and its ratio to (a).
+
+    On the default scenario and the 20-truck case, the variants of one case run one after the
+    other in this process. (f) is SUMO's ``--default.action-step-length`` for every vehicle:
+    SUMO alone has no adapter to keep the platoon's at the step length.
+    """
+    gen = _generator()
+    costs: dict[str, dict[str, dict[str, float]]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        twenty = Path(tmp) / "following_20"
+        gen.write(twenty, gen.following(20))
+        scenarios = {"default": ROOT / "sumo_scenarios" / "cut_in_constant_speed",
+                     "20 trucks": twenty}  # fmt: skip
+        for name, folder in scenarios.items():
+            rows: dict[str, dict[str, float]] = {}
+            for i, (label, (options, outputs)) in enumerate(OPTIONS.items()):
+                out = Path(tmp) / f"{name.replace(' ', '_')}_{i}" if outputs else None
+                wall = time_sumo(cosim_command(folder, out, end, **dict(options)), out)
+                rows[label] = {"wall_time_s": wall}
+            a = rows["(a) co-simulation default"]["wall_time_s"]
+            for r in rows.values():
+                r["ratio_to_a"] = r["wall_time_s"] / a
+            costs[name] = rows
+    return costs
 
 
 def measure(end: float | None = None) -> dict[str, dict[str, float]]:
@@ -113,9 +169,10 @@ def main() -> None:
     parser.add_argument("--json", action="store_true")
     parser.add_argument("--end", type=float, help="end time [s] of every run")
     args = parser.parse_args()
-    cases = measure(args.end)
+    cases: dict[str, Any] = dict(measure(args.end))
+    options = option_costs(args.end)
     if args.json:
-        print(json.dumps(cases, indent=2))
+        print(json.dumps(cases | {"sumo_options": options}, indent=2))
         return
     print(f"{'case':12s} {'sim [s]':>8s} {'wall [s]':>9s} {'x real time':>12s} {'SUMO':>6s} "
           f"{'ctrl':>6s} {'rest':>6s} {'background':>11s} {'ctrl/truck-step':>16s} "
@@ -135,6 +192,13 @@ def main() -> None:
             f"target {name}: >= {target:.0f}x real time: {rtf:.1f}x {verdict}; "
             f"SUMO alone {ceiling:.1f}x{bound}"
         )
+    print("\nSUMO alone: what its options cost (wall time [s], ratio to (a))")
+    labels = list(OPTIONS)
+    print(f"{'option':28s} " + " ".join(f"{n:>20s}" for n in options))
+    for label in labels:
+        cells = [options[n][label] for n in options]
+        print(f"{label:28s} " + " ".join(f"{c['wall_time_s']:11.2f} s {c['ratio_to_a']:5.2f}x"
+                                         for c in cells))  # fmt: skip
 
 
 if __name__ == "__main__":

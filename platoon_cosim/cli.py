@@ -25,6 +25,7 @@ from typing import Any
 from controllers.qp import DEFAULT_BACKEND
 from platoon_cosim import __version__
 from platoon_cosim.errors import PlatoonError, UsageError
+from platoon_cosim.sumo_adapter import FCD_CHOICES  # loads no SUMO module
 
 PROG = "platoon-cosim"
 
@@ -235,15 +236,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     from platoon_cosim.outputs import check_output_dir
     from platoon_cosim.run import run_scenario
     from platoon_cosim.scenario import load_scenario
+    from platoon_cosim.sumo_adapter import check_action_step_length
 
     target = args.scenario or SCENARIOS_DIR / DEFAULT_SCENARIO
     scenario = load_scenario(Path(target))
+    if args.action_step_length is not None:
+        why = check_action_step_length(args.action_step_length, scenario.step_length)
+        if why is not None:
+            raise UsageError(f"--action-step-length {args.action_step_length:g}: {why} "
+                             f"(the step length of {scenario.sumocfg})")  # fmt: skip
     out = args.out or Path("out") / scenario.name
     check_output_dir(out, force=args.force)
     show = not args.quiet and _sys.stderr.isatty()
     summary = run_scenario(scenario, out, end=args.end, seed=args.seed, gui=args.gui,
                            csv=args.csv, force=args.force, progress=show,
-                           figures=not args.no_figures)  # fmt: skip
+                           figures=not args.no_figures, fcd=args.fcd,
+                           action_step_length=args.action_step_length)  # fmt: skip
     if not args.quiet:
         print(f"{scenario.name}: {summary['sim_time_s']:.1f} s simulated in "
               f"{summary['wall_time_s']:.1f} s ({summary['real_time_factor']:.1f}x real time); "
@@ -345,6 +353,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="store_true", help="replace an existing output folder")
     run.add_argument("--no-figures", action="store_true",
                      help="skip run.png and timing.png (about a second)")  # fmt: skip
+    run.add_argument("--fcd", choices=FCD_CHOICES, default="platoon",
+                     help="SUMO's fcd.parquet: the platoon's vehicles (default), all vehicles, "
+                          "or none")  # fmt: skip
+    run.add_argument("--action-step-length", type=float, metavar="S",
+                     help="background drivers' action-step length [s], a whole multiple of the "
+                          "scenario's step length (default: SUMO's, the step length)")  # fmt: skip
     run.set_defaults(func=cmd_run)
     batch = sub.add_parser("batch", help="run a study's variants in parallel (Dask), resumably")
     batch.add_argument("study", type=Path, metavar="STUDY.toml", help="the study file")

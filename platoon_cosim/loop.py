@@ -34,6 +34,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -123,6 +124,8 @@ def run_loop(
     gui: bool = False,
     progress: Callable[[float], None] | None = None,
     study_outputs: bool = False,
+    fcd: Literal["platoon", "all", "none"] | None = None,
+    action_step_length: float | None = None,
 ) -> Recorder:
     """Run the co-simulation of ``scenario`` in SUMO and record it (the caller writes outputs).
 
@@ -131,7 +134,7 @@ def run_loop(
     scenario
         A validated scenario.
     out_dir
-        Folder for SUMO's own outputs (fcd, tripinfo, summary).
+        Folder for SUMO's own outputs (``fcd.parquet``, ``tripinfo.xml``, ``summary.xml``).
     end
         End time [s] (overrides the scenario's).
     seed
@@ -145,12 +148,21 @@ def run_loop(
         (:class:`~platoon_cosim.sumo_adapter.SumoAdapter`'s ``study_outputs``; read by
         :func:`platoon_cosim.traffic.traffic_metrics`). Off by default; it changes nothing of
         the run itself.
+    fcd
+        What SUMO's ``fcd.parquet`` holds: ``"platoon"`` (the leader, the controlled trucks and
+        the cut-in candidates), ``"all"`` (every vehicle) or ``"none"`` (no fcd); None is
+        ``"all"`` with ``study_outputs``, else ``"platoon"``
+        (:class:`~platoon_cosim.sumo_adapter.SumoAdapter`'s ``fcd``).
+    action_step_length
+        The background drivers' action-step length [s], a whole multiple of the step length;
+        None keeps SUMO's default (the step length). The platoon's vehicles decide every step.
     """
     road = scenario.road or Road.from_net(scenario.net_file, scenario.routes[scenario.leader])
     stop = end if end is not None else scenario.end
     with SumoAdapter(
         scenario.sumocfg, gui=gui, seed=seed, end=stop, output_dir=out_dir,
-        study_outputs=study_outputs, extra_args=SUMO_ARGS,
+        study_outputs=study_outputs, fcd=fcd, action_step_length=action_step_length,
+        extra_args=SUMO_ARGS,
         watch=(scenario.leader, *scenario.controlled), detectors=scenario.detectors,
         look_ahead=LOOK_AHEAD_M,
     ) as sumo:  # fmt: skip
@@ -169,18 +181,23 @@ def run_baseline_loop(
     end: float | None = None,
     seed: int | None = None,
     study_outputs: bool = False,
+    fcd: Literal["platoon", "all", "none"] | None = None,
+    action_step_length: float | None = None,
 ) -> Recorder:
     """The scenario's traffic with SUMO's own drivers for the trucks (a study's baseline).
 
     No truck is taken over; the leader follows ``leader.speed_profile`` as in the
     co-simulation. The recorder holds the background traffic and the collisions only.
+    ``study_outputs``, ``fcd`` and ``action_step_length`` are :func:`run_loop`'s (the platoon's
+    vehicles are the leader, the controlled trucks and the cut-in candidates).
     """
     stop = end if end is not None else scenario.end
     rec = Recorder(scenario, stop)
     wall0 = time.perf_counter()
     with SumoAdapter(
         scenario.sumocfg, seed=seed, end=stop, output_dir=out_dir, extra_args=SUMO_ARGS,
-        study_outputs=study_outputs,
+        study_outputs=study_outputs, fcd=fcd, action_step_length=action_step_length,
+        fcd_vehicles=(scenario.leader, *scenario.controlled),
     ) as sumo:  # fmt: skip
         rec.seed = sumo.seed_used
         while True:

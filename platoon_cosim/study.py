@@ -28,8 +28,9 @@ A study file (TOML) names a base scenario, the variants and the seeds:
 Keys are ``platoon.toml``'s (``table.key``; ``leader.speed_profile.t``; ``manoeuvre[0].trigger``)
 or SUMO-side knobs (:data:`SUMO_KNOBS`: ``sumo.demand_scale``, ``sumo.flow_per_lane``,
 ``sumo.truck_share``, and the background drivers' ``sumo.sigma``, ``sumo.tau``,
-``sumo.lcAssertive``, ``sumo.speedFactor``). The study file's structure and keys are checked
-on load (:func:`load_study`); a bad *value* fails its runs alone, with the loader's message.
+``sumo.lcAssertive``, ``sumo.speedFactor``, ``sumo.action_step_length``). The study file's
+structure and keys are checked on load (:func:`load_study`); a bad *value* fails its runs alone,
+with the loader's message.
 
 Every run's full configuration (the base scenario's content digest, the variant, the seed, the
 mode ``"platoon"`` or ``"baseline"``, the end time) is derived deterministically and hashed into
@@ -87,7 +88,15 @@ SUMO_KNOBS: dict[str, tuple[str, Callable[[Any], bool]]] = {
         "background drivers' speed factor (a number or normc(...))",
         lambda v: (_num(v) and v > 0) or isinstance(v, str),
     ),
+    # SUMO's --default.action-step-length (not a routes edit: run_scenario's action_step_length)
+    "action_step_length": (
+        "background drivers' action-step length [s], a positive whole multiple of the base's "
+        "step length",
+        lambda v: _num(v) and v > 0,
+    ),
 }
+#: The knobs that are SUMO options of the run rather than edits of the routes files.
+OPTION_KNOBS = frozenset({"action_step_length"})
 #: The output files of a run that come back with its result.
 RUN_FILES = (
     "summary.json", "events.csv", "timeseries.parquet", "tripinfo.xml", "statistics.xml",
@@ -211,6 +220,7 @@ def load_study(path: Path, scenarios_dir: Path | None = None) -> Study:
     if not isinstance(baseline, bool):
         raise ScenarioError(path, "study.baseline", f"expected true or false, got {baseline!r}")
     schema = _schema(base)
+    step = _step_length(base)
     variants: list[dict[str, Any]] = []
     grid = data.get("grid")
     if grid is not None:
@@ -223,7 +233,7 @@ def load_study(path: Path, scenarios_dir: Path | None = None) -> Study:
                     path, f"grid.{key}", f"expected a non-empty list of values, got {values!r}"
                 )
             for v in values:
-                _check_knob(key, v, path, f"grid.{key}")
+                _check_knob(key, v, path, f"grid.{key}", step)
         keys = list(grid)
         variants += [
             dict(zip(keys, combo, strict=True))
@@ -235,9 +245,9 @@ def load_study(path: Path, scenarios_dir: Path | None = None) -> Study:
     for i, v in enumerate(listed):
         for key, value in v.items():
             _check_key(key, path, f"variant[{i}].{key}", schema)
-            _check_knob(key, value, path, f"variant[{i}].{key}")
+            _check_knob(key, value, path, f"variant[{i}].{key}", step)
         variants.append(dict(v))
-    variants += _random_variants(data.get("random"), path, schema)
+    variants += _random_variants(data.get("random"), path, schema, step)
     if not variants:
         variants = [{}]  # the base scenario itself
     return Study(
@@ -253,7 +263,7 @@ def load_study(path: Path, scenarios_dir: Path | None = None) -> Study:
 
 
 def _random_variants(
-    table: Any, path: Path, schema: Mapping[str, frozenset[str]]
+    table: Any, path: Path, schema: Mapping[str, frozenset[str]], step: float
 ) -> list[dict[str, Any]]:
     """``[random]``: ``n`` variants drawn with the generator seeded by ``seed``.
 
@@ -283,7 +293,7 @@ def _random_variants(
     for _ in range(n):
         v = {key: _draw(spec, rng) for key, spec in keys.items()}
         for key, value in v.items():
-            _check_knob(key, value, path, f"random.{key}")
+            _check_knob(key, value, path, f"random.{key}", step)
         out.append(v)
     return out
 
@@ -411,11 +421,32 @@ def _check_key(key: str, path: Path, where: str, schema: Mapping[str, frozenset[
         )
 
 
-def _check_knob(key: str, value: Any, path: Path, where: str) -> None:
+def _check_knob(key: str, value: Any, path: Path, where: str, step: float) -> None:
+    """A SUMO knob's value (``step``: the base's step length [s])."""
     if _is_sumo(key):
-        what, ok = SUMO_KNOBS[key[len("sumo.") :]]
+        name = key[len("sumo.") :]
+        what, ok = SUMO_KNOBS[name]
         if not ok(value):
             raise ScenarioError(path, where, f"expected {what}, got {value!r}")
+        if name == "action_step_length":
+            from platoon_cosim.sumo_adapter import check_action_step_length
+
+            why = check_action_step_length(value, step)
+            if why is not None:
+                raise ScenarioError(path, where, f"{why} (the base's .sumocfg)")
+
+
+def _step_length(base: Path) -> float:
+    """The base scenario's SUMO step length [s] (SUMO's default 1 s if its .sumocfg has none)."""
+    cfg = next(base.glob("*.sumocfg"), None)
+    if cfg is None:
+        return 1.0  # load_scenario refuses the base when a run starts
+    try:
+        for el in ET.parse(cfg).getroot().iter("step-length"):
+            return float(el.attrib.get("value", "1"))
+    except (ET.ParseError, OSError, ValueError):
+        pass  # likewise
+    return 1.0
 
 
 # -- one run: the scenario's files with the variant applied -------------------------------------
@@ -430,7 +461,8 @@ def apply_variant(folder: Path, variant: Mapping[str, Any]) -> None:
     for key, value in variant.items():
         table, idx, name = _split(key)
         if table == "sumo":
-            knobs[name] = value
+            if name not in OPTION_KNOBS:
+                knobs[name] = value
             continue
         if table == "manoeuvre":
             entries = data.setdefault("manoeuvre", [])
@@ -588,16 +620,19 @@ def _one(folder: Path, out: Path, spec: Mapping[str, Any]) -> int:
 
         scenario = load_scenario(folder)
         end, seed = spec.get("end"), int(spec["seed"])
+        # the traffic figures need the fcd of every vehicle
+        options: dict[str, Any] = {"study_outputs": True, "fcd": "all"}
+        asl = spec["variant"].get("sumo.action_step_length")
+        if asl is not None:
+            options["action_step_length"] = float(asl)
         if spec["mode"] == "platoon":
             from platoon_cosim.run import run_scenario
 
-            summary = run_scenario(
-                scenario, out, end=end, seed=seed, study_outputs=True, figures=False
-            )
+            summary = run_scenario(scenario, out, end=end, seed=seed, figures=False, **options)
         else:
             from platoon_cosim.run import run_baseline
 
-            summary = run_baseline(scenario, out, end=end, seed=seed, study_outputs=True)
+            summary = run_baseline(scenario, out, end=end, seed=seed, **options)
     except PlatoonError as e:
         print(f"platoon-cosim: error: {e}", file=sys.stderr)
         return 2

@@ -85,8 +85,11 @@ from platoon_cosim.errors import ScenarioError, SimulationError
 from platoon_cosim.world import Collision, VehicleReading, WorldStep
 
 __all__ = [
+    "FCD_CHOICES",
+    "FCD_FILE",
     "STUDY_OUTPUTS",
     "SumoAdapter",
+    "check_action_step_length",
     "cog_to_sumo",
     "sumo_binary",
     "sumo_to_cog",
@@ -142,7 +145,12 @@ _DYNAMIC_VARS = (
     _VAR_LANEPOSITION_LAT,
 )
 
-#: Files ``study_outputs=True`` adds to ``output_dir`` (beside ``fcd.xml``, ``tripinfo.xml``).
+#: What SUMO's fcd output holds: the platoon's vehicles (default), every vehicle, or no fcd.
+FCD_CHOICES = ("platoon", "all", "none")
+#: SUMO's fcd output in ``output_dir`` (parquet; :func:`platoon_cosim.outputs.read_fcd` reads it).
+FCD_FILE = "fcd.parquet"
+
+#: Files ``study_outputs=True`` adds to ``output_dir`` (beside ``fcd.parquet``, ``tripinfo.xml``).
 STUDY_OUTPUTS: Mapping[str, str] = MappingProxyType({
     "statistics": "statistics.xml",
     "edgedata": "edgedata.xml",
@@ -212,6 +220,25 @@ class _Static:
     min_gap: float
 
 
+def check_action_step_length(value: float, step_length: float) -> str | None:
+    """Why ``value`` cannot be an action-step length for ``step_length``, or None if it can.
+
+    SUMO's drivers decide every action step; it must be a positive whole multiple of the
+    simulation's step length (both in seconds).
+    """
+    if not (isinstance(value, int | float) and not isinstance(value, bool)):
+        return f"expected a number of seconds, got {value!r}"
+    if not math.isfinite(value) or value <= 0.0:
+        return f"expected a positive number of seconds, got {value!r}"
+    n = value / step_length
+    if abs(n - round(n)) > 1e-9 * max(1.0, n):
+        return (
+            f"expected a whole multiple of the step length {step_length:g} s, got {value:g} s "
+            f"({n:.4g} steps)"
+        )
+    return None
+
+
 def sumo_binary(gui: bool = False) -> Path:
     """The ``sumo`` (or ``sumo-gui``) executable of the ``eclipse-sumo`` wheel.
 
@@ -275,7 +302,25 @@ class SumoAdapter:
     end
         End time (``--end``) [s]; None keeps the configuration's.
     output_dir
-        If given, SUMO writes ``fcd.xml``, ``tripinfo.xml`` and ``summary.xml`` there.
+        If given, SUMO writes its fcd output ``fcd.parquet`` (see ``fcd``), ``tripinfo.xml``
+        and ``summary.xml`` there (:func:`platoon_cosim.outputs.read_fcd` reads the fcd).
+    fcd
+        What the fcd output holds: ``"platoon"``, the vehicles of ``fcd_vehicles`` only
+        (SUMO's ``--device.fcd.explicit``: SUMO writes nothing for the others); ``"all"``,
+        every vehicle; ``"none"``, no fcd output. None (default) is ``"all"`` with
+        ``study_outputs`` (its throughput and distances need every vehicle; anything else is
+        refused there) and ``"platoon"`` otherwise. The file is parquet with SUMO's columns
+        ``timestep_time, vehicle_id, vehicle_x, vehicle_y`` (float64, full precision),
+        ``vehicle_angle, vehicle_speed, vehicle_pos`` (float32), ``vehicle_lane``, ...; unlike
+        the XML fcd it has no rows for steps without a vehicle.
+    fcd_vehicles
+        The vehicles of ``fcd="platoon"``; None means ``watch``.
+    action_step_length
+        The background drivers' action-step length [s] (SUMO's
+        ``--default.action-step-length``: how often they decide; a positive whole multiple of
+        the step length). The vehicles of ``watch`` and ``fcd_vehicles`` keep deciding every
+        step (``vehicle.setActionStepLength`` when they depart). None (default) leaves SUMO's
+        default, the step length, and the command line as it was.
     study_outputs
         Also write the outputs of a traffic-impact study into ``output_dir`` (which it needs):
         an emissions device on every vehicle with its totals in ``tripinfo.xml``, which then
@@ -330,6 +375,9 @@ class SumoAdapter:
         end: float | None = None,
         output_dir: Path | None = None,
         study_outputs: bool = False,
+        fcd: Literal["platoon", "all", "none"] | None = None,
+        fcd_vehicles: Collection[str] | None = None,
+        action_step_length: float | None = None,
         emission_classes: Mapping[str, str] | None = None,
         extra_args: Sequence[str] = (),
         sync_shadow_lanes: bool = True,
@@ -346,10 +394,30 @@ class SumoAdapter:
         if study_outputs and self.output_dir is None:
             raise ValueError("study_outputs needs an output_dir to write into")
         self.study_outputs = bool(study_outputs)
+        if fcd is None:
+            fcd = "all" if self.study_outputs else "platoon"
+        if fcd not in FCD_CHOICES:
+            raise ValueError(f"fcd must be one of {', '.join(FCD_CHOICES)}, got {fcd!r}")
+        if self.study_outputs and fcd != "all":
+            raise ValueError(
+                f"study_outputs needs the fcd of every vehicle (fcd='all'), got fcd={fcd!r}"
+            )
+        self.fcd: Literal["platoon", "all", "none"] = fcd
+        if action_step_length is not None:
+            action_step_length = float(action_step_length)
+            if not math.isfinite(action_step_length) or action_step_length <= 0.0:
+                raise ValueError(
+                    f"action_step_length must be a positive number of seconds, got "
+                    f"{action_step_length!r}"
+                )
+        self.action_step_length = action_step_length
         self.emission_classes = MappingProxyType(dict(emission_classes or {}))
         self.extra_args = tuple(str(a) for a in extra_args)
         self.sync_shadow_lanes = sync_shadow_lanes
         self.watch = frozenset(watch)
+        self.fcd_vehicles = tuple(
+            dict.fromkeys(sorted(self.watch) if fcd_vehicles is None else fcd_vehicles)
+        )
         self.detectors = tuple(dict.fromkeys(detectors))
         self.look_ahead = float(look_ahead)
         if backend is None:
@@ -363,6 +431,7 @@ class SumoAdapter:
         self.step_length = math.nan
         self._api: Any = None
         self._label = f"platoon-cosim-{os.getpid()}-{id(self)}"
+        self._own_step = frozenset(self.fcd_vehicles) | self.watch
         self._reset()
 
     def _reset(self) -> None:
@@ -401,9 +470,14 @@ class SumoAdapter:
             cmd += ["--seed", str(int(self.seed))]
         if self.end is not None:
             cmd += ["--end", repr(float(self.end))]
+        if self.action_step_length is not None:
+            cmd += ["--default.action-step-length", repr(self.action_step_length)]
         if self.output_dir is not None:
             out = self.output_dir
-            cmd += ["--fcd-output", str(out / "fcd.xml"), "--fcd-output.geo", "false"]
+            if self.fcd != "none":
+                cmd += ["--fcd-output", str(out / FCD_FILE), "--fcd-output.geo", "false"]
+            if self.fcd == "platoon":  # SUMO writes the vehicles with an fcd device only
+                cmd += ["--device.fcd.explicit", ",".join(self.fcd_vehicles)]
             cmd += ["--tripinfo-output", str(out / "tripinfo.xml")]
             cmd += ["--summary-output", str(out / "summary.xml")]
         if self.study_outputs and self.output_dir is not None:
@@ -466,6 +540,10 @@ class SumoAdapter:
             self.step_length = float(api.simulation.getDeltaT())
             self._end = float(api.simulation.getEndTime())  # -1: none
             self._sublane = float(api.simulation.getOption("lateral-resolution")) > 0.0
+            if self.action_step_length is not None:
+                why = check_action_step_length(self.action_step_length, self.step_length)
+                if why is not None:
+                    raise SimulationError(f"action_step_length: {why}")
             if str(api.simulation.getOption("random")).lower() not in ("true", "1"):
                 self.seed_used = int(float(api.simulation.getOption("seed")))
             api.simulation.subscribe(_SIMULATION_VARS)
@@ -564,6 +642,8 @@ class SumoAdapter:
         )
         if vid in self.watch:
             self._routes[vid] = tuple(v.getRoute(vid))
+        if self.action_step_length is not None and vid in self._own_step:
+            v.setActionStepLength(vid, self.step_length, True)  # the platoon decides every step
 
     def step(self) -> WorldStep:
         """Advance SUMO by one step and read everything.

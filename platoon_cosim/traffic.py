@@ -2,11 +2,12 @@
 
 Reads what :class:`~platoon_cosim.sumo_adapter.SumoAdapter` has SUMO write with
 ``study_outputs=True`` (``tripinfo.xml`` with the emissions device, ``statistics.xml``,
-``edgedata.xml``, ``collisions.xml``, ``emission_classes.json``, and the always written
-``fcd.xml``); nothing here runs SUMO. :func:`traffic_metrics` gives one flat row of figures
-for a batch study, :func:`edge_metrics` SUMO's meandata per edge, :func:`drag_energy` the air
-drag energy of the platoon's trucks with and without a drag reduction behind (and ahead of)
-another truck.
+``edgedata.xml``, ``collisions.xml``, ``emission_classes.json``, and the fcd of every vehicle,
+``fcd.parquet``, or ``fcd.xml`` in older study folders, read by
+:func:`platoon_cosim.outputs.read_fcd`); nothing here runs SUMO. :func:`traffic_metrics` gives
+one flat row of figures for a batch study, :func:`edge_metrics` SUMO's meandata per edge,
+:func:`drag_energy` the air drag energy of the platoon's trucks with and without a drag
+reduction behind (and ahead of) another truck.
 
 Units: SUMO's emissions device writes ``fuel_abs`` and ``CO2_abs`` in **mg** (SUMO 1.28; the
 ratio CO2 / fuel of the diesel classes, 3.1, confirms it); the figures here are in **g**
@@ -46,6 +47,7 @@ import pandas as pd
 
 from controllers.vehicle import VehicleParams
 from platoon_cosim.errors import SimulationError
+from platoon_cosim.outputs import read_fcd
 from platoon_cosim.sumo_adapter import STUDY_OUTPUTS
 
 __all__ = [
@@ -59,7 +61,6 @@ __all__ = [
 ]
 
 TRIPINFO = "tripinfo.xml"
-FCD = "fcd.xml"
 MG_PER_G = 1000.0
 M_PER_KM = 1000.0
 S_PER_H = 3600.0
@@ -224,45 +225,41 @@ class _FcdScan:
 def _scan_fcd(
     out_dir: Path, edge: str | None, pos: float, exclude: Collection[str] = ()
 ) -> _FcdScan:
-    """One pass over ``fcd.xml``: who passes (``edge``, ``pos``), and how far each drove."""
-    path = _path(out_dir, FCD)
-    prefix = (edge or "") + "_"
-    skip = set(exclude)
-    before: dict[str, bool] = {}  # vehicle -> on the edge before pos at its last record
-    passed: list[str] = []
-    seen: set[str] = set()
-    speed_sum: dict[str, float] = {}  # sum of the recorded speeds [m/s]
-    times: list[float] = []
+    """One pass over the fcd: who passes (``edge``, ``pos``), and how far each drove."""
     try:
-        for _, el in ET.iterparse(path, events=("end",)):
-            if el.tag != "timestep":
-                continue
-            times.append(_float(el, "time"))
-            now: dict[str, bool] = {}
-            for veh in el.iter("vehicle"):
-                vid = veh.get("id", "")
-                speed_sum[vid] = speed_sum.get(vid, 0.0) + _float(veh, "speed", 0.0)
-                if edge is None or vid in skip:
-                    continue
-                lane = veh.get("lane", "")
-                on_edge = lane.startswith(prefix) and lane[len(prefix) :].isdigit()
-                p = _float(veh, "pos")
-                if before.get(vid) and (not on_edge or p >= pos) and vid not in seen:
-                    passed.append(vid)
-                    seen.add(vid)
-                now[vid] = on_edge and p < pos
-            before = now
-            el.clear()
-    except ET.ParseError as e:
-        raise SimulationError(f"{path}: not a complete SUMO output ({e})") from e
+        fcd = read_fcd(out_dir, ("t", "id", "speed", "lane", "pos"))
+    except SimulationError as e:
+        raise SimulationError(
+            f"{e}; traffic figures need the fcd of every vehicle: run SUMO with "
+            "SumoAdapter(..., output_dir=..., study_outputs=True) (or run_loop(..., "
+            "study_outputs=True))"
+        ) from e
+    times = np.unique(fcd["t"].to_numpy())
     step = float(np.median(np.diff(times))) if len(times) > 1 else 0.0  # SUMO's step [s]
-    return _FcdScan(tuple(passed), {v: s * step for v, s in speed_sum.items()})
+    speed_sum = fcd["speed"].fillna(0.0).groupby(fcd["id"], sort=False).sum()
+    distance = {str(v): float(d) * step for v, d in speed_sum.items()}
+    if edge is None:
+        return _FcdScan((), distance)
+    prefix = edge + "_"
+    lane = fcd["lane"]
+    on_edge = lane.str.startswith(prefix) & lane.str[len(prefix) :].str.isdigit()
+    before_pos = (on_edge & (fcd["pos"] < pos)).to_numpy()  # NaN pos: not before
+    # the record's step number (steps without any vehicle have no rows in the parquet)
+    k = np.rint((fcd["t"].to_numpy() - times[0]) / step) if step > 0.0 else np.zeros(len(fcd))
+    rows = pd.DataFrame({"id": fcd["id"], "k": k, "before": before_pos})
+    rows = rows[~rows["id"].isin(set(exclude))]
+    rows = rows.reset_index().sort_values(["id", "k", "index"], kind="stable")
+    same = rows["id"].eq(rows["id"].shift()) & rows["k"].eq(rows["k"].shift() + 1)
+    # on the edge before pos at one step, at or beyond it (or off the edge) at the next
+    crossing = rows[same & rows["before"].shift(fill_value=False) & ~rows["before"]]
+    first = crossing.drop_duplicates("id").sort_values(["k", "index"], kind="stable")
+    return _FcdScan(tuple(str(v) for v in first["id"]), distance)
 
 
 def throughput(
     out_dir: Path, edge: str, pos: float, *, exclude: Collection[str] = ()
 ) -> tuple[int, list[str]]:
-    """Vehicles that pass the point ``pos`` of ``edge`` in the run, from ``fcd.xml``.
+    """Vehicles that pass the point ``pos`` of ``edge`` in the run, from the fcd.
 
     A vehicle passes when one fcd record (every SUMO step) has it on the edge before ``pos``
     and its next has it at or beyond ``pos`` on the edge, or off the edge (it went on to the

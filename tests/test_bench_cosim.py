@@ -17,7 +17,18 @@ def test_short_runs_report_every_figure() -> None:
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
     cases = json.loads(proc.stdout)
+    options = cases.pop("sumo_options")
     assert set(cases) == {"default", "10 trucks", "20 trucks"}
+    assert set(options) == {"default", "20 trucks"}
+    for name, rows in options.items():
+        assert len(rows) == 6 and all(label[:3] in {f"({c})" for c in "abcdef"} for label in rows)
+        assert all(r["wall_time_s"] > 0 for r in rows.values()), name
+        assert rows["(a) co-simulation default"]["ratio_to_a"] == 1.0
+        for r in rows.values():
+            assert (
+                r["ratio_to_a"]
+                == r["wall_time_s"] / rows["(a) co-simulation default"]["wall_time_s"]
+            )
     for name, c in cases.items():
         assert c["sim_time_s"] > 1.5, name
         shares = c["share_sumo"] + c["share_controllers"] + c["share_rest"]

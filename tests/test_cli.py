@@ -339,3 +339,31 @@ def test_init_refuses_without_writing(tmp_path, capsys, args, message):
     assert sorted(p.name for p in tmp_path.iterdir()) == (["there"] if not args else [])
     if not args:
         assert [p.name for p in target.iterdir()] == ["keep.txt"]
+
+
+def test_run_refuses_a_bad_fcd_choice(tmp_path, capsys):
+    out = tmp_path / "o"
+    with pytest.raises(SystemExit) as e:
+        main(["run", "--out", str(out), "--fcd", "some"])
+    assert e.value.code == 2 and not out.exists()
+    err = capsys.readouterr().err
+    assert "--fcd: invalid choice: 'some'" in err and "'platoon', 'all', 'none'" in err
+
+
+@pytest.mark.parametrize(
+    ("value", "match"),
+    [("0.07", "whole multiple of the step length 0.05 s"), ("-1", "positive number of seconds")],
+)
+def test_run_refuses_a_bad_action_step_length(tmp_path, capsys, value, match):
+    out = tmp_path / "o"
+    assert main(["run", "--out", str(out), "--action-step-length", value]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("platoon-cosim: error: --action-step-length") and match in err
+    assert "scenario.sumocfg" in err and "Traceback" not in err
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_the_fcd_choices_are_the_adapters():
+    from platoon_cosim import cli, sumo_adapter
+
+    assert cli.FCD_CHOICES is sumo_adapter.FCD_CHOICES

@@ -25,6 +25,7 @@ import pandas as pd
 import pytest
 
 from controllers.kinematics import SpacingPolicy
+from platoon_cosim.outputs import read_fcd
 from platoon_cosim.scenario import load_scenario
 from platoon_cosim.sumo_adapter import cog_to_sumo
 
@@ -105,7 +106,7 @@ def test_every_bundled_scenario_is_a_case():
 
 def test_outputs(run):
     _, _, out, summary = run
-    for f in ("timeseries.parquet", "events.csv", "summary.json", "fcd.xml", "tripinfo.xml",
+    for f in ("timeseries.parquet", "events.csv", "summary.json", "fcd.parquet", "tripinfo.xml",
               "summary.xml", "run.png", "timing.png"):  # fmt: skip
         assert (out / f).stat().st_size > 0, f
     assert json.loads((out / "summary.json").read_text()) == summary
@@ -208,12 +209,9 @@ def test_fcd_equals_the_plant_at_a_delayed_take_over(tmp_path):
 def assert_fcd_equals_the_plant(scenario, out: Path) -> None:
     """SUMO's fcd position of every controlled truck is its plant pose at every recorded row."""
     ts = pd.read_parquet(out / "timeseries.parquet")
-    fcd = {}
-    for step in ET.parse(out / "fcd.xml").getroot().iter("timestep"):
-        t = round(float(step.attrib["time"]), 2)
-        for v in step.iter("vehicle"):
-            if v.attrib["id"] in scenario.controlled:
-                fcd[(t, v.attrib["id"])] = (float(v.attrib["x"]), float(v.attrib["y"]))
+    table = read_fcd(out, ("t", "id", "x", "y"))
+    fcd = {(round(r.t, 2), r.id): (r.x, r.y) for r in table.itertuples()}
+    assert set(table["id"]) <= {scenario.leader, *scenario.controlled}  # the platoon only
     worst, n = 0.0, 0
     for row in ts.itertuples():
         key = (round(row.t, 2), row.vehicle)

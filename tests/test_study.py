@@ -64,6 +64,10 @@ def write(tmp_path: Path, text: str, name: str = "study.toml") -> Path:
         ('[study]\nbase = "cut_in_constant_speed"\n[[variant]]\n"manoeuvre[0].when" = 1\n',
          "variant[0].manoeuvre[0].when", "manoeuvre\\[i\\]"),
         ("[grid]\n", "study", "missing"),
+        ('[study]\nbase = "cut_in_constant_speed"\n[grid]\n"sumo.action_step_length" = [0.07]\n',
+         "grid.sumo.action_step_length", "whole multiple of the step length 0.05 s"),
+        ('[study]\nbase = "cut_in_constant_speed"\n[[variant]]\n"sumo.action_step_length" = 0\n',
+         "variant[0].sumo.action_step_length", "positive whole multiple"),
     ],
 )  # fmt: skip
 def test_a_bad_study_file_names_the_file_and_the_key(tmp_path, capsys, text, key, match):
@@ -375,3 +379,31 @@ def test_manoeuvre_figures_from_the_events(tmp_path):
             assert np.isnan(got["manoeuvre_duration_s"])
         else:
             assert got["manoeuvre_duration_s"] == pytest.approx(duration)
+
+
+def test_a_variant_with_the_background_action_step_length_runs(tmp_path):
+    """``sumo.action_step_length`` reaches SUMO: the background drives otherwise."""
+    import shutil
+
+    from platoon_cosim.cli import SCENARIOS_DIR
+    from platoon_cosim.outputs import read_fcd
+    from platoon_cosim.study import _one
+
+    fcds = {}
+    for name, variant in (("off", {}), ("on", {"sumo.action_step_length": 1.0})):
+        folder = tmp_path / name / "scenario"
+        shutil.copytree(SCENARIOS_DIR / "cut_in_constant_speed", folder)
+        out = tmp_path / name / "out"
+        spec = {"variant": variant, "seed": 1, "mode": "baseline", "end": 15.0}
+        assert _one(folder, out, spec) == 0
+        assert json.loads((out / "metrics.json").read_text())["background_vehicles"] > 0
+        fcds[name] = read_fcd(out).set_index(["t", "id"]).sort_index()
+    off, on = fcds["off"], fcds["on"]
+    platoon = {"V0", "V1", "V2", "V3"}
+    assert len(set(on.index.get_level_values("id")) - platoon) > 5  # every vehicle's fcd
+    common = off.index.intersection(on.index)
+    is_platoon = common.get_level_values("id").isin(platoon)
+    dx = (off.loc[common, "x"] - on.loc[common, "x"]).abs()
+    # background drivers deciding once a second (that the platoon's keep deciding every step is
+    # tests/test_sumo_adapter.py's: here SUMO drives them too, among the changed traffic)
+    assert dx[~is_platoon].max() > 0.1

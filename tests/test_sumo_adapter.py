@@ -18,6 +18,7 @@ import pytest
 
 from platoon_cosim import sumo_adapter as sa
 from platoon_cosim.errors import ScenarioError, SimulationError
+from platoon_cosim.outputs import read_fcd
 from platoon_cosim.road import Road
 from platoon_cosim.sumo_adapter import SumoAdapter, cog_to_sumo, sumo_to_cog
 from platoon_cosim.world import Collision, VehicleReading, WorldStep
@@ -94,12 +95,70 @@ def test_command_adds_the_defaults_and_the_outputs(tmp_path: Path) -> None:
         "--duration-log.disable true",
         "--seed 7",
         "--end 12.5",
-        f"--fcd-output {tmp_path / 'fcd.xml'}",
+        f"--fcd-output {tmp_path / 'fcd.parquet'}",
         "--fcd-output.geo false",
         f"--tripinfo-output {tmp_path / 'tripinfo.xml'}",
         f"--summary-output {tmp_path / 'summary.xml'}",
     ):
         assert part in joined, part
+
+
+def test_command_fcd_choices_and_action_step_length(tmp_path: Path) -> None:
+    def cmd(**kw: Any) -> str:
+        return " ".join(SumoAdapter(CFG, output_dir=tmp_path, **kw).command())
+
+    fcd = f"--fcd-output {tmp_path / 'fcd.parquet'}"
+    assert fcd in cmd(watch=("B", "A")) and "--device.fcd.explicit A,B" in cmd(watch=("B", "A"))
+    assert "--device.fcd.explicit X" in cmd(watch=("A",), fcd_vehicles=("X",))
+    assert fcd in cmd(fcd="all") and "--device.fcd.explicit" not in cmd(fcd="all")
+    assert "--fcd-output" not in cmd(fcd="none")
+    assert fcd in cmd(study_outputs=True) and "explicit" not in cmd(study_outputs=True)
+    with pytest.raises(ValueError, match="study_outputs needs the fcd of every vehicle"):
+        SumoAdapter(CFG, output_dir=tmp_path, study_outputs=True, fcd="platoon")
+    with pytest.raises(ValueError, match="fcd must be one of platoon, all, none"):
+        SumoAdapter(CFG, output_dir=tmp_path, fcd="some")  # type: ignore[arg-type]
+    assert "action-step" not in cmd()  # off by default: SUMO's default
+    assert "--default.action-step-length 1.0" in cmd(action_step_length=1.0)
+    with pytest.raises(ValueError, match="positive number of seconds"):
+        SumoAdapter(CFG, action_step_length=0.0)
+    assert sa.check_action_step_length(0.15, 0.05) is None
+    assert "whole multiple of the step length 0.05 s" in str(
+        sa.check_action_step_length(0.07, 0.05)
+    )
+
+
+def test_the_parquet_fcd_is_complete_when_libsumo_closes(tmp_path: Path) -> None:
+    """fcd.parquet of a libsumo run holds what an XML fcd of the same run holds, every row."""
+    cfg = Path(sa.__file__).parent.parent / "sumo_scenarios" / "cut_in_constant_speed"
+    for name, kw in (
+        ("parquet", {"fcd": "all"}),
+        ("xml", {"fcd": "none", "extra_args": ("--fcd-output", str(tmp_path / "xml" / "fcd.xml"),
+                                               "--precision", "6")}),
+    ):  # fmt: skip
+        with SumoAdapter(cfg / "scenario.sumocfg", seed=1, end=20.0,
+                         output_dir=tmp_path / name, **kw) as sumo:  # fmt: skip
+            while not sumo.step().finished:
+                pass
+    assert not (tmp_path / "parquet" / "fcd.xml").exists()
+    pq = read_fcd(tmp_path / "parquet").set_index(["t", "id"])
+    xml = read_fcd(tmp_path / "xml").set_index(["t", "id"])
+    assert len(pq) == len(xml) > 1000 and pq.index.equals(xml.index)
+    assert pq.index.get_level_values("t").max() == pytest.approx(19.95)  # the last step too
+    assert (pq["x"] - xml["x"]).abs().max() < 1e-6 and (pq["y"] - xml["y"]).abs().max() < 1e-6
+    assert (pq["lane"] == xml["lane"]).all() and (pq["speed"] - xml["speed"]).abs().max() < 1e-4
+
+
+def test_action_step_length_for_the_background_only() -> None:
+    with pytest.raises(SimulationError, match=r"whole multiple of the step length 0\.05 s"):
+        with adapter("pose.rou.xml", action_step_length=0.07):
+            pass  # refused at the start (the step length is known only then)
+    with adapter("pose.rou.xml", watch=("T",), action_step_length=1.0) as sumo:
+        step = sumo.step()
+        others = [v for v in step.vehicles if v != "T"]
+        assert "T" in step.vehicles and others
+        api = sumo._api  # what SUMO holds (no adapter method reads it)
+        assert api.vehicle.getActionStepLength("T") == pytest.approx(0.05)
+        assert all(api.vehicle.getActionStepLength(v) == pytest.approx(1.0) for v in others)
 
 
 def test_command_keeps_what_the_config_or_the_caller_sets(tmp_path: Path) -> None:
@@ -126,7 +185,8 @@ STUDY_PARTS = (
 
 
 def test_command_adds_the_study_outputs_only_when_asked(tmp_path: Path) -> None:
-    plain = SumoAdapter(CFG, seed=7, output_dir=tmp_path).command()
+    # the study's fcd is of every vehicle (traffic.py counts the background's)
+    plain = SumoAdapter(CFG, seed=7, output_dir=tmp_path, fcd="all").command()
     study = SumoAdapter(CFG, seed=7, output_dir=tmp_path, study_outputs=True).command()
     joined = " ".join(study)
     for part in STUDY_PARTS:
@@ -174,7 +234,7 @@ def _straight_pose(k: int, x0: float, y0: float) -> tuple[float, float, float, f
 
 def test_pushed_poses_are_what_sumo_reports_and_writes(tmp_path: Path) -> None:
     pushed: dict[float, tuple[float, float, float, float]] = {}
-    with adapter("pose.rou.xml", output_dir=tmp_path) as sumo:
+    with adapter("pose.rou.xml", output_dir=tmp_path, watch=("T",)) as sumo:
         assert sumo.step_length == pytest.approx(0.05)
         first = sumo.step()
         truck = first.vehicles["T"]
@@ -194,20 +254,18 @@ def test_pushed_poses_are_what_sumo_reports_and_writes(tmp_path: Path) -> None:
             assert abs(got.speed - v) < 1e-6, k
             assert got.lane_id == "highway_1" and got.on_road
             pushed[round(t, 2)] = (*cog_to_sumo(x, y, psi, COG_TO_FRONT), v)
-    fcd = ET.parse(tmp_path / "fcd.xml").getroot()
+    fcd = read_fcd(tmp_path)
+    assert set(fcd["id"]) == {"T"}  # fcd="platoon": the watched vehicles only
     seen = 0
-    for ts in fcd.iter("timestep"):
-        t = round(float(ts.get("time", "nan")), 2)
-        for veh in ts.iter("vehicle"):
-            if veh.get("id") != "T" or t not in pushed:
-                continue
-            xf, yf, angle, v = pushed[t]
-            assert (
-                math.hypot(float(veh.get("x", "nan")) - xf, float(veh.get("y", "nan")) - yf) < 0.01
-            )
-            assert angle_diff(float(veh.get("angle", "nan")), angle) < 0.01
-            assert abs(float(veh.get("speed", "nan")) - v) < 0.01  # fcd writes 2 decimals
-            seen += 1
+    for r in fcd.itertuples():
+        t = round(r.t, 2)
+        if t not in pushed:
+            continue
+        xf, yf, angle, v = pushed[t]
+        assert math.hypot(r.x - xf, r.y - yf) < 1e-6  # the parquet's x, y: full precision
+        assert angle_diff(r.angle, angle) < 1e-4  # float32
+        assert abs(r.speed - v) < 1e-5
+        seen += 1
     assert seen == 200
     for name in ("tripinfo.xml", "summary.xml"):
         assert (tmp_path / name).stat().st_size > 0

@@ -23,6 +23,7 @@ import pytest
 
 from controllers.vehicle import VehicleParams
 from platoon_cosim.errors import SimulationError
+from platoon_cosim.outputs import read_fcd
 from platoon_cosim.sumo_adapter import SumoAdapter
 from platoon_cosim.traffic import (
     DragReductionCurve,
@@ -76,7 +77,7 @@ def _trips(out: Path) -> list[ET.Element]:
 
 # ---------------------------------------------------------------- SUMO's outputs, by hand
 def test_study_outputs_are_written(run: Path) -> None:
-    for name in ("tripinfo.xml", "fcd.xml", "summary.xml", "statistics.xml", "edgedata.xml",
+    for name in ("tripinfo.xml", "fcd.parquet", "summary.xml", "statistics.xml", "edgedata.xml",
                  "collisions.xml", "emission_classes.json"):  # fmt: skip
         assert (run / name).is_file(), name
     trips = _trips(run)
@@ -107,10 +108,8 @@ def test_background_trip_figures_against_the_tripinfo(run: Path) -> None:
 def fcd_distances(out: Path) -> dict[str, float]:
     """Distance driven by each vehicle [m]: its fcd speeds times the step, by hand."""
     dist: dict[str, float] = {}
-    for _, el in ET.iterparse(out / "fcd.xml"):
-        if el.tag == "vehicle":
-            vid = el.get("id", "")
-            dist[vid] = dist.get(vid, 0.0) + float(el.get("speed", "")) * STEP
+    for r in read_fcd(out, ("id", "speed")).itertuples():
+        dist[r.id] = dist.get(r.id, 0.0) + r.speed * STEP
     return dist
 
 
@@ -195,11 +194,10 @@ def test_throughput_past_the_measurement_point(run: Path) -> None:
     # (or it arrived: its arrival position, 400 m, is beyond the point)
     first: dict[str, float] = {}
     last: dict[str, float] = {}
-    for _, el in ET.iterparse(run / "fcd.xml"):
-        if el.tag == "vehicle" and el.get("id") not in PLATOON:
-            vid, pos = el.get("id", ""), float(el.get("pos", ""))
-            first.setdefault(vid, pos)
-            last[vid] = pos
+    for r in read_fcd(run, ("id", "pos")).itertuples():
+        if r.id not in PLATOON:
+            first.setdefault(r.id, r.pos)
+            last[r.id] = r.pos
     arrived = {t.get("id") for t in _trips(run) if float(t.get("arrival", "-1")) >= 0.0}
     passed = [v for v in first if first[v] < POINT[1] and (last[v] >= POINT[1] or v in arrived)]
     assert len(passed) > 10
@@ -219,7 +217,7 @@ def test_edge_metrics_against_the_edgedata_and_the_fcd(run: Path) -> None:
     assert row["density_veh_per_km"] == float(el.get("density", ""))
     assert row["speed_mps"] == float(el.get("speed", ""))
     # vehicle seconds on the edge: one fcd record per vehicle and step (all vehicles)
-    records = sum(1 for _, e in ET.iterparse(run / "fcd.xml") if e.tag == "vehicle")
+    records = len(read_fcd(run, ("id",)))
     assert row["sampled_s"] == pytest.approx(records * STEP, rel=0.01)
     # density [veh/km] = vehicle seconds / (edge length [km] x period [s])
     assert row["density_veh_per_km"] == pytest.approx(records * STEP / (6.0 * END), rel=0.01)

@@ -50,6 +50,7 @@ from variants import (
 
 from controllers.vehicle import VehicleParams
 from platoon_cosim import metrics
+from platoon_cosim.outputs import read_fcd
 from platoon_cosim.scenario import load_scenario
 
 # -- the variants ----------------------------------------------------------------------------------
@@ -252,21 +253,16 @@ def test_stop_and_go(runs):
 
 
 # -- 3. a leader faster than the trucks ------------------------------------------------------------
-def _max_speed_in_fcd(fcd: Path, vid: str) -> float:
-    top = 0.0
-    for _, el in ET.iterparse(fcd):
-        if el.tag == "vehicle" and el.attrib.get("id") == vid:
-            top = max(top, float(el.attrib["speed"]))
-        elif el.tag == "timestep":
-            el.clear()
-    return top
+def _max_speed_in_fcd(out: Path, vid: str) -> float:
+    fcd = read_fcd(out, ("id", "speed"))
+    return float(fcd.loc[fcd["id"] == vid, "speed"].max())
 
 
 def test_leader_faster_than_the_trucks(runs):
     run = runs.get("fast-leader")
     v_max = load_scenario(run.variant.folder).controller.vehicle.v_x_max
     assert v_max == VehicleParams.default_truck().v_x_max
-    leader_top = _max_speed_in_fcd(run.out / "fcd.xml", run.variant.leader)
+    leader_top = _max_speed_in_fcd(run.out, run.variant.leader)
     assert leader_top > v_max + 2.0, f"the leader only reached {leader_top:.2f} m/s"
     assert run.summary["collisions_platoon"] == 0
     top = run.ts.groupby("vehicle")["v_x"].max()
