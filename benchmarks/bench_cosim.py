@@ -1,11 +1,16 @@
 """Co-simulation speed: the default scenario end to end, and platoons of 10 and 20 trucks.
 
 Each run is ``platoon-cosim run`` in its own process (libsumo runs one simulation per process);
-the figures come from its ``summary.json``: the real-time factor (simulated / wall time) and the
-share of the wall time spent in SUMO (stepping and reading), in the controllers (decision layer,
-DMPC, NMPC, plant integration and pushing the poses) and in the rest (observation building,
-recording, start-up). Targets on this machine: >= 30x real time for the default scenario,
->= 10x for 20 trucks.
+the figures come from its ``summary.json`` and time series: the real-time factor (simulated /
+wall time), the share of the wall time spent in SUMO (stepping and reading), in the controllers
+(decision layer, DMPC, NMPC, plant integration and pushing the poses) and in the rest (start-up,
+observation building, recording, writing); and the controllers' time per truck-step, split into
+the NMPC's solves (``inner_solve_s``), the DMPC's (``outer_solve_s``) and the rest of the
+controllers (the Python around them: decision layer, supervisor, references, plant).
+
+Targets (issue #12), all printed with a verdict: the default scenario at >= 0.6 of SUMO alone's
+real-time factor, 20 trucks at >= 0.4 of it, and the 20 trucks' controllers at <= 0.06 ms per
+truck-step, all Python included.
 
 The baseline of each case is **SUMO alone**: the same scenario, with the exact command line the
 co-simulation starts SUMO with (sublane model, outputs, seed, end), run by the ``sumo`` binary with
@@ -34,7 +39,10 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parent.parent
-TARGETS = {"default": 30.0, "20 trucks": 10.0}
+#: case -> the least real-time factor as a fraction of SUMO alone's
+RATIO_TARGETS = {"default": 0.6, "20 trucks": 0.4}
+#: case -> the most controllers' time per truck-step [ms]
+CONTROLLER_TARGETS = {"20 trucks": 0.06}
 
 
 def _generator() -> Any:
@@ -57,11 +65,15 @@ def run_one(scenario: Path, out: Path, end: float | None) -> dict[str, Any]:
     return json.loads((out / "summary.json").read_text())
 
 
-def truck_steps(out: Path) -> int:
-    """Controlled truck-steps of a run: the rows of its time series (one per truck and step)."""
+def solver_times(out: Path) -> tuple[int, float, float]:
+    """Truck-steps of a run and the wall time [s] of its NMPC and DMPC solves in all.
+
+    The truck-steps are the rows of its time series (one per controlled truck and step).
+    """
     import pandas as pd
 
-    return len(pd.read_parquet(out / "timeseries.parquet", columns=["t"]))
+    ts = pd.read_parquet(out / "timeseries.parquet", columns=["inner_solve_s", "outer_solve_s"])
+    return len(ts), float(ts["inner_solve_s"].sum()), float(ts["outer_solve_s"].sum())
 
 
 def cosim_command(scenario: Path, out: Path | None, end: float | None, **options: Any) -> list[str]:
@@ -145,6 +157,8 @@ def measure(end: float | None = None) -> dict[str, dict[str, float]]:
             alone = sumo_alone(folder, Path(tmp) / f"alone_{tag}", end)
             wall = s["wall_time_s"]
             rest = wall - s["wall_time_sumo_s"] - s["wall_time_controllers_s"]
+            n, nmpc, dmpc = solver_times(Path(tmp) / f"out_{tag}")
+            ctrl = s["wall_time_controllers_s"]
             cases[name] = {
                 "sim_time_s": s["sim_time_s"],
                 "wall_time_s": wall,
@@ -154,13 +168,29 @@ def measure(end: float | None = None) -> dict[str, dict[str, float]]:
                 "share_rest": rest / wall,
                 "background_vehicles": s["background_vehicles"],
                 "collisions_platoon": s["collisions_platoon"],
-                "controllers_per_truck_step_ms": 1e3
-                * s["wall_time_controllers_s"]
-                / truck_steps(Path(tmp) / f"out_{tag}"),
+                "truck_steps": n,
+                "controllers_per_truck_step_ms": 1e3 * ctrl / n,
+                "nmpc_per_truck_step_ms": 1e3 * nmpc / n,
+                "dmpc_per_truck_step_ms": 1e3 * dmpc / n,
+                "other_controllers_per_truck_step_ms": 1e3 * (ctrl - nmpc - dmpc) / n,
                 "sumo_alone_real_time_factor": s["sim_time_s"] / alone,
                 "ratio_to_sumo_alone": s["real_time_factor"] / (s["sim_time_s"] / alone),
             }
     return cases
+
+
+def verdicts(cases: dict[str, Any]) -> list[str]:
+    """One line per target of issue #12: the figure, the target and ``met`` or ``MISSED``."""
+    lines = []
+    for name, target in RATIO_TARGETS.items():
+        ratio = cases[name]["ratio_to_sumo_alone"]
+        lines.append(f"target {name}: >= {target:.1f} of SUMO alone's real-time factor: "
+                     f"{ratio:.2f} {'met' if ratio >= target else 'MISSED'}")  # fmt: skip
+    for name, target in CONTROLLER_TARGETS.items():
+        ms = cases[name]["controllers_per_truck_step_ms"]
+        lines.append(f"target {name}: controllers <= {target:.2f} ms per truck-step: "
+                     f"{ms:.3f} ms {'met' if ms <= target else 'MISSED'}")  # fmt: skip
+    return lines
 
 
 def main() -> None:
@@ -184,14 +214,15 @@ def main() -> None:
               f"{c['controllers_per_truck_step_ms']:13.3f} ms "
               f"{c['sumo_alone_real_time_factor']:10.1f}x "
               f"{c['ratio_to_sumo_alone']:14.2f}")  # fmt: skip
-    for name, target in TARGETS.items():
-        rtf, ceiling = cases[name]["real_time_factor"], cases[name]["sumo_alone_real_time_factor"]
-        verdict = "ok" if rtf >= target else "MISSED"
-        bound = " (SUMO alone is slower than the target)" if ceiling < target else ""
-        print(
-            f"target {name}: >= {target:.0f}x real time: {rtf:.1f}x {verdict}; "
-            f"SUMO alone {ceiling:.1f}x{bound}"
-        )
+    print(f"\n{'controllers per truck-step':28s} {'all':>9s} {'NMPC':>9s} {'DMPC':>9s} "
+          f"{'the rest':>9s}")  # fmt: skip
+    for name, c in cases.items():
+        print(f"{name:28s} {c['controllers_per_truck_step_ms']:6.3f} ms "
+              f"{c['nmpc_per_truck_step_ms']:6.3f} ms {c['dmpc_per_truck_step_ms']:6.3f} ms "
+              f"{c['other_controllers_per_truck_step_ms']:6.3f} ms")  # fmt: skip
+    print()
+    for line in verdicts(cases):
+        print(line)
     print("\nSUMO alone: what its options cost (wall time [s], ratio to (a))")
     labels = list(OPTIONS)
     print(f"{'option':28s} " + " ".join(f"{n:>20s}" for n in options))

@@ -14,11 +14,13 @@ from __future__ import annotations
 
 import ctypes
 import hashlib
+import json
 import logging
 import os
 import shutil
 import subprocess
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -30,7 +32,8 @@ log = logging.getLogger(__name__)
 _warned = False
 
 
-def _warn_once(message: str, *args: object) -> None:
+def warn_once(message: str, *args: object) -> None:
+    """Log a warning about the compiled path once per process (the first of them)."""
     global _warned
     if not _warned:
         log.warning(message, *args)
@@ -77,7 +80,8 @@ class CompiledFunction:
     compiled = True
 
     def __init__(self, fun: Any, library: Path) -> None:
-        name = fun.name()
+        meta = fun if isinstance(fun, dict) else function_meta(fun)
+        name = meta["name"]
         self._lib = ctypes.CDLL(str(library))
         int_t = ctypes.c_longlong  # casadi_int
         real_p = ctypes.POINTER(ctypes.c_double)
@@ -96,12 +100,11 @@ class CompiledFunction:
             ctypes.c_int,
         ]
         self._f.restype = ctypes.c_int
-        self._inputs = [np.zeros(fun.nnz_in(i)) for i in range(fun.n_in())]
-        self._outputs = [np.zeros(fun.nnz_out(i)) for i in range(fun.n_out())]
-        for i in range(fun.n_out()):
-            if fun.nnz_out(i) != fun.numel_out(i):
-                raise ValueError(f"output {i} of {name} is sparse: wrap it in casadi.densify")
-        self._shapes = [fun.size_out(i) for i in range(fun.n_out())]
+        self._inputs = [np.zeros(n) for n in meta["nnz_in"]]
+        self._outputs = [np.zeros(int(np.prod(shape))) for shape in meta["size_out"]]
+        if meta["dense_out"] is not True:
+            raise ValueError(f"an output of {name} is sparse: wrap it in casadi.densify")
+        self._shapes = [tuple(shape) for shape in meta["size_out"]]
         self._arg = (real_p * max(sz_arg, len(self._inputs)))()
         self._res = (real_p * max(sz_res, len(self._outputs)))()
         for i, buf in enumerate(self._inputs):
@@ -125,6 +128,69 @@ class CompiledFunction:
         return self._views
 
 
+def function_meta(fun: Any) -> dict[str, Any]:
+    """What :class:`CompiledFunction` needs of a casadi Function besides its library."""
+    return {
+        "name": fun.name(),
+        "nnz_in": [int(fun.nnz_in(i)) for i in range(fun.n_in())],
+        "size_out": [list(fun.size_out(i)) for i in range(fun.n_out())],
+        "dense_out": all(fun.nnz_out(i) == fun.numel_out(i) for i in range(fun.n_out())),
+    }
+
+
+def cached_library(
+    name: str,
+    key: tuple[Any, ...],
+    build: Callable[[], list[Any]],
+    *,
+    modules: tuple[Path, ...] = (),
+    sources: tuple[Path, ...] = (),
+) -> tuple[Path, list[dict[str, Any]]]:
+    """The library of the functions ``build()`` returns, found by ``key`` without building them.
+
+    Building casadi's expression graphs (and eliminating their common subexpressions) takes
+    most of a second for the NMPC: on a cache hit nothing is built. The cache entry is named by
+    a hash of ``key`` (the parameters the functions depend on, as ``repr``), of the text of
+    ``modules`` (the Python files that build them), of ``sources`` (C files compiled in), of
+    this module and of casadi's version; next to the library, a JSON file holds each
+    function's :func:`function_meta`. Both are written whole (temporary file, then renamed),
+    the JSON last, so an entry with its JSON is complete.
+
+    Returns
+    -------
+    tuple
+        The library and the metadata of its functions, in ``build()``'s order.
+
+    Raises
+    ------
+    OSError, subprocess.CalledProcessError
+        If there is no C compiler, or compiling fails.
+    """
+    import casadi as ca
+
+    digest = hashlib.sha256(f"{name}|{key!r}|{ca.CasadiMeta.version()}".encode())
+    for path in (Path(__file__), *modules, *sources):
+        digest.update(path.read_bytes())
+    stem = f"{name}_{digest.hexdigest()[:20]}"
+    folder = cache_folder()
+    library, meta_file = folder / f"{stem}.so", folder / f"{stem}.json"
+    if library.exists() and meta_file.exists():
+        try:
+            meta = json.loads(meta_file.read_text())
+            if isinstance(meta, list) and all(isinstance(m, dict) for m in meta):
+                return library, meta
+        except (OSError, ValueError):
+            pass  # unreadable: rebuilt below
+    funs = build()
+    meta = [function_meta(f) for f in funs]
+    built = compile_library(funs, name, sources, stem=stem)
+    with tempfile.NamedTemporaryFile("w", dir=folder, suffix=".tmp", delete=False) as f:
+        json.dump(meta, f)
+    os.chmod(f.name, 0o644)
+    os.replace(f.name, meta_file)
+    return built, meta
+
+
 def _with_cse(fun: Any) -> Any:
     """``fun`` with common subexpressions eliminated (casadi's ``cse``), for the C code.
 
@@ -138,12 +204,14 @@ def _with_cse(fun: Any) -> Any:
     return ca.Function(fun.name(), ins, fun.call(ins), fun.name_in(), fun.name_out(), {"cse": True})
 
 
-def compile_library(funs: list[Any], name: str, sources: tuple[Path, ...] = ()) -> Path:
+def compile_library(
+    funs: list[Any], name: str, sources: tuple[Path, ...] = (), *, stem: str | None = None
+) -> Path:
     """Generate ``funs`` to C, compile them with ``sources`` into one shared library (cached).
 
-    The library is named by ``name`` and a hash of the functions and of the sources' text, in
-    :func:`cache_folder`; it is built in a temporary folder and moved there whole, so a
-    concurrent process never loads a half-written file.
+    The library is named ``stem``, else by ``name`` and a hash of the functions and of the
+    sources' text, in :func:`cache_folder`; it is built in a temporary folder and moved there
+    whole, so a concurrent process never loads a half-written file.
 
     Raises
     ------
@@ -156,13 +224,15 @@ def compile_library(funs: list[Any], name: str, sources: tuple[Path, ...] = ()) 
     if cc is None:
         raise OSError("no C compiler found")
     funs = [_with_cse(f) if f.is_a("SXFunction") else f for f in funs]
-    digest = hashlib.sha256()
-    for f in funs:
-        digest.update(f.serialize().encode())
-    for src in sources:
-        digest.update(src.read_bytes())
+    if stem is None:
+        digest = hashlib.sha256()
+        for f in funs:
+            digest.update(f.serialize().encode())
+        for src in sources:
+            digest.update(src.read_bytes())
+        stem = f"{name}_{digest.hexdigest()[:20]}"
     folder = cache_folder()
-    library = folder / f"{name}_{digest.hexdigest()[:20]}.so"
+    library = folder / f"{stem}.so"
     if library.exists():
         return library
     folder.mkdir(parents=True, exist_ok=True)
@@ -184,10 +254,10 @@ def compile_library(funs: list[Any], name: str, sources: tuple[Path, ...] = ()) 
 def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
     """Compile ``fun`` to C (cached) and wrap it; fall back to the interpreted function."""
     if c_compiler() is None:
-        _warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
+        warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
         return InterpretedFunction(fun)
     try:
         return CompiledFunction(fun, compile_library([fun], fun.name()))
     except (OSError, subprocess.CalledProcessError, ValueError) as e:
-        _warn_once("compiling %s failed (%s): interpreted casadi functions", fun.name(), e)
+        warn_once("compiling %s failed (%s): interpreted casadi functions", fun.name(), e)
         return InterpretedFunction(fun)

@@ -17,15 +17,11 @@ from __future__ import annotations
 
 import ctypes
 import logging
-import subprocess
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-
-from controllers import codegen
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -96,19 +92,16 @@ class GaussNewtonKernel:
         self._lib = lib  # keeps it loaded
 
     @classmethod
-    def build(
-        cls, lin: Any, evaluate: Any, dims: tuple[int, int, int, int]
-    ) -> GaussNewtonKernel | None:
-        """Compile (or load from the cache) and check the kernel; None where it cannot serve."""
+    def load(cls, library: Path, dims: tuple[int, int, int, int]) -> GaussNewtonKernel | None:
+        """The kernel in ``library`` (compiled with :data:`SOURCE`), checked against DAQP.
+
+        None where it cannot serve: a daqp release whose structures it does not know, or one
+        check solve that does not reproduce ``daqp.solve``.
+        """
         daqp = _daqp_entry_points()
-        if daqp is None or codegen.c_compiler() is None:
+        if daqp is None:
             return None
-        try:
-            library = codegen.compile_library([lin, evaluate], "nmpc_gauss_newton", (SOURCE,))
-            kernel = cls(library, dims, daqp)
-        except (OSError, subprocess.CalledProcessError) as e:
-            log.warning("compiling the NMPC's C iterations failed (%s): Python iterations", e)
-            return None
+        kernel = cls(library, dims, daqp)
         if not kernel._reproduces_daqp():
             log.warning("the NMPC's C iterations do not reproduce daqp.solve: Python iterations")
             return None

@@ -40,14 +40,17 @@ from __future__ import annotations
 
 import enum
 import logging
+import subprocess
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from controllers import _checks, codegen
+from controllers import _checks, codegen, gauss_newton
+from controllers import vehicle as vehicle_module
 from controllers.codegen import InterpretedFunction
 from controllers.envelope import InnerLimits
 from controllers.errors import ParameterError
@@ -202,7 +205,7 @@ class Nmpc:
                params.n_substeps, self.gamma_h.tobytes(),
                compiled and codegen.c_compiler() is not None)  # fmt: skip
         if key not in _FUNCTIONS:
-            _FUNCTIONS[key] = self._build_functions(compiled)
+            _FUNCTIONS[key] = self._build_functions(compiled, key)
         self._lin, self._eval, self._kernel = _FUNCTIONS[key]
         # bounds of the stacked constrained quantities [U; xhat(1..h); alpha(0..h-1); changes of
         # U], and of xhat(1..h) alone for the reported violation: inputs of the two functions
@@ -256,8 +259,36 @@ class Nmpc:
         r.append(ca.mtimes(Lh, x - Z[3 * h : 3 * h + 3]))  # ||xhat_e(h)||_{Gamma_h}
         return ca.vertcat(*r), ca.vertcat(*xs[1:]), ca.vertcat(*slips)
 
-    def _build_functions(self, compiled: bool) -> tuple[Any, Any, GaussNewtonKernel | None]:
-        """The two functions of a Gauss-Newton step, compiled to C when asked (and possible).
+    def _build_functions(
+        self, compiled: bool, key: tuple[Any, ...]
+    ) -> tuple[Any, Any, GaussNewtonKernel | None]:
+        """The two functions of a Gauss-Newton step and its C iterations, when compiled.
+
+        Compiled (when asked, and a C compiler exists): one library holds ``nmpc_lin``,
+        ``nmpc_evaluate`` and the iterations of :mod:`controllers.gauss_newton`, found in the
+        disk cache by ``key`` (:func:`controllers.codegen.cached_library`: on a hit no casadi
+        graph is built). Otherwise the interpreted casadi functions, and no C iterations.
+        """
+        if compiled and codegen.c_compiler() is not None:
+            try:
+                library, meta = codegen.cached_library(
+                    "nmpc", key, self._casadi_functions,
+                    modules=(Path(__file__), Path(vehicle_module.__file__)),
+                    sources=(gauss_newton.SOURCE,),
+                )  # fmt: skip
+                lin, evaluate = (codegen.CompiledFunction(m, library) for m in meta)
+                h = self.params.h
+                dims = (2 * h, 3 * h + 2 * h + self._n_rate, self._n_rate, h)
+                return lin, evaluate, GaussNewtonKernel.load(library, dims)
+            except (OSError, subprocess.CalledProcessError, ValueError) as e:
+                codegen.warn_once("compiling the NMPC failed (%s): interpreted casadi functions", e)
+        elif compiled:
+            codegen.warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
+        lin, evaluate = self._casadi_functions()
+        return InterpretedFunction(lin), InterpretedFunction(evaluate), None
+
+    def _casadi_functions(self) -> list[Any]:
+        """``nmpc_lin`` and ``nmpc_evaluate``, the casadi functions of a Gauss-Newton step.
 
         ``lin(x0, U, Z, lo, hi)``, the QP at the clipped guess ``Uc = clip(U, lo_U, hi_U)``:
         ``H = 2 J^T J + reg``, ``g = 2 J^T r``, the rows
@@ -300,11 +331,7 @@ class Nmpc:
             [ca.dot(res, res), X, ca.dot(e_h, ca.mtimes(ca.DM(self.gamma_h), e_h)),
              ca.mmax(ca.fmax(X - xs_hi, xs_lo - X))],
         )  # fmt: skip
-        wrap = codegen.fast_function if compiled else InterpretedFunction
-        kernel = None
-        if compiled:
-            kernel = GaussNewtonKernel.build(lin, evaluate, (n_u, n_g, self._n_rate, h))
-        return wrap(lin), wrap(evaluate), kernel
+        return [lin, evaluate]
 
     def _evaluate(self, x0: FloatArray, U: FloatArray, Z: FloatArray) -> float:
         """``r^T r`` (the cost (45) / cost_scale) for ``U``; keeps the evaluation of ``U``.

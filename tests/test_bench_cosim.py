@@ -36,3 +36,7 @@ def test_short_runs_report_every_figure() -> None:
         assert c["controllers_per_truck_step_ms"] > 0 and c["sumo_alone_real_time_factor"] > 0
         assert c["ratio_to_sumo_alone"] == c["real_time_factor"] / c["sumo_alone_real_time_factor"]
         assert c["collisions_platoon"] == 0
+        split = (c["nmpc_per_truck_step_ms"] + c["dmpc_per_truck_step_ms"]
+                 + c["other_controllers_per_truck_step_ms"])  # fmt: skip
+        assert abs(split - c["controllers_per_truck_step_ms"]) < 1e-9
+        assert c["nmpc_per_truck_step_ms"] > 0 and c["truck_steps"] > 0
