@@ -63,6 +63,49 @@ int gn_work(casadi_int *n_w, casadi_int *n_iw) {
     return 0;
 }
 
+/* Python's max(a, b) and min(a, b): the first unless the second is larger (smaller). */
+static double py_max(double a, double b) { return b > a ? b : a; }
+static double py_min(double a, double b) { return b < a ? b : a; }
+/* numpy's maximum and minimum: a NaN in either gives NaN. */
+static double np_max(double a, double b) { return (a != a || b != b) ? a + b : (a >= b ? a : b); }
+static double np_min(double a, double b) { return (a != a || b != b) ? a + b : (a <= b ? a : b); }
+
+/*
+ * The envelope's bounds of the inputs and of their changes (Nmpc._limits, the same operations).
+ *
+ * veh: [F_x_min, F_x_max, delta_f_min, delta_f_max, m, tau2, the scale of delta_f];
+ * lim: [F_min, F_max, F_rate, delta_rate, has u_prev (0/1), u_prev F, u_prev delta_f].
+ * Writes lo/hi[0 .. n_u) (the inputs, within (t + 1) rate steps of u_prev) and the last n_r
+ * entries (the changes, +-rate).
+ */
+static void gn_bounds(const int *dims, const double *veh, const double *lim, double *lo,
+                      double *hi) {
+    const int n_u = dims[0], n_g = dims[1], n_r = dims[2], m_all = n_u + n_g;
+    const double m = veh[4], tau2 = veh[5];
+    const double lo_F = py_max(lim[0], veh[0]) / m, lo_d = veh[2];
+    const double hi_F = py_max(py_min(lim[1], veh[1]) / m, lo_F), hi_d = py_max(veh[3], lo_d);
+    const double step_F = lim[2] / m * tau2, step_d = lim[3] * tau2;
+    int i;
+    for (i = 0; i < n_u; ++i) {
+        const int force = (i % 2 == 0);
+        double l = force ? lo_F : lo_d, u = force ? hi_F : hi_d;
+        if (lim[4] != 0.0) {
+            const double p = force ? lim[5] / m : lim[6] / veh[6];
+            const double reach = (double)(i / 2 + 1) * (force ? step_F : step_d);
+            l = np_max(l, p - reach);
+            u = np_min(u, p + reach);
+            if (l > u) l = u = (p > u) ? p - reach : p + reach;
+        }
+        lo[i] = l;
+        hi[i] = u;
+    }
+    for (i = 0; i < n_r; ++i) {
+        const double rate = (i % 2 == 0) ? step_F : step_d;
+        lo[m_all - n_r + i] = -rate;
+        hi[m_all - n_r + i] = rate;
+    }
+}
+
 /*
  * Solve one inner step.
  *
@@ -72,12 +115,15 @@ int gn_work(casadi_int *n_w, casadi_int *n_iw) {
  * (n_u + n_g: the bounds of [U; G(U)]), xs_lo/xs_hi (3 h: (8) on xhat(1..h)).
  * out: [cost r^T r, terminal value, excess over (8), iterations, status]; X (3 h).
  * buf: doubles for the QP (see the layout below); sense: n_u + n_g ints; w, iw: casadi's.
+ * veh, lim: the envelope's limits at this step (gn_bounds), which first set lo/hi; lim NULL:
+ * lo/hi as given.
  * Returns 0, or 1 when a casadi function failed (the caller falls back).
  */
 int gn_solve(const int *dims, double tolerance, const double *x0, double *U, const double *Z,
-             const double *lo, const double *hi, const double *xs_lo, const double *xs_hi,
+             double *lo, double *hi, const double *xs_lo, const double *xs_hi,
              double *out, double *X, double *buf, int *sense, double *w, casadi_int *iw,
-             void *quadprog_ptr, void *default_settings_ptr) {
+             void *quadprog_ptr, void *default_settings_ptr, const double *veh,
+             const double *lim) {
     const int n_u = dims[0], n_g = dims[1], n_r = dims[2], max_it = dims[4];
     const int m = n_u + n_g;
     gn_quadprog quadprog = (gn_quadprog)quadprog_ptr;
@@ -90,6 +136,7 @@ int gn_solve(const int *dims, double tolerance, const double *x0, double *U, con
     gn_daqp_problem qp;
     int status = GN_OPTIMAL, iteration, i, j, evaluated = 0;
     ((gn_default_settings)default_settings_ptr)(&settings);
+    if (lim != NULL) gn_bounds(dims, veh, lim, lo, hi);
     for (iteration = 1; iteration <= max_it; ++iteration) {
         const double *a_lin[5] = {x0, U, Z, lo, hi};
         double *r_lin[7] = {H, g, A, lower, upper, Uc, cost};

@@ -87,7 +87,7 @@ class GaussNewtonKernel:
         self._outs = (*(a.ctypes.data for a in buffers), ctypes.addressof(self._iw))
         self._fn = lib.gn_solve
         self._fn.restype = ctypes.c_int
-        self._fn.argtypes = [ctypes.c_void_p, ctypes.c_double, *[ctypes.c_void_p] * 15]
+        self._fn.argtypes = [ctypes.c_void_p, ctypes.c_double, *[ctypes.c_void_p] * 17]
         self._quadprog, self._settings = daqp
         self._lib = lib  # keeps it loaded
 
@@ -153,6 +153,8 @@ class GaussNewtonKernel:
         bounds: tuple[int, int, int, int],
         max_iterations: int,
         tolerance: float,
+        veh: FloatArray,
+        lim: FloatArray | None,
     ) -> FloatArray | None:
         """The Gauss-Newton iterations from the guess ``U``; the solution (a new array).
 
@@ -161,6 +163,10 @@ class GaussNewtonKernel:
         ``self.out`` then holds ``[cost r^T r, terminal value, excess over (8), iterations,
         status]`` (status: index into :data:`STATUS`) and ``self.X`` the predicted states
         ``xhat(1..h)`` of the solution. Returns None when a compiled function failed.
+        With ``lim`` (``[F_min, F_max, F_rate, delta_rate, 1 if u_prev else 0, *u_prev]``: the
+        envelope's limits at this step) and ``veh`` (``[F_x_min, F_x_max, delta_f_min,
+        delta_f_max, m, tau2, scale of delta_f]``), the C code first sets the input and rate
+        bounds in ``lo``, ``hi`` (as ``Nmpc._limits`` does); without, they are used as given.
         """
         self._dims[4] = max_iterations
         self._x0[:] = x0
@@ -168,5 +174,6 @@ class GaussNewtonKernel:
         self._Z[:] = Z
         dims, x0_p, U_p, Z_p = self._own
         rc = self._fn(dims, tolerance, x0_p, U_p, Z_p, *bounds, *self._outs,
-                      self._quadprog, self._settings)  # fmt: skip
+                      self._quadprog, self._settings, veh.ctypes.data,
+                      None if lim is None else lim.ctypes.data)  # fmt: skip
         return None if rc != 0 else self._U.copy()

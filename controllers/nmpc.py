@@ -216,6 +216,19 @@ class Nmpc:
         self._bound_ptrs = (self._bounds_lo.ctypes.data, self._bounds_hi.ctypes.data,
                             self._xs_lo.ctypes.data, self._xs_hi.ctypes.data)  # fmt: skip
         self._xs = np.empty((h + 1, 3))
+        # the C iterations' bounds from the envelope's limits (gauss_newton.c, gn_bounds)
+        self._veh_consts = np.array(
+            [
+                vehicle.F_x_min,
+                vehicle.F_x_max,
+                vehicle.delta_f_min,
+                vehicle.delta_f_max,
+                vehicle.m,
+                params.tau2,
+                self._scale[1],
+            ]
+        )
+        self._lim = np.zeros(7)
         self._U: FloatArray | None = None  # previous solution (scaled)
         self._U_lo0, self._U_hi0 = self._U_lo, self._U_hi  # (7) alone
         self._limited = False  # the last solve had the envelope's limits
@@ -426,14 +439,23 @@ class Nmpc:
         Z = np.asarray(zeta, dtype=float).reshape(-1)
         if Z.size != 3 * (h + 1):
             raise ParameterError("zeta", f"expected shape ({h + 1}, 3), got {np.shape(zeta)}")
+        if self._kernel is not None and self.params.solver == "gauss-newton":
+            lim = None  # the C iterations set the envelope's bounds themselves
+            if limits is not None:
+                lim, up = self._lim, limits.u_prev
+                lim[:4] = limits.F_min, limits.F_max, limits.F_rate, limits.delta_rate
+                lim[4:] = (0.0, 0.0, 0.0) if up is None else (1.0, up[0], up[1])
+                self._limited = True
+            elif self._limited:  # back to (7) alone
+                self._set_bounds(self._U_lo0, self._U_hi0, np.full(self._n_rate, _UNBOUNDED))
+                self._limited = False
+            return self._solve_compiled(t0, x0, self._initial_guess(), Z, lim)
         if limits is not None:
             self._limits(limits)
         elif self._limited:  # back to (7) alone
             self._set_bounds(self._U_lo0, self._U_hi0, np.full(self._n_rate, _UNBOUNDED))
             self._limited = False
         guess = self._initial_guess()
-        if self._kernel is not None and self.params.solver == "gauss-newton":
-            return self._solve_compiled(t0, x0, guess, Z)
         try:
             if self.params.solver == "ipopt":
                 U, iterations, status = self._solve_ipopt(x0, guess, Z)
@@ -467,25 +489,26 @@ class Nmpc:
         )
 
     def _solve_compiled(
-        self, t0: float, x0: FloatArray, guess: FloatArray, Z: FloatArray
+        self, t0: float, x0: FloatArray, guess: FloatArray, Z: FloatArray, lim: FloatArray | None
     ) -> InnerResult:
         """:meth:`solve`'s Gauss-Newton iterations in one C call (:mod:`controllers.gauss_newton`).
 
-        The same numbers as :meth:`_solve_gauss_newton` followed by the evaluation of the
-        solution (tested); a failed solve falls back in the same way.
+        The same numbers as :meth:`_limits` (when ``lim`` is given: the envelope's limits, which
+        the C code turns into the bounds), :meth:`_solve_gauss_newton` and the evaluation of
+        the solution (tested); a failed solve falls back in the same way.
         """
         kernel = self._kernel
         assert kernel is not None
         h = self.params.h
         U = kernel.solve(x0, guess, Z, self._bound_ptrs, self.params.max_iterations,
-                         self.params.tolerance)  # fmt: skip
+                         self.params.tolerance, self._veh_consts, lim)  # fmt: skip
         out = kernel.out
         status = InnerStatus(STATUS[int(out[4])]) if U is not None else InnerStatus.FALLBACK
         iterations = int(out[3]) if U is not None else 0
         xs = self._xs.copy()
         xs[0] = x0
         if status is InnerStatus.FALLBACK:
-            U = np.clip(guess, self._U_lo, self._U_hi)
+            U = np.clip(guess, self._bounds_lo[: 2 * h], self._bounds_hi[: 2 * h])
             self.fallbacks += 1
             c, X, tv, excess = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
             cost, tv_, exc = float(c[0, 0]), float(tv[0, 0]), float(excess[0, 0])

@@ -190,6 +190,8 @@ def test_compiled_iterations_equal_the_python_ones(inner, iterations):
         else:
             x = x0
         u_prev = (rng.uniform(-5e4, 5e4), rng.uniform(-0.01, 0.01)) if k % 3 else None
+        if k % 7 == 0:  # far above the force bound: (t + 1) rate steps do not reach it
+            u_prev = (1.5e5, 0.0)
         limits = InnerLimits(-8e4, 4e4, 2.5e4, 0.3, u_prev) if k % 2 else None
         a, b = fast.solve(x, zeta, limits), slow.solve(x, zeta, limits)
         np.testing.assert_array_equal(a.u, b.u)
