@@ -67,7 +67,7 @@ def _actuator_rate(target: Any, now: Any, tau: Any, rate: float, h: float, k: _O
 
 def actuator_rates(
     applied: tuple[Any, Any], command: tuple[Any, Any], v_x: Any, p: VehicleParams, h: float,
-    k: _Ops,
+    k: _Ops, targets: tuple[Any, Any] | None = None,
 ) -> tuple[Any, Any]:  # fmt: skip
     """``(dF_x/dt [N/s], d delta_f/dt [rad/s])`` of the drive and steering actuators.
 
@@ -76,9 +76,11 @@ def actuator_rates(
     target's sign) at most at its rate limit. Ideal actuators (lag 0, no rate limit) have no rate
     here: the plant then applies the targets directly. One law for the plant and for the
     supervisor's actuator monitor (``controllers.supervisor``), on any backend ``k``.
+    ``targets``: :func:`actuator_targets` of ``command`` and ``v_x``, if already computed (the
+    monitor's sub-steps share them).
     """
     F_a, d_a = applied
-    F_t, d_t = actuator_targets(command, v_x, p, k)
+    F_t, d_t = actuator_targets(command, v_x, p, k) if targets is None else targets
     F_dot, d_dot = 0.0 * F_a, 0.0 * d_a
     if not _ideal_drive(p):
         tau_F = k.if_else(F_t < 0, p.brake_time_constant, p.drive_time_constant)

@@ -202,10 +202,10 @@ class FaultMonitor:
         veh, k = self.vehicle, _MATH_OPS
         h = self.dt / _TWIN_SUBSTEPS
         F, d = tr.twin
+        targets = F_t, d_t = actuator_targets(command, v_x, veh, k)  # ideal ones deliver these
         for _ in range(_TWIN_SUBSTEPS):
-            F_dot, d_dot = actuator_rates((F, d), command, v_x, veh, h, k)
+            F_dot, d_dot = actuator_rates((F, d), command, v_x, veh, h, k, targets)
             F, d = F + h * F_dot, d + h * d_dot
-        F_t, d_t = actuator_targets(command, v_x, veh, k)  # ideal actuators deliver these
         ideal = (_ideal_drive(veh), _ideal_steering(veh))
         tr.twin = (float(F_t if ideal[0] else F), float(d_t if ideal[1] else d))
 

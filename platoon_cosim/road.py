@@ -637,21 +637,47 @@ class Road:
                     nearest = -1
         if nearest < 0:
             nearest = self._nearest_segment(x, y, 0, nseg)
-        best: tuple[float, int, float, float] | None = None  # (|d|, k, t, d)
+        # _frame_parameter, _unit_normal and _offset inlined (the same operations): this runs for
+        # every vehicle near the platoon at every step
+        best: tuple[float, int, float, float, float, float] | None = None  # |d|, k, t, d, n
+        pl, nl = self._pl, self._nl
         for k in range(max(0, nearest - 1), min(nseg, nearest + 2)):
-            t = self._frame_parameter(k, x, y)
-            if t is None or (t < -1e-9 and k > 0) or (t > 1.0 + 1e-9 and k < nseg - 1):
+            px, py, dx, dy = pl[k]
+            nx, ny, dnx, dny = nl[k]
+            qx, qy = x - px, y - py
+            qa = -(dx * dny - dy * dnx)
+            qb = (qx * dny - qy * dnx) - (dx * ny - dy * nx)
+            qc = qx * ny - qy * nx
+            if abs(qa) < 1e-12 * max(1.0, abs(qb)):
+                if qb == 0.0:
+                    continue
+                t = -qc / qb
+            else:
+                disc = qb * qb - 4.0 * qa * qc
+                if disc < 0.0:
+                    continue
+                q = -0.5 * (qb + math.copysign(math.sqrt(disc), qb))  # stable pair of roots
+                t = q / qa
+                if q != 0.0:  # the root nearest to [0, 1] (the first on a tie)
+                    t2 = qc / q
+                    if max(0.0, -t2, t2 - 1.0) < max(0.0, -t, t - 1.0):
+                        t = t2
+            if (t < -1e-9 and k > 0) or (t > 1.0 + 1e-9 and k < nseg - 1):
                 continue
-            d = self._offset(k, t, x, y)
+            tc = min(max(t, 0.0), 1.0)
+            nx, ny = nx + tc * dnx, ny + tc * dny
+            norm = math.hypot(nx, ny)
+            nx, ny = nx / norm, ny / norm
+            d = (x - px - t * dx) * nx + (y - py - t * dy) * ny
             if best is None or abs(d) < best[0]:
-                best = (abs(d), k, t, d)
+                best = (abs(d), k, t, d, nx, ny)
         if best is None:  # degenerate geometry: plain projection on the nearest segment
             k = nearest
             px, py, dx, dy = self._pl[k]
             t = min(max(((x - px) * dx + (y - py) * dy) / self._ll[k] ** 2, 0.0), 1.0)
-            best = (0.0, k, t, self._offset(k, t, x, y))
-        _, k, t, d = best
-        nx, ny = self._unit_normal(k, t)
+            nx, ny = self._unit_normal(k, t)
+            best = (0.0, k, t, self._offset(k, t, x, y), nx, ny)
+        _, k, t, d, nx, ny = best
         s = self._sl[k] + t * self._ll[k]
         heading = math.atan2(-nx, ny)
         return RoadPose(s, d, math.remainder(psi - heading, math.tau), self.curvature(s))
