@@ -35,7 +35,6 @@ from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import linprog
 
 from controllers.errors import ParameterError, SolverError
 from controllers.kinematics import OuterLoopParams, lpv_coefficients
@@ -209,6 +208,8 @@ def _enforce_34(
 
 def _lp_min(c: FloatArray, A: FloatArray, b: FloatArray) -> float:
     """``min c^T x`` subject to ``A x <= b`` (HiGHS); raises on infeasible or unbounded."""
+    from scipy.optimize import linprog  # only when the ingredients are computed (0.4 s import)
+
     res = linprog(c, A_ub=A, b_ub=b, bounds=[(None, None)] * A.shape[1], method="highs")
     if res.status != 0:
         raise SolverError(f"LP in the terminal-set computation failed: {res.message}")
