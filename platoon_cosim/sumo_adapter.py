@@ -286,6 +286,10 @@ def _load_libsumo() -> Any:
 
 #: The adapter that currently runs SUMO in this process (libsumo allows only one).
 _running: SumoAdapter | None = None
+#: The ``--device.fcd.explicit`` list of this process's first libsumo simulation. libsumo keeps
+#: it for every later simulation of the process, whatever their command line says (tested): a
+#: later one with another platoon writes the fcd of every vehicle instead (``fcd_written``).
+_libsumo_fcd_explicit: tuple[str, ...] | None = None
 
 
 class SumoAdapter:
@@ -474,9 +478,10 @@ class SumoAdapter:
             cmd += ["--default.action-step-length", repr(self.action_step_length)]
         if self.output_dir is not None:
             out = self.output_dir
-            if self.fcd != "none":
+            fcd = self.fcd_written
+            if fcd != "none":
                 cmd += ["--fcd-output", str(out / FCD_FILE), "--fcd-output.geo", "false"]
-            if self.fcd == "platoon":  # SUMO writes the vehicles with an fcd device only
+            if fcd == "platoon":  # SUMO writes the vehicles with an fcd device only
                 cmd += ["--device.fcd.explicit", ",".join(self.fcd_vehicles)]
             cmd += ["--tripinfo-output", str(out / "tripinfo.xml")]
             cmd += ["--summary-output", str(out / "summary.xml")]
@@ -492,6 +497,24 @@ class SumoAdapter:
             # after the last step and closing the connection waits for a person to close it
             cmd += ["--start"] + ([] if "quit-on-end" in given else ["--quit-on-end", "true"])
         return cmd + list(self.extra_args)
+
+    @property
+    def fcd_written(self) -> Literal["platoon", "all", "none"]:
+        """What the fcd output holds: ``fcd``, but ``"all"`` where libsumo cannot do ``platoon``.
+
+        libsumo keeps the fcd vehicle list of the first simulation of a process for all later
+        ones: a later libsumo simulation whose platoon differs writes every vehicle (nothing of
+        the platoon is lost; logged when it starts).
+        """
+        first = _libsumo_fcd_explicit
+        if (
+            self.fcd == "platoon"
+            and self.backend == "libsumo"
+            and first is not None
+            and set(first) != set(self.fcd_vehicles)
+        ):
+            return "all"
+        return self.fcd
 
     @property
     def running(self) -> bool:
@@ -536,6 +559,16 @@ class SumoAdapter:
             ) from e
         self._api = api
         _running = self
+        if self.backend == "libsumo" and self.output_dir is not None:
+            global _libsumo_fcd_explicit
+            if self.fcd_written == "platoon" and _libsumo_fcd_explicit is None:
+                _libsumo_fcd_explicit = self.fcd_vehicles
+            elif self.fcd_written != self.fcd:
+                _log.warning(
+                    "%s: the fcd output holds every vehicle, not the platoon's: libsumo keeps the "
+                    "fcd vehicles of this process's first simulation (%s)",
+                    self.sumocfg, ", ".join(_libsumo_fcd_explicit or ()),
+                )  # fmt: skip
         try:
             self.step_length = float(api.simulation.getDeltaT())
             self._end = float(api.simulation.getEndTime())  # -1: none

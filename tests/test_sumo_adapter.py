@@ -103,10 +103,12 @@ def test_command_adds_the_defaults_and_the_outputs(tmp_path: Path) -> None:
         assert part in joined, part
 
 
-def test_command_fcd_choices_and_action_step_length(tmp_path: Path) -> None:
+def test_command_fcd_choices_and_action_step_length(tmp_path: Path, monkeypatch) -> None:
     def cmd(**kw: Any) -> str:
         return " ".join(SumoAdapter(CFG, output_dir=tmp_path, **kw).command())
 
+    # as in a process whose first libsumo simulation is still to come
+    monkeypatch.setattr(sa, "_libsumo_fcd_explicit", None)
     fcd = f"--fcd-output {tmp_path / 'fcd.parquet'}"
     assert fcd in cmd(watch=("B", "A")) and "--device.fcd.explicit A,B" in cmd(watch=("B", "A"))
     assert "--device.fcd.explicit X" in cmd(watch=("A",), fcd_vehicles=("X",))
@@ -121,6 +123,12 @@ def test_command_fcd_choices_and_action_step_length(tmp_path: Path) -> None:
     assert "--default.action-step-length 1.0" in cmd(action_step_length=1.0)
     with pytest.raises(ValueError, match="positive number of seconds"):
         SumoAdapter(CFG, action_step_length=0.0)
+    # after a first libsumo simulation with another platoon: every vehicle (libsumo keeps the
+    # first list); with the same platoon, or over traci (its own process), the platoon's
+    monkeypatch.setattr(sa, "_libsumo_fcd_explicit", ("X",))
+    assert fcd in cmd(watch=("A",)) and "explicit" not in cmd(watch=("A",))
+    assert "--device.fcd.explicit X" in cmd(watch=("X",))
+    assert "--device.fcd.explicit A" in cmd(watch=("A",), backend="traci")
     assert sa.check_action_step_length(0.15, 0.05) is None
     assert "whole multiple of the step length 0.05 s" in str(
         sa.check_action_step_length(0.07, 0.05)
@@ -255,7 +263,11 @@ def test_pushed_poses_are_what_sumo_reports_and_writes(tmp_path: Path) -> None:
             assert got.lane_id == "highway_1" and got.on_road
             pushed[round(t, 2)] = (*cog_to_sumo(x, y, psi, COG_TO_FRONT), v)
     fcd = read_fcd(tmp_path)
-    assert set(fcd["id"]) == {"T"}  # fcd="platoon": the watched vehicles only
+    if sumo.fcd_written == "platoon":  # the watched vehicles only
+        assert set(fcd["id"]) == {"T"}
+    else:  # an earlier simulation of this process had another platoon: every vehicle
+        assert sumo.fcd_written == "all" and "T" in set(fcd["id"])
+    fcd = fcd[fcd["id"] == "T"]
     seen = 0
     for r in fcd.itertuples():
         t = round(r.t, 2)
@@ -690,3 +702,36 @@ def test_the_seed_sumo_runs_with_is_known(tmp_path: Path) -> None:
         assert sumo.seed_used == 5
     with adapter("pose.rou.xml", extra_args=("--random", "true")) as sumo:
         assert sumo.seed_used is None
+
+
+_TWO_PLATOONS = """
+import shutil, sys
+from pathlib import Path
+from platoon_cosim.outputs import read_fcd
+from platoon_cosim.sumo_adapter import SumoAdapter
+cfg, tmp = Path(sys.argv[1]), Path(sys.argv[2])
+for i, watch in enumerate([("V0", "V1"), ("V2", "V3"), ("V1", "V0")]):
+    with SumoAdapter(cfg, seed=1, end=2.0, output_dir=tmp / str(i), watch=watch) as sumo:
+        while not sumo.step().finished:
+            pass
+    print(sumo.fcd_written, ",".join(sorted(set(read_fcd(tmp / str(i))["id"]))))
+"""
+
+
+def test_a_second_platoon_in_one_process_loses_no_fcd(tmp_path: Path) -> None:
+    """libsumo keeps a process's first fcd vehicle list: a later platoon gets every vehicle."""
+    import subprocess
+    import sys
+
+    cfg = Path(__file__).resolve().parent.parent / "sumo_scenarios" / "cut_in_constant_speed"
+    proc = subprocess.run(
+        [sys.executable, "-c", _TWO_PLATOONS, str(cfg / "scenario.sumocfg"), str(tmp_path)],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    first, second, third = (line.split() for line in proc.stdout.splitlines()[-3:])
+    assert first == ["platoon", "V0,V1"]
+    assert second[0] == "all" and {"V2", "V3"} <= set(second[1].split(","))
+    assert len(second[1].split(",")) > 4  # the background too
+    assert third == ["platoon", "V0,V1"]  # the same platoon again: as asked
+    assert "holds every vehicle" in proc.stderr
