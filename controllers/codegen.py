@@ -251,6 +251,25 @@ def compile_library(
     return library
 
 
+def cached_function(
+    name: str, key: tuple[Any, ...], build: Callable[[], Any], *, modules: tuple[Path, ...] = ()
+) -> CompiledFunction | InterpretedFunction:
+    """:func:`fast_function` of ``build()``, found in the disk cache by ``key`` when compiled.
+
+    On a cache hit (:func:`cached_library`) the casadi graph is not built; without a C compiler,
+    or if compiling fails, ``build()``'s interpreted function (logged once).
+    """
+    if c_compiler() is None:
+        warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
+        return InterpretedFunction(build())
+    try:
+        library, meta = cached_library(name, key, lambda: [build()], modules=modules)
+        return CompiledFunction(meta[0], library)
+    except (OSError, subprocess.CalledProcessError, ValueError) as e:
+        warn_once("compiling %s failed (%s): interpreted casadi functions", name, e)
+        return InterpretedFunction(build())
+
+
 def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
     """Compile ``fun`` to C (cached) and wrap it; fall back to the interpreted function."""
     if c_compiler() is None:

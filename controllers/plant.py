@@ -30,12 +30,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from controllers import codegen
+from controllers import vehicle as vehicle_module
 from controllers._checks import positive, positive_int
 from controllers.errors import ParameterError
 from controllers.vehicle import (
@@ -162,29 +164,34 @@ def _step_function(p: VehicleParams, dt: float, n_substeps: int) -> Any:
     key = (p, dt, n_substeps)
     fun = _STEPS.get(key)
     if fun is None:
-        import casadi as ca
-
-        X = ca.SX.sym("state", 8)
-        U = ca.SX.sym("command", 2)
-        h = dt / n_substeps
-        x = X
-        for _ in range(n_substeps):  # classical RK4, the command held over dt
-            k1 = plant_rates(x, U, p, h)
-            k2 = plant_rates(x + 0.5 * h * k1, U, p, h)
-            k3 = plant_rates(x + 0.5 * h * k2, U, p, h)
-            k4 = plant_rates(x + h * k3, U, p, h)
-            x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
-            x = ca.vertcat(x[:3], ca.fmax(x[3], 0.0), x[4:])  # no reversing
-        if _ideal_drive(p):  # report what acted: the command within the force bounds
-            x[6] = ca.fmin(ca.fmax(U[0], p.F_x_min), p.F_x_max)
-        if _ideal_steering(p):
-            x[7] = ca.fmin(ca.fmax(U[1], p.delta_f_min), p.delta_f_max)
-        fun = codegen.fast_function(
-            ca.Function("truck_plant_step", [X, U], [ca.densify(x)], ["state", "command"],
-                        ["state_next"])
-        )  # fmt: skip
-        _STEPS[key] = fun
+        modules = (Path(__file__), Path(vehicle_module.__file__))
+        fun = _STEPS[key] = codegen.cached_function(
+            "truck_plant_step", key, lambda: _casadi_step(p, dt, n_substeps), modules=modules
+        )
     return fun
+
+
+def _casadi_step(p: VehicleParams, dt: float, n_substeps: int) -> Any:
+    """The casadi function of one plant step: RK4 over :func:`plant_rates`, the command held."""
+    import casadi as ca
+
+    X = ca.SX.sym("state", 8)
+    U = ca.SX.sym("command", 2)
+    h = dt / n_substeps
+    x = X
+    for _ in range(n_substeps):  # classical RK4, the command held over dt
+        k1 = plant_rates(x, U, p, h)
+        k2 = plant_rates(x + 0.5 * h * k1, U, p, h)
+        k3 = plant_rates(x + 0.5 * h * k2, U, p, h)
+        k4 = plant_rates(x + h * k3, U, p, h)
+        x = x + (h / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+        x = ca.vertcat(x[:3], ca.fmax(x[3], 0.0), x[4:])  # no reversing
+    if _ideal_drive(p):  # report what acted: the command within the force bounds
+        x[6] = ca.fmin(ca.fmax(U[0], p.F_x_min), p.F_x_max)
+    if _ideal_steering(p):
+        x[7] = ca.fmin(ca.fmax(U[1], p.delta_f_min), p.delta_f_max)
+    return ca.Function("truck_plant_step", [X, U], [ca.densify(x)], ["state", "command"],
+                       ["state_next"])  # fmt: skip
 
 
 class TruckPlant:

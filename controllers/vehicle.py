@@ -663,15 +663,38 @@ def slip_angles(
 def peak_slip_angle(B: float, C: float, D: float, E: float) -> float:
     """Slip angle [rad] at which the Magic Formula (3)-(4) reaches its peak ``D``.
 
-    Found numerically on ``[0, pi/2]`` (the curve rises monotonically up to it).
+    The force peaks where ``C atan(phi) = pi/2``, ``phi = (1 - E) B alpha + E atan(B alpha)``:
+    for ``E <= 1`` ``phi`` rises monotonically, and ``phi(alpha) = tan(pi / (2 C))`` is solved by
+    bisection on ``[0, pi/2]`` to the last bit (``pi/2`` when the peak lies beyond it, as for
+    ``C <= 1``). For ``E > 1`` the curve is searched numerically (scipy). The exact root does not
+    depend on ``D``; a numerical search to 1e-10 did (2e-10 rad apart with Table II's factors).
     """
-    from scipy.optimize import minimize_scalar
+    if E > 1.0:
+        from scipy.optimize import minimize_scalar
 
-    res = minimize_scalar(
-        lambda a: -float(magic_formula(a, B, C, D, E)), bounds=(0.0, math.pi / 2), method="bounded",
-        options={"xatol": 1e-10},
-    )  # fmt: skip
-    return float(res.x)
+        res = minimize_scalar(
+            lambda a: -float(magic_formula(a, B, C, D, E)), bounds=(0.0, math.pi / 2),
+            method="bounded", options={"xatol": 1e-10},
+        )  # fmt: skip
+        return float(res.x)
+    lo, hi = 0.0, math.pi / 2
+    if C <= 1.0:
+        return hi
+    target = math.tan(math.pi / (2.0 * C))
+
+    def phi(a: float) -> float:
+        return (1.0 - E) * B * a + E * math.atan(B * a)
+
+    if phi(hi) <= target:
+        return hi
+    while True:
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):  # adjacent floats: the root lies between them
+            return lo if abs(phi(lo) - target) <= abs(phi(hi) - target) else hi
+        if phi(mid) < target:
+            lo = mid
+        else:
+            hi = mid
 
 
 def lateral_forces(

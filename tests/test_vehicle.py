@@ -632,3 +632,30 @@ def test_sideslip_lever_changes_sign_where_the_rear_starts_to_slip() -> None:
     assert v0 == pytest.approx(9.7, abs=0.05)
     assert float(sideslip_lever(p, v0)) == pytest.approx(0.0, abs=1e-9)
     assert float(sideslip_lever(p, 30.0)) == pytest.approx(-12.9, abs=0.05)
+
+
+@pytest.mark.parametrize(
+    ("B", "C", "E"),
+    [
+        (4.579, 1.5237, -3.6477),
+        (10.0, 1.9, 0.97),
+        (8.0, 1.3, 0.0),
+        (6.0, 0.9, -1.0),
+        (12.0, 1.6, 1.5),
+    ],
+)
+def test_peak_slip_angle_solves_the_peak_condition(B: float, C: float, E: float) -> None:
+    """C atan(phi(alpha)) = pi/2 at the peak (to the last bits); D does not move it."""
+    from scipy.optimize import minimize_scalar
+
+    from controllers.vehicle import peak_slip_angle
+
+    a = peak_slip_angle(B, C, 1.0, E)
+    assert peak_slip_angle(B, C, 1e5, E) == a
+    numeric = minimize_scalar(lambda x: -float(magic_formula(x, B, C, 1.0, E)),
+                              bounds=(0.0, math.pi / 2), method="bounded",
+                              options={"xatol": 1e-12}).x  # fmt: skip
+    assert abs(a - numeric) < 1e-7
+    if C > 1.0 and E <= 1.0 and a < math.pi / 2:
+        phi = (1.0 - E) * B * a + E * math.atan(B * a)
+        assert C * math.atan(phi) == pytest.approx(math.pi / 2, rel=1e-14)
