@@ -14,14 +14,17 @@ truck-step, all Python included.
 
 The baseline of each case is **SUMO alone**: the same scenario, with the exact command line the
 co-simulation starts SUMO with (sublane model, outputs, seed, end), run by the ``sumo`` binary with
-SUMO's own drivers for the trucks too, timed in this process. Its real-time factor bounds what any
-controller implementation can reach; the co-simulation's is printed as a ratio of it.
+SUMO's own drivers for the trucks too, timed in this process (the least of :data:`REPEATS`
+runs). Its real-time factor bounds what any controller implementation can reach; the
+co-simulation's is printed as a ratio of it.
 
 After that table, :func:`option_costs` prints what SUMO's options cost SUMO alone, on the default
 scenario and the 20-truck case: (a) the co-simulation's default command line, (b) the sublane
 model off, (c) no outputs, (d) the fcd of every vehicle, (e) the study outputs, (f) the
 background drivers' action-step length 1.0 s (SUMO alone: every vehicle's), each as wall time
-and ratio to (a), all measured in the same process (``--json``: under ``"sumo_options"``).
+and ratio to (a), all measured in the same run (``--json``: under ``"sumo_options"``); then (g)
+libsumo stepping alone and (h) libsumo through the adapter, reading every vehicle each step, both
+with (a)'s command line and SUMO driving the trucks: SUMO's floor inside the co-simulation.
 
 Usage: ``python benchmarks/bench_cosim.py [--json] [--end T]``.
 """
@@ -31,6 +34,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
+import math
 import subprocess
 import sys
 import tempfile
@@ -89,13 +93,21 @@ def cosim_command(scenario: Path, out: Path | None, end: float | None, **options
                        watch=(sc.leader, *sc.controlled), **options).command()  # fmt: skip
 
 
+#: SUMO alone (and each row of the option table) is timed this many times; the least counts
+#: (a few seconds each, and the machine is shared: one timing varied by 30 %).
+REPEATS = 3
+
+
 def time_sumo(cmd: list[str], out: Path | None) -> float:
-    """Wall time [s] of the ``sumo`` binary with ``cmd``."""
+    """Least wall time [s] of :data:`REPEATS` runs of the ``sumo`` binary with ``cmd``."""
     if out is not None:
         out.mkdir(parents=True)
-    t0 = time.perf_counter()
-    subprocess.run(cmd, check=True, capture_output=True)
-    return time.perf_counter() - t0
+    best = math.inf
+    for _ in range(REPEATS):
+        t0 = time.perf_counter()
+        subprocess.run(cmd, check=True, capture_output=True)
+        best = min(best, time.perf_counter() - t0)
+    return best
 
 
 def sumo_alone(scenario: Path, out: Path, end: float | None) -> float:
@@ -114,12 +126,62 @@ OPTIONS: dict[str, tuple[dict[str, Any], bool]] = {
 }
 
 
+#: SUMO's floor inside the co-simulation, (a)'s command line through libsumo in a fresh process,
+#: SUMO driving the trucks: the script is timed from SUMO's start to its close.
+LIBSUMO_FLOORS = {
+    "(g) libsumo, stepping only": """
+import libsumo
+libsumo.start(cmd)
+while libsumo.simulation.getMinExpectedNumber() > 0 and libsumo.simulation.getTime() < stop:
+    libsumo.simulationStep()
+libsumo.close()
+""",
+    "(h) libsumo through the adapter, reading every vehicle": """
+with SumoAdapter(sc.sumocfg, seed=1, end=stop, output_dir=out, extra_args=SUMO_ARGS,
+                 watch=(sc.leader, *sc.controlled), detectors=sc.detectors,
+                 look_ahead=LOOK_AHEAD_M) as sumo:
+    while not sumo.step().finished:
+        pass
+""",
+}
+_FLOOR_PRELUDE = """
+import sys, time
+from pathlib import Path
+from platoon_cosim.loop import LOOK_AHEAD_M, SUMO_ARGS
+from platoon_cosim.scenario import load_scenario
+from platoon_cosim.sumo_adapter import SumoAdapter, _load_libsumo
+sc = load_scenario(Path(sys.argv[1]))
+out = Path(sys.argv[2])
+stop = float(sys.argv[3]) if len(sys.argv) > 3 else sc.end
+cmd = SumoAdapter(sc.sumocfg, seed=1, end=stop, output_dir=out, extra_args=SUMO_ARGS,
+                  watch=(sc.leader, *sc.controlled)).command()
+out.mkdir(parents=True)
+_load_libsumo()
+t0 = time.perf_counter()
+"""
+
+
+def libsumo_time(code: str, sumocfg: Path, out: Path, end: float | None) -> float:
+    """Wall time [s] of ``code`` (one of :data:`LIBSUMO_FLOORS`) in a fresh process."""
+    script = _FLOOR_PRELUDE + code + "print(time.perf_counter() - t0)\n"
+    args = [sys.executable, "-c", script, str(sumocfg), str(out)]
+    best = math.inf
+    for i in range(REPEATS):
+        run_args = [*args[:-1], f"{out}_{i}", *([str(end)] if end is not None else [])]
+        proc = subprocess.run(run_args, check=True, capture_output=True, text=True,
+                              cwd=out.parent)  # fmt: skip
+        best = min(best, float(proc.stdout.split()[-1]))
+    return best
+
+
 def option_costs(end: float | None = None) -> dict[str, dict[str, dict[str, float]]]:
     """SUMO alone under each of :data:`OPTIONS`: wall time [s] and its ratio to (a).
 
     On the default scenario and the 20-truck case, the variants of one case run one after the
     other in this process. (f) is SUMO's ``--default.action-step-length`` for every vehicle:
-    SUMO alone has no adapter to keep the platoon's at the step length.
+    SUMO alone has no adapter to keep the platoon's at the step length. (g) and (h)
+    (:data:`LIBSUMO_FLOORS`) are (a) through libsumo: what the co-simulation's SUMO side costs
+    before any controller runs.
     """
     gen = _generator()
     costs: dict[str, dict[str, dict[str, float]]] = {}
@@ -134,6 +196,10 @@ def option_costs(end: float | None = None) -> dict[str, dict[str, dict[str, floa
                 out = Path(tmp) / f"{name.replace(' ', '_')}_{i}" if outputs else None
                 wall = time_sumo(cosim_command(folder, out, end, **dict(options)), out)
                 rows[label] = {"wall_time_s": wall}
+            cfg = next(folder.glob("*.sumocfg"))
+            for label, code in LIBSUMO_FLOORS.items():
+                out = Path(tmp) / f"{name.replace(' ', '_')}_{label[1]}"
+                rows[label] = {"wall_time_s": libsumo_time(code, cfg, out, end)}
             a = rows["(a) co-simulation default"]["wall_time_s"]
             for r in rows.values():
                 r["ratio_to_a"] = r["wall_time_s"] / a
@@ -224,11 +290,11 @@ def main() -> None:
     for line in verdicts(cases):
         print(line)
     print("\nSUMO alone: what its options cost (wall time [s], ratio to (a))")
-    labels = list(OPTIONS)
-    print(f"{'option':28s} " + " ".join(f"{n:>20s}" for n in options))
+    labels = list(next(iter(options.values())))
+    print(f"{'option':56s} " + " ".join(f"{n:>20s}" for n in options))
     for label in labels:
         cells = [options[n][label] for n in options]
-        print(f"{label:28s} " + " ".join(f"{c['wall_time_s']:11.2f} s {c['ratio_to_a']:5.2f}x"
+        print(f"{label:56s} " + " ".join(f"{c['wall_time_s']:11.2f} s {c['ratio_to_a']:5.2f}x"
                                          for c in cells))  # fmt: skip
 
 

@@ -21,7 +21,7 @@ def test_short_runs_report_every_figure() -> None:
     assert set(cases) == {"default", "10 trucks", "20 trucks"}
     assert set(options) == {"default", "20 trucks"}
     for name, rows in options.items():
-        assert len(rows) == 6 and all(label[:3] in {f"({c})" for c in "abcdef"} for label in rows)
+        assert [label[:3] for label in rows] == [f"({c})" for c in "abcdefgh"]
         assert all(r["wall_time_s"] > 0 for r in rows.values()), name
         assert rows["(a) co-simulation default"]["ratio_to_a"] == 1.0
         for r in rows.values():
