@@ -207,6 +207,26 @@ def option_costs(end: float | None = None) -> dict[str, dict[str, dict[str, floa
     return costs
 
 
+def startup() -> float:
+    """Least wall time [s] of :data:`REPEATS` runs of the default scenario to 0.05 s.
+
+    ``platoon-cosim run --end 0.05 --no-figures`` in its own process (as a study runs it):
+    imports, loading the scenario, SUMO's start, the controllers' set-up (compiled code from the
+    disk cache) and writing the outputs; what a batch study pays per run besides the steps.
+    """
+    best = math.inf
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(REPEATS):
+            cmd = [sys.executable, "-m", "platoon_cosim.cli", "run",
+                   str(ROOT / "sumo_scenarios" / "cut_in_constant_speed"), "--out",
+                   str(Path(tmp) / str(i)), "--end", "0.05", "--quiet", "--seed", "1",
+                   "--no-figures"]  # fmt: skip
+            t0 = time.perf_counter()
+            subprocess.run(cmd, check=True, capture_output=True)
+            best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def measure(end: float | None = None) -> dict[str, dict[str, float]]:
     """Run the three cases and return their figures."""
     gen = _generator()
@@ -267,8 +287,9 @@ def main() -> None:
     args = parser.parse_args()
     cases: dict[str, Any] = dict(measure(args.end))
     options = option_costs(args.end)
+    start = startup()
     if args.json:
-        print(json.dumps(cases | {"sumo_options": options}, indent=2))
+        print(json.dumps(cases | {"sumo_options": options, "startup_s": start}, indent=2))
         return
     print(f"{'case':12s} {'sim [s]':>8s} {'wall [s]':>9s} {'x real time':>12s} {'SUMO':>6s} "
           f"{'ctrl':>6s} {'rest':>6s} {'background':>11s} {'ctrl/truck-step':>16s} "
@@ -289,6 +310,8 @@ def main() -> None:
     print()
     for line in verdicts(cases):
         print(line)
+    print(f"\nstart-up: a run of the default scenario to 0.05 s, without figures, takes "
+          f"{start:.2f} s (least of {REPEATS})")  # fmt: skip
     print("\nSUMO alone: what its options cost (wall time [s], ratio to (a))")
     labels = list(next(iter(options.values())))
     print(f"{'option':56s} " + " ".join(f"{n:>20s}" for n in options))

@@ -18,6 +18,7 @@ def test_short_runs_report_every_figure() -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     cases = json.loads(proc.stdout)
     options = cases.pop("sumo_options")
+    assert 0 < cases.pop("startup_s") < 600
     assert set(cases) == {"default", "10 trucks", "20 trucks"}
     assert set(options) == {"default", "20 trucks"}
     for name, rows in options.items():
