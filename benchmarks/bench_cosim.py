@@ -32,7 +32,6 @@ Usage: ``python benchmarks/bench_cosim.py [--json] [--end T]``.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import math
 import subprocess
@@ -42,21 +41,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from sumo_scenarios import generate
+
 ROOT = Path(__file__).resolve().parent.parent
 #: case -> the least real-time factor as a fraction of SUMO alone's
 RATIO_TARGETS = {"default": 0.6, "20 trucks": 0.4}
 #: case -> the most controllers' time per truck-step [ms]
 CONTROLLER_TARGETS = {"20 trucks": 0.06}
-
-
-def _generator() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "generate", ROOT / "sumo_scenarios" / "generate.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def run_one(scenario: Path, out: Path, end: float | None) -> dict[str, Any]:
@@ -183,11 +174,10 @@ def option_costs(end: float | None = None) -> dict[str, dict[str, dict[str, floa
     (:data:`LIBSUMO_FLOORS`) are (a) through libsumo: what the co-simulation's SUMO side costs
     before any controller runs.
     """
-    gen = _generator()
     costs: dict[str, dict[str, dict[str, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         twenty = Path(tmp) / "following_20"
-        gen.write(twenty, gen.following(20))
+        generate.write(twenty, generate.following(20))
         scenarios = {"default": ROOT / "sumo_scenarios" / "cut_in_constant_speed",
                      "20 trucks": twenty}  # fmt: skip
         for name, folder in scenarios.items():
@@ -229,13 +219,12 @@ def startup() -> float:
 
 def measure(end: float | None = None) -> dict[str, dict[str, float]]:
     """Run the three cases and return their figures."""
-    gen = _generator()
     cases: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         scenarios = {"default": ROOT / "sumo_scenarios" / "cut_in_constant_speed"}
         for n in (10, 20):
             folder = Path(tmp) / f"following_{n}"
-            gen.write(folder, gen.following(n))
+            generate.write(folder, generate.following(n))
             scenarios[f"{n} trucks"] = folder
         for name, folder in scenarios.items():
             tag = name.replace(" ", "_")

@@ -25,7 +25,6 @@ Usage: ``python benchmarks/bench_sumo_calls.py [--end T] [--json]`` (one SUMO at
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import tempfile
 import time
@@ -34,21 +33,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from sumo_scenarios import generate
+
 ROOT = Path(__file__).resolve().parent.parent
 VARIANTS = ("base", "hints", "keep1", "keep3", "hints_keep1", "sumo_drivers")
 #: The adapter calls a ``sumo_drivers`` replay leaves out.
 REMOTE = frozenset({"take_over", "push_pose", "release"})
 DOMAINS = ("vehicle", "simulation", "inductionloop", "lane", "edge", "vehicletype")
-
-
-def _generator() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "generate", ROOT / "sumo_scenarios" / "generate.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 class _Domain:
@@ -230,12 +221,11 @@ def measure(end: float, rounds: int = 2) -> dict[str, Any]:
     """Record each scenario, replay every variant, compare."""
     from platoon_cosim.scenario import load_scenario
 
-    gen = _generator()
     results: dict[str, Any] = {}
     with tempfile.TemporaryDirectory() as tmp:
         folders = {"default": ROOT / "sumo_scenarios" / "cut_in_constant_speed"}
         twenty = Path(tmp) / "following_20"
-        gen.write(twenty, gen.following(20))
+        generate.write(twenty, generate.following(20))
         folders["20 trucks"] = twenty
         for name, folder in folders.items():
             sc = load_scenario(folder)

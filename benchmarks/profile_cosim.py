@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import importlib.util
 import json
 import os
 import re
@@ -30,18 +29,10 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from sumo_scenarios import generate
+
 ROOT = Path(__file__).resolve().parent.parent
 LOOP = "drive"  # the step loop's frame (platoon_cosim/loop.py)
-
-
-def _generator() -> Any:
-    spec = importlib.util.spec_from_file_location(
-        "generate", ROOT / "sumo_scenarios" / "generate.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def _frame(raw: str) -> str:
@@ -80,7 +71,7 @@ def profile(rate: int, keep: Path | None, source: Path | None = None) -> dict[st
     spy = shutil.which("py-spy") or str(Path(sys.executable).with_name("py-spy"))
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "following_20"
-        _generator().write(folder, _generator().following(20))
+        generate.write(folder, generate.following(20))
         raw = keep or Path(tmp) / "stacks.txt"
         cmd = [spy, "record", "--rate", str(rate), "--format", "raw", "--output", str(raw),
                "--", sys.executable, "-m", "platoon_cosim.cli", "run", str(folder),

@@ -468,24 +468,40 @@ class Nmpc:
             U = np.clip(guess, self._U_lo, self._U_hi)
             status = InnerStatus.FALLBACK
             self.fallbacks += 1
-        self._U = U
         last, self._last_eval = self._last_eval, None
         if last is not None and last[0] is U:
             c, X, tv, excess = last[1]
         else:
             c, X, tv, excess = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
+        evaluation = (float(c[0, 0]), float(tv[0, 0]), float(excess[0, 0]))
+        return self._result(t0, x0, U, X, status, iterations, evaluation)
+
+    def _result(
+        self,
+        t0: float,
+        x0: FloatArray,
+        U: FloatArray,
+        X: FloatArray,
+        status: InnerStatus,
+        iterations: int,
+        evaluation: tuple[float, float, float],
+    ) -> InnerResult:
+        """The solve's result; ``U`` becomes the warm start (``evaluation``: r^T r, (44e), (8))."""
+        h = self.params.h
+        self._U = U
         xs = self._xs.copy()
         xs[0] = x0
         xs[1:] = X.reshape(h, 3)
+        cost, terminal, excess = evaluation
         return InnerResult(
             u=U.reshape(h, 2) * self._scale,
             x=xs,
             status=status,
             solve_time_s=time.perf_counter() - t0,
             iterations=iterations,
-            cost=float(c[0, 0]) * self._cost_scale,
-            state_violation=max(float(excess[0, 0]), 0.0),
-            terminal_value=float(tv[0, 0]),
+            cost=cost * self._cost_scale,
+            state_violation=max(excess, 0.0),
+            terminal_value=terminal,
         )
 
     def _solve_compiled(
@@ -505,29 +521,14 @@ class Nmpc:
         out = kernel.out
         status = InnerStatus(STATUS[int(out[4])]) if U is not None else InnerStatus.FALLBACK
         iterations = int(out[3]) if U is not None else 0
-        xs = self._xs.copy()
-        xs[0] = x0
-        if status is InnerStatus.FALLBACK:
+        if U is None or status is InnerStatus.FALLBACK:
             U = np.clip(guess, self._bounds_lo[: 2 * h], self._bounds_hi[: 2 * h])
             self.fallbacks += 1
             c, X, tv, excess = self._eval(x0, U, Z, self._xs_lo, self._xs_hi)
-            cost, tv_, exc = float(c[0, 0]), float(tv[0, 0]), float(excess[0, 0])
-            xs[1:] = X.reshape(h, 3)
-        else:
-            cost, tv_, exc = float(out[0]), float(out[1]), float(out[2])
-            xs[1:] = kernel.X.reshape(h, 3)
-        assert U is not None
-        self._U = U
-        return InnerResult(
-            u=U.reshape(h, 2) * self._scale,
-            x=xs,
-            status=status,
-            solve_time_s=time.perf_counter() - t0,
-            iterations=iterations,
-            cost=cost * self._cost_scale,
-            state_violation=max(exc, 0.0),
-            terminal_value=tv_,
-        )
+            evaluation = (float(c[0, 0]), float(tv[0, 0]), float(excess[0, 0]))
+            return self._result(t0, x0, U, X, status, iterations, evaluation)
+        evaluation = (float(out[0]), float(out[1]), float(out[2]))
+        return self._result(t0, x0, U, kernel.X, status, iterations, evaluation)
 
     def _solve_gauss_newton(
         self, x0: FloatArray, U: FloatArray, Z: FloatArray

@@ -346,13 +346,31 @@ def following_figure(ts: pd.DataFrame, leader: pd.DataFrame | None = None, title
         ("e_x", "(d) $e_x$ [m]"),
         ("e_y", "(e) $e_y$ to the centreline [m]"),
     ]
-    fig, axes = _figure(len(panels) + 1, title or "Vehicle-following (cf. Fig. 9)")
+    return _run_figure(ts, leader, panels, title or "Vehicle-following (cf. Fig. 9)", False)
+
+
+def _run_figure(
+    ts: pd.DataFrame,
+    leader: pd.DataFrame | None,
+    panels: list[tuple[str, str]],
+    title: str,
+    phase_legend: bool,
+) -> Any:
+    """``panels`` (column, y label) over time, then the accelerations' panel; phases shaded.
+
+    With ``phase_legend`` the first panel's legend also names the shaded phases.
+    """
+    fig, axes = _figure(len(panels) + 1, title)
     _shade(axes, phase_spans(ts))
     colours = _panels(axes, ts, leader, panels)
     plots._acceleration_panel(axes[-1], ts, colours)
-    axes[-1].set_ylabel("(f) " + axes[-1].get_ylabel())
-    for ax in axes[:-1]:
-        ax.legend(loc="best", fontsize=7, ncol=5)
+    axes[-1].set_ylabel(f"({chr(ord('a') + len(panels))}) " + axes[-1].get_ylabel())
+    ph, ph_labels = _phase_handles() if phase_legend else ([], [])
+    for i, ax in enumerate(axes[:-1]):
+        h, lab = ax.get_legend_handles_labels()
+        if i == 0:
+            h, lab = [*h, *ph], [*lab, *ph_labels]
+        ax.legend(h, lab, loc="best", fontsize=7, ncol=4 if phase_legend else 5)
     for ax in axes:
         ax.set_xlabel("t [s]")
     return fig
@@ -386,20 +404,7 @@ def manoeuvre_figure(ts: pd.DataFrame, leader: pd.DataFrame | None = None, title
         ("y", "(c) y [m]"),
         ("v_x", "(d) $v_x$ [m/s]"),
     ]
-    fig, axes = _figure(len(panels) + 1, title or "Manoeuvre (cf. Figs. 10-13)")
-    _shade(axes, phase_spans(ts))
-    colours = _panels(axes, ts, leader, panels)
-    plots._acceleration_panel(axes[-1], ts, colours)
-    axes[-1].set_ylabel("(e) " + axes[-1].get_ylabel())
-    ph, ph_labels = _phase_handles()
-    for i, ax in enumerate(axes[:-1]):
-        h, lab = ax.get_legend_handles_labels()
-        if i == 0:
-            h, lab = [*h, *ph], [*lab, *ph_labels]
-        ax.legend(h, lab, loc="best", fontsize=7, ncol=4)
-    for ax in axes:
-        ax.set_xlabel("t [s]")
-    return fig
+    return _run_figure(ts, leader, panels, title or "Manoeuvre (cf. Figs. 10-13)", True)
 
 
 # -- tables -------------------------------------------------------------------------------------
