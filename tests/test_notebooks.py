@@ -16,6 +16,15 @@ def test_there_are_notebooks():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
+def test_notebook_opens_with_its_claim_and_ends_with_paper_vs_measured(path):
+    cells = nbformat.read(path, as_version=4).cells
+    assert cells[0].cell_type == "markdown" and "**the claim" in cells[0].source.lower()
+    last = [c for c in cells if c.cell_type == "markdown"][-1]
+    assert last.source.lower().startswith("## paper vs measured"), path.name
+    assert cells[-1].cell_type == "code"  # the table
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_is_committed_without_outputs(path):
     nb = nbformat.read(path, as_version=4)
     for cell in nb.cells:
