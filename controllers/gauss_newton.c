@@ -42,6 +42,12 @@ typedef struct {
     int eq_reduction, presolve;
 } gn_daqp_settings;
 
+/* room beyond the declared settings: daqp_default_settings can never write past them */
+typedef union {
+    gn_daqp_settings s;
+    char room[512];
+} gn_settings_room;
+
 typedef void (*gn_quadprog)(gn_daqp_result *, gn_daqp_problem *, gn_daqp_settings *);
 typedef void (*gn_default_settings)(gn_daqp_settings *);
 
@@ -131,11 +137,12 @@ int gn_solve(const int *dims, double tolerance, const double *x0, double *U, con
            *lower = Arow + n_g * n_u, *upper = lower + m, *Uc = upper + m, *d = Uc + n_u,
            *lam = d + n_u, *trial = lam + m, *kl = trial + n_u, *ku = kl + n_u + n_r,
            *rows = ku + n_u + n_r, *cost = rows + n_r * n_u, *tv = cost + 1, *excess = tv + 1;
-    gn_daqp_settings settings;
+    gn_settings_room room;
+    gn_daqp_settings *settings = &room.s;
     gn_daqp_result res;
     gn_daqp_problem qp;
     int status = GN_OPTIMAL, iteration, i, j, evaluated = 0;
-    ((gn_default_settings)default_settings_ptr)(&settings);
+    ((gn_default_settings)default_settings_ptr)(settings);
     if (lim != NULL) gn_bounds(dims, veh, lim, lo, hi);
     for (iteration = 1; iteration <= max_it; ++iteration) {
         const double *a_lin[5] = {x0, U, Z, lo, hi};
@@ -149,7 +156,7 @@ int gn_solve(const int *dims, double tolerance, const double *x0, double *U, con
         memset(sense, 0, sizeof(int) * m);
         qp = (gn_daqp_problem){n_u, m, n_u, H, g, Arow, upper, lower, sense, NULL, 0, 0};
         res = (gn_daqp_result){d, lam, 0, 0, 0, 0, 0, 0, 0};
-        quadprog(&res, &qp, &settings);
+        quadprog(&res, &qp, settings);
         if (res.exitflag < 1) { /* (8) infeasible from here: the inputs' bounds and rates only */
             memcpy(kl, lower, sizeof(double) * n_u);
             memcpy(ku, upper, sizeof(double) * n_u);
@@ -159,7 +166,7 @@ int gn_solve(const int *dims, double tolerance, const double *x0, double *U, con
             memset(sense, 0, sizeof(int) * (n_u + n_r));
             qp = (gn_daqp_problem){n_u, n_u + n_r, n_u, H, g, rows, ku, kl, sense, NULL, 0, 0};
             res = (gn_daqp_result){d, lam, 0, 0, 0, 0, 0, 0, 0};
-            quadprog(&res, &qp, &settings);
+            quadprog(&res, &qp, settings);
             status = GN_STATE_SOFTENED;
             if (res.exitflag < 1) {
                 out[3] = iteration;

@@ -9,7 +9,7 @@ functions and ``gauss_newton.c`` compiled into one library, calling DAQP's C ent
 installed ``daqp`` extension. One call per truck and step.
 
 The DAQP structures in ``gauss_newton.c`` are those of daqp 0.11: with another version, or if
-one check solve does not reproduce ``daqp.solve`` exactly, :meth:`GaussNewtonKernel.build`
+one check solve does not reproduce ``daqp.solve`` exactly, :meth:`GaussNewtonKernel.load`
 returns None and the NMPC keeps its Python iterations (the same numbers, slower).
 """
 
