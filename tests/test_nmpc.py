@@ -208,3 +208,28 @@ def test_compiled_iterations_equal_the_python_ones(inner, iterations):
     assert InnerStatus.STATE_SOFTENED in statuses  # the second QP, without (8)
     if iterations > 1:
         assert InnerStatus.ITERATION_LIMIT in statuses
+
+
+def test_the_c_iterations_step_aside_for_an_unknown_daqp(inner, monkeypatch, caplog):
+    """Another daqp release, or a check solve that differs: the Python iterations, same numbers."""
+    from controllers import gauss_newton, nmpc
+
+    if codegen.c_compiler() is None:
+        pytest.skip("no C compiler")  # pragma: no cover - CI has gcc
+    veh = VehicleParams.default_truck()
+    x0, zeta = np.array([18.0, 0.1, 0.02]), np.tile([20.0, 0.0, 0.0], (inner.h + 1, 1))
+    compiled = make(veh, inner)
+    assert compiled._kernel is not None
+    reference = compiled.solve(x0, zeta)
+    monkeypatch.setattr(gauss_newton, "version", lambda name: "0.12.0")
+    monkeypatch.setattr(nmpc, "_FUNCTIONS", {})
+    other = make(veh, inner)
+    assert other._kernel is None
+    assert np.array_equal(other.solve(x0, zeta).u, reference.u)
+    monkeypatch.undo()
+    monkeypatch.setattr(nmpc, "_FUNCTIONS", {})
+    monkeypatch.setattr(gauss_newton.GaussNewtonKernel, "_reproduces_daqp", lambda self: False)
+    with caplog.at_level(logging.WARNING, logger="controllers.gauss_newton"):
+        checked = make(veh, inner)
+    assert checked._kernel is None and "do not reproduce daqp.solve" in caplog.text
+    assert np.array_equal(checked.solve(x0, zeta).u, reference.u)
