@@ -194,9 +194,9 @@ def cached_library(
 def _with_cse(fun: Any) -> Any:
     """``fun`` with common subexpressions eliminated (casadi's ``cse``), for the C code.
 
-    The same operations on the same operands, each computed once: the outputs are bit-equal
-    (tested), and the NMPC's linearisation has 45 % fewer instructions (11 us instead of
-    19 us per call, ``benchmarks/bench_cosim.py``).
+    The same operations on the same operands, each computed once: the outputs are bit-equal,
+    and the NMPC's linearisation has 45 % fewer instructions and takes 40 % less time
+    (``benchmarks/bench_nmpc_parts.py`` prints both).
     """
     import casadi as ca
 
@@ -205,7 +205,12 @@ def _with_cse(fun: Any) -> Any:
 
 
 def compile_library(
-    funs: list[Any], name: str, sources: tuple[Path, ...] = (), *, stem: str | None = None
+    funs: list[Any],
+    name: str,
+    sources: tuple[Path, ...] = (),
+    *,
+    stem: str | None = None,
+    cse: bool = True,
 ) -> Path:
     """Generate ``funs`` to C, compile them with ``sources`` into one shared library (cached).
 
@@ -223,7 +228,8 @@ def compile_library(
     cc = c_compiler()
     if cc is None:
         raise OSError("no C compiler found")
-    funs = [_with_cse(f) if f.is_a("SXFunction") else f for f in funs]
+    if cse:  # benchmarks/bench_nmpc_parts.py compares with and without
+        funs = [_with_cse(f) if f.is_a("SXFunction") else f for f in funs]
     if stem is None:
         digest = hashlib.sha256()
         for f in funs:

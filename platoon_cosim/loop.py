@@ -32,6 +32,7 @@ import functools
 import math
 import time
 from collections.abc import Callable
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -295,7 +296,7 @@ def drive(
                 world.release(vid)
                 st.plants.pop(vid, None)
                 st.removed.add(vid)
-            for vid, ramp in _leaving(st.controller, obs, road):  # its route goes on
+            for vid, ramp in _leaving(st.controller, obs, road, road_edges):  # its route goes on
                 active = st.controller.state.active
                 done = active is not None and active.vehicle == vid  # its cut-out ends here
                 out.commands.pop(vid, None)
@@ -433,15 +434,16 @@ def decide(
     )  # fmt: skip
 
 
-def _leaving(ctrl: PlatoonController, obs: Observation, road: Road) -> list[tuple[str, str]]:
+def _leaving(
+    ctrl: PlatoonController, obs: Observation, road: Road, edges: AbstractSet[str]
+) -> list[tuple[str, str]]:
     """Trucks that cut out, are in their new lane and whose route leaves the road there.
 
     Returns ``(id, the edge its route takes off the road)``: in its lane (within e_y^s of its
-    centreline) the world's driver can follow its route, which the road does not.
+    centreline) the world's driver can follow its route, which the road (``edges``) does not.
     """
     out = []
     lanes, e_y_s = road.lane_offsets(), ctrl.params.outer.e_y_s
-    edges = set(road.edges)
     for vid, _, lane in ctrl.state.outsiders:
         here, route, me = obs.edges.get(vid), obs.routes.get(vid, ()), obs.states.get(vid)
         if lane is None or me is None or here is None or here[0] not in route:

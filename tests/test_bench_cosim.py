@@ -1,4 +1,4 @@
-"""``benchmarks/bench_cosim.py`` keeps working: its JSON on short runs (no timing assertions)."""
+"""The benchmark scripts keep working: their output on short runs (no timing assertions)."""
 
 from __future__ import annotations
 
@@ -41,3 +41,27 @@ def test_short_runs_report_every_figure() -> None:
                  + c["other_controllers_per_truck_step_ms"])  # fmt: skip
         assert abs(split - c["controllers_per_truck_step_ms"]) < 1e-9
         assert c["nmpc_per_truck_step_ms"] > 0 and c["truck_steps"] > 0
+
+
+BENCHMARKS = SCRIPT.parent
+
+
+def test_the_nmpc_parts_benchmark_reports_bit_equal_paths() -> None:
+    proc = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "bench_nmpc_parts.py"), "--steps", "20"],
+        capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.count("bit-equal") == 3 and "DIFFER" not in proc.stdout
+    assert "per solve of the Python iterations (20 problems)" in proc.stdout
+
+
+def test_compare_runs_finds_a_tree_equal_to_itself(tmp_path: Path) -> None:
+    root = BENCHMARKS.parent
+    proc = subprocess.run(
+        [sys.executable, str(BENCHMARKS / "compare_runs.py"), "--before", str(root), "--end", "3"],
+        capture_output=True, text=True, timeout=600, cwd=tmp_path,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "events identical" in proc.stdout
+    assert "largest relative difference: 0.00e+00 (within 1e-9)" in proc.stdout
