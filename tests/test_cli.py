@@ -154,7 +154,11 @@ def test_scenarios_lists_the_bundled_ones(capsys):
 
 
 def test_an_interrupted_run_leaves_nothing(tmp_path):
-    """Ctrl-C in the middle of a SUMO run: exit 130, no output folder, no temporary folder."""
+    """Ctrl-C in the middle of a SUMO run: exit 130, no output folder, no temporary folder.
+
+    SUMO runs for real (libsumo, headless); only the plant's step is wrapped, to raise the
+    interrupt at its 101st call after calling nothing else in its place.
+    """
     out = tmp_path / "out"
     code = f"""
 import sys
@@ -198,7 +202,8 @@ sys.exit(status)
     )
 
 
-#: Stops a SUMO run at its 100th plant step with a real signal (as `kill` or `timeout` would).
+#: Stops a SUMO run at its 100th plant step with a real signal (as `kill` or `timeout` would);
+#: the real plant step still runs, and so does SUMO (libsumo, headless).
 SIGNAL_AT_STEP_100 = """
 from controllers.plant import TruckPlant
 real = TruckPlant.step
@@ -266,7 +271,7 @@ def test_signal_handlers_are_restored_and_an_ignored_signal_stays_ignored(monkey
         seen.update(term=signal.getsignal(signal.SIGTERM), hup=signal.getsignal(signal.SIGHUP))
         return 0
 
-    monkeypatch.setattr(cli, "cmd_scenarios", command)
+    monkeypatch.setattr(cli, "cmd_scenarios", command)  # no SUMO involved: signal handling only
     old_term = signal.signal(signal.SIGTERM, signal.SIG_DFL)
     old_hup = signal.signal(signal.SIGHUP, signal.SIG_IGN)  # as under nohup
     try:

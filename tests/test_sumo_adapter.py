@@ -107,7 +107,9 @@ def test_command_fcd_choices_and_action_step_length(tmp_path: Path, monkeypatch)
     def cmd(**kw: Any) -> str:
         return " ".join(SumoAdapter(CFG, output_dir=tmp_path, **kw).command())
 
-    # as in a process whose first libsumo simulation is still to come
+    # command() starts no SUMO; the process-wide record of libsumo's first fcd list is set as
+    # in a process whose first simulation is still to come (what libsumo itself does with it is
+    # run for real in a fresh process: test_a_second_platoon_in_one_process_loses_no_fcd)
     monkeypatch.setattr(sa, "_libsumo_fcd_explicit", None)
     fcd = f"--fcd-output {tmp_path / 'fcd.parquet'}"
     assert fcd in cmd(watch=("B", "A")) and "--device.fcd.explicit A,B" in cmd(watch=("B", "A"))
