@@ -10,8 +10,9 @@ Three groups, one per notebook of ``notebooks/`` (issue #13):
   :func:`check_terminal_conditions`, :func:`omega_slice`, :func:`omega_projection`,
   :func:`omega_figure`, :func:`matrix_comparison`, :func:`check_gamma_h`,
   :func:`terminal_claims`.
-* The computation time, Fig. 14 (``06_computation_time.ipynb``): :func:`short_run`,
-  :func:`step_times`, :func:`computation_time_figure`, :func:`computation_time_table`,
+* The computation time, Fig. 14 (``06_computation_time.ipynb``, the run from
+  :func:`platoon_cosim.paper_figures.run_case`): :func:`step_times`,
+  :func:`computation_time_figure`, :func:`computation_time_table`,
   :func:`dmpc_benchmark_table`, :func:`nmpc_benchmark_table`, :func:`computation_claims`.
 
 Every figure function returns a :class:`matplotlib.figure.Figure` (nothing is written); every
@@ -24,7 +25,6 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import replace
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -843,32 +843,6 @@ def terminal_claims(
 
 # ---------------------------------------------------------------------------------------------
 # Computation time: Fig. 14 and the benchmarks.
-
-
-def short_run(scenario_dir: Path, seconds: float, out: Path) -> pd.DataFrame:
-    """Co-simulate a bundled scenario for ``seconds`` and return its time series.
-
-    Parameters
-    ----------
-    scenario_dir
-        A scenario folder (``scenario.sumocfg`` + ``platoon.toml``).
-    seconds
-        Simulated time [s] (the scenario's end is ignored).
-    out
-        Output folder of the run (replaced).
-
-    Returns
-    -------
-    DataFrame
-        ``timeseries.parquet`` of :func:`platoon_cosim.run.run_scenario` (columns of
-        ``platoon_cosim.recorder``, with ``outer_solve_s`` and ``inner_solve_s`` [s]).
-    """
-    from platoon_cosim.run import run_scenario
-    from platoon_cosim.scenario import load_scenario
-
-    scenario = load_scenario(Path(scenario_dir) / "scenario.sumocfg")
-    run_scenario(scenario, Path(out), end=float(seconds), force=True, figures=False, fcd="none")
-    return pd.read_parquet(Path(out) / "timeseries.parquet")
 
 
 def step_times(ts: pd.DataFrame, vehicle: str = "V1") -> pd.DataFrame:
