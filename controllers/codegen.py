@@ -3,10 +3,11 @@
 Calling a casadi ``Function`` from Python converts every numpy argument to a ``DM`` and every
 result back (about 40 us each with casadi 3.8, more than the evaluation itself). Here the
 function is generated to C with casadi's ``CodeGenerator``, compiled with the system's C
-compiler into a shared library (cached on disk by a hash of the function), and called through its
-C interface with preallocated numpy buffers: a few microseconds of overhead per call.
+compiler into a shared library (cached on disk by a hash of its parameters and the sources that
+build it, or of the function itself), and called through its C interface with preallocated
+numpy buffers: a few microseconds of overhead per call.
 
-Without a C compiler, or if compiling fails, :func:`fast_function` returns a wrapper around the
+Without a C compiler, or if compiling fails, :func:`cached_function` returns a wrapper around the
 interpreted casadi function with the same call signature, and logs this once.
 """
 
@@ -260,7 +261,7 @@ def compile_library(
 def cached_function(
     name: str, key: tuple[Any, ...], build: Callable[[], Any], *, modules: tuple[Path, ...] = ()
 ) -> CompiledFunction | InterpretedFunction:
-    """:func:`fast_function` of ``build()``, found in the disk cache by ``key`` when compiled.
+    """``build()``'s casadi function compiled to C, found in the disk cache by ``key``.
 
     On a cache hit (:func:`cached_library`) the casadi graph is not built; without a C compiler,
     or if compiling fails, ``build()``'s interpreted function (logged once).
@@ -274,15 +275,3 @@ def cached_function(
     except (OSError, subprocess.CalledProcessError, ValueError) as e:
         warn_once("compiling %s failed (%s): interpreted casadi functions", name, e)
         return InterpretedFunction(build())
-
-
-def fast_function(fun: Any) -> CompiledFunction | InterpretedFunction:
-    """Compile ``fun`` to C (cached) and wrap it; fall back to the interpreted function."""
-    if c_compiler() is None:
-        warn_once("no C compiler found: the NMPC and the plant run uncompiled (slower)")
-        return InterpretedFunction(fun)
-    try:
-        return CompiledFunction(fun, compile_library([fun], fun.name()))
-    except (OSError, subprocess.CalledProcessError, ValueError) as e:
-        warn_once("compiling %s failed (%s): interpreted casadi functions", fun.name(), e)
-        return InterpretedFunction(fun)

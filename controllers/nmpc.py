@@ -439,6 +439,9 @@ class Nmpc:
         Z = np.asarray(zeta, dtype=float).reshape(-1)
         if Z.size != 3 * (h + 1):
             raise ParameterError("zeta", f"expected shape ({h + 1}, 3), got {np.shape(zeta)}")
+        if limits is None and self._limited:  # back to (7) alone
+            self._set_bounds(self._U_lo0, self._U_hi0, np.full(self._n_rate, _UNBOUNDED))
+            self._limited = False
         if self._kernel is not None and self.params.solver == "gauss-newton":
             lim = None  # the C iterations set the envelope's bounds themselves
             if limits is not None:
@@ -446,15 +449,9 @@ class Nmpc:
                 lim[:4] = limits.F_min, limits.F_max, limits.F_rate, limits.delta_rate
                 lim[4:] = (0.0, 0.0, 0.0) if up is None else (1.0, up[0], up[1])
                 self._limited = True
-            elif self._limited:  # back to (7) alone
-                self._set_bounds(self._U_lo0, self._U_hi0, np.full(self._n_rate, _UNBOUNDED))
-                self._limited = False
             return self._solve_compiled(t0, x0, self._initial_guess(), Z, lim)
         if limits is not None:
             self._limits(limits)
-        elif self._limited:  # back to (7) alone
-            self._set_bounds(self._U_lo0, self._U_hi0, np.full(self._n_rate, _UNBOUNDED))
-            self._limited = False
         guess = self._initial_guess()
         try:
             if self.params.solver == "ipopt":

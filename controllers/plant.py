@@ -22,7 +22,7 @@ the actuators deliver [N, rad]), the command ``[F_x, delta_f]``. With the ``"pap
 preset (ideal actuators, no resistance, no ellipse) a step equals
 :func:`controllers.vehicle.plant_step` to rounding (tested).
 
-One step is a casadi function compiled to C (:func:`controllers.codegen.fast_function`), built
+One step is a casadi function compiled to C (:func:`controllers.codegen.cached_function`), built
 once per ``(parameters, dt, sub-steps)`` and process.
 """
 

@@ -40,6 +40,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Any, TypeAlias
 
 import numpy as np
@@ -856,25 +857,30 @@ def _plant_step_function(p: VehicleParams, dt: float, n_substeps: int) -> Any:
     """The casadi function of one plant step, compiled to C if possible (cached per process).
 
     It is :func:`rk4_step` over :func:`plant_rhs` evaluated on ``SX`` symbols: the same
-    equations as the Python-float path, compiled by :func:`controllers.codegen.fast_function`.
-    Returns a ``CompiledFunction``, or an ``InterpretedFunction`` (``.compiled`` is False)
-    when no C compiler is found or compiling fails.
+    equations as the Python-float path, compiled by :func:`controllers.codegen.cached_function`
+    (found in the disk cache without building the graph). Returns a ``CompiledFunction``, or an
+    ``InterpretedFunction`` (``.compiled`` is False) when no C compiler is found or compiling
+    fails.
     """
     key = (p, dt, n_substeps)
     fun = _PLANT_STEPS.get(key)
     if fun is None:
-        import casadi
-
         from controllers import codegen
 
-        X = casadi.SX.sym("state", 6)
-        U = casadi.SX.sym("uhat", 2)
-        # float/int: a numpy scalar times an SX would build a numpy object array.
-        x_next = rk4_step(lambda z, w: plant_rhs(z, w, p), X, U, float(dt), int(n_substeps))
-        step = casadi.Function(
-            "plant_step", [X, U], [casadi.densify(x_next)], ["state", "uhat"], ["state_next"]
+        def build() -> Any:
+            import casadi
+
+            X = casadi.SX.sym("state", 6)
+            U = casadi.SX.sym("uhat", 2)
+            # float/int: a numpy scalar times an SX would build a numpy object array.
+            x_next = rk4_step(lambda z, w: plant_rhs(z, w, p), X, U, float(dt), int(n_substeps))
+            return casadi.Function(
+                "plant_step", [X, U], [casadi.densify(x_next)], ["state", "uhat"], ["state_next"]
+            )
+
+        fun = _PLANT_STEPS[key] = codegen.cached_function(
+            "plant_step", key, build, modules=(Path(__file__),)
         )
-        fun = _PLANT_STEPS[key] = codegen.fast_function(step)
     return fun
 
 
@@ -888,7 +894,7 @@ def plant_step(
 
     A single state (the plant's hot path) goes through compiled C when a C compiler is found:
     :func:`rk4_step` over :func:`plant_rhs` evaluated on casadi ``SX`` symbols, compiled by
-    :func:`controllers.codegen.fast_function` once per ``(p, dt, n_substeps)`` and process
+    :func:`controllers.codegen.cached_function` once per ``(p, dt, n_substeps)`` and process
     (the first call builds it; the shared library is cached on disk). Without a compiler it
     runs :func:`rk4_step`'s scheme unrolled on Python floats over the same equations. A batch
     of shape ``(6, N)`` goes through :func:`rk4_step` and :func:`plant_rhs` on numpy arrays.
