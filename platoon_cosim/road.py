@@ -102,6 +102,7 @@ class _EdgeLanes:
     start: float  # s of the spine lane's first point on this edge [m]
     end: float  # s of its last point [m]
     road_lanes: tuple[int, ...]  # road lane of each SUMO lane index (consecutive ints)
+    speeds: tuple[float, ...] = ()  # SUMO's speed limit of each SUMO lane index [m/s]
 
 
 class Road:
@@ -345,8 +346,16 @@ class Road:
                 )
         road._set_layout(
             tuple(
-                _EdgeLanes(eid, start, end, lanes)
-                for eid, (start, end), lanes in zip(edges, ends, per_edge, strict=True)
+                _EdgeLanes(
+                    eid,
+                    start,
+                    end,
+                    lanes,
+                    tuple(float(lane.getSpeed()) for lane in edge.getLanes()),
+                )
+                for eid, (start, end), lanes, edge in zip(
+                    edges, ends, per_edge, sumo_edges, strict=True
+                )
             )
         )
         return road
@@ -552,6 +561,33 @@ class Road:
         entry = self._layout[self._edge_index(s)]
         index = road_lane - entry.road_lanes[0]
         return (entry.edge, index) if 0 <= index < len(entry.road_lanes) else None
+
+    def speed_limit(self, s: float, road_lane: int | None = None) -> float:
+        """SUMO's speed limit at ``s`` (the network's lane ``speed``) [m/s].
+
+        Parameters
+        ----------
+        s
+            Arc length [m]; in a junction the edge before it counts (:meth:`edge_at`).
+        road_lane
+            A road lane: the limit of SUMO's lane at that place; None (or a road lane that does
+            not exist at ``s``): the lowest limit of the lanes at ``s``.
+
+        Returns
+        -------
+        float
+            The limit [m/s]; ``inf`` on a synthetic road (no network, no limit).
+        """
+        if not self._layout:
+            return math.inf
+        entry = self._layout[self._edge_index(s)]
+        if not entry.speeds:
+            return math.inf
+        if road_lane is not None:
+            index = road_lane - entry.road_lanes[0]
+            if 0 <= index < len(entry.speeds):
+                return entry.speeds[index]
+        return min(entry.speeds)
 
     def edge_at(self, s: float) -> str:
         """The route edge at ``s``: the last one whose spine lane starts at or before ``s``.

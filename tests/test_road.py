@@ -618,3 +618,9 @@ def test_lane_queries_reject_what_is_not_there(nets: dict[str, Path]) -> None:
             call()
     with pytest.raises(ValueError, match="reference_lane"):
         Road([[0.0, 0.0], [100.0, 0.0]], [3.5], reference_lane=1)
+
+
+def test_speed_limit_is_the_networks_lane_speed(curved: Road) -> None:
+    assert curved.speed_limit(10.0) == pytest.approx(36.1)
+    assert curved.speed_limit(10.0, 2) == pytest.approx(36.1)
+    assert Road([[0.0, 0.0], [100.0, 0.0]], [3.5]).speed_limit(50.0) == math.inf
