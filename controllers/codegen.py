@@ -7,6 +7,13 @@ compiler into a shared library (cached on disk by a hash of its parameters and t
 build it, or of the function itself), and called through its C interface with preallocated
 numpy buffers: a few microseconds of overhead per call.
 
+The C is compiled with :data:`CFLAGS`: ``-ffp-contract=off`` keeps every multiply and add a
+separate, correctly rounded operation (GCC contracts ``a * b + c`` into a fused multiply-add
+wherever the target has one, arm64 for example, which rounds once instead of twice), so that
+the library computes what casadi's expression graph says, operation for operation, on every
+machine. The flags and the compiler are part of the cache key: a library built otherwise is
+never reused.
+
 Without a C compiler, or if compiling fails, :func:`cached_function` returns a wrapper around the
 interpreted casadi function with the same call signature, and logs this once.
 """
@@ -31,6 +38,11 @@ from numpy.typing import NDArray
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
 _warned = False
+
+#: Flags of every compiled library (besides ``-fPIC -shared``, the sources and ``-lm``):
+#: optimised, no fused multiply-adds (``-ffp-contract=off``, GCC and clang) and none of the
+#: value-changing optimisations (``-fno-fast-math``), whatever the compiler's defaults.
+CFLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math")
 
 
 def warn_once(message: str, *args: object) -> None:
@@ -153,9 +165,10 @@ def cached_library(
     most of a second for the NMPC: on a cache hit nothing is built. The cache entry is named by
     a hash of ``key`` (the parameters the functions depend on, as ``repr``), of the text of
     ``modules`` (the Python files that build them), of ``sources`` (C files compiled in), of
-    this module and of casadi's version; next to the library, a JSON file holds each
-    function's :func:`function_meta`. Both are written whole (temporary file, then renamed),
-    the JSON last, so an entry with its JSON is complete.
+    this module, of the compiler and :data:`CFLAGS` (:func:`build_id`) and of casadi's
+    version; next to the library, a JSON file holds each function's :func:`function_meta`.
+    Both are written whole (temporary file, then renamed), the JSON last, so an entry with its
+    JSON is complete.
 
     Returns
     -------
@@ -169,7 +182,7 @@ def cached_library(
     """
     import casadi as ca
 
-    digest = hashlib.sha256(f"{name}|{key!r}|{ca.CasadiMeta.version()}".encode())
+    digest = hashlib.sha256(f"{name}|{key!r}|{ca.CasadiMeta.version()}|{build_id()}".encode())
     for path in (Path(__file__), *modules, *sources):
         digest.update(path.read_bytes())
     stem = f"{name}_{digest.hexdigest()[:20]}"
@@ -190,6 +203,28 @@ def cached_library(
     os.chmod(f.name, 0o644)
     os.replace(f.name, meta_file)
     return built, meta
+
+
+def build_id() -> str:
+    """The compiler and the flags a library is built with, as they enter the cache keys.
+
+    Returns
+    -------
+    str
+        ``repr`` of the compiler (:func:`c_compiler`) and :data:`CFLAGS`.
+    """
+    return repr((c_compiler(), CFLAGS))
+
+
+def compile_command(cc: str, c_file: str, sources: tuple[Path, ...], library: Path) -> list[str]:
+    """The command that compiles ``c_file`` and ``sources`` into the shared library ``library``.
+
+    Returns
+    -------
+    list of str
+        ``cc``, :data:`CFLAGS`, ``-fPIC -shared``, the sources, ``-o library -lm``.
+    """
+    return [cc, *CFLAGS, "-fPIC", "-shared", c_file, *map(str, sources), "-o", str(library), "-lm"]
 
 
 def _with_cse(fun: Any) -> Any:
@@ -215,9 +250,10 @@ def compile_library(
 ) -> Path:
     """Generate ``funs`` to C, compile them with ``sources`` into one shared library (cached).
 
-    The library is named ``stem``, else by ``name`` and a hash of the functions and of the
-    sources' text, in :func:`cache_folder`; it is built in a temporary folder and moved there
-    whole, so a concurrent process never loads a half-written file.
+    The library is named ``stem``, else by ``name`` and a hash of the functions, of the
+    sources' text and of :func:`build_id`, in :func:`cache_folder`; it is built with
+    :func:`compile_command` in a temporary folder and moved there whole, so a concurrent
+    process never loads a half-written file.
 
     Raises
     ------
@@ -232,7 +268,7 @@ def compile_library(
     if cse:  # benchmarks/bench_nmpc_parts.py compares with and without
         funs = [_with_cse(f) if f.is_a("SXFunction") else f for f in funs]
     if stem is None:
-        digest = hashlib.sha256()
+        digest = hashlib.sha256(build_id().encode())
         for f in funs:
             digest.update(f.serialize().encode())
         for src in sources:
@@ -250,9 +286,7 @@ def compile_library(
         c_file = gen.generate(tmp + os.sep)
         tmp_lib = Path(tmp) / library.name
         subprocess.run(
-            [cc, "-O2", "-fPIC", "-shared", c_file, *map(str, sources), "-o", str(tmp_lib), "-lm"],
-            check=True,
-            capture_output=True,
+            compile_command(cc, c_file, sources, tmp_lib), check=True, capture_output=True
         )
         os.replace(tmp_lib, library)
     return library

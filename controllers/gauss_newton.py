@@ -9,8 +9,9 @@ functions and ``gauss_newton.c`` compiled into one library, calling DAQP's C ent
 installed ``daqp`` extension. One call per truck and step.
 
 The DAQP structures in ``gauss_newton.c`` are those of daqp 0.11: with another version, or if
-one check solve does not reproduce ``daqp.solve`` exactly, :meth:`GaussNewtonKernel.load`
-returns None and the NMPC keeps its Python iterations (the same numbers, slower).
+one check solve does not reproduce ``daqp.solve`` (to 1e-9, :data:`CHECK_RTOL`),
+:meth:`GaussNewtonKernel.load` returns None and the NMPC keeps its Python iterations (the same
+numbers to rounding, slower).
 """
 
 from __future__ import annotations
@@ -31,6 +32,10 @@ SOURCE = Path(__file__).with_name("gauss_newton.c")
 DAQP_VERSIONS = ("0.11.",)
 #: gauss_newton.c's status codes, in order (InnerStatus values).
 STATUS = ("optimal", "iteration-limit", "state-softened", "fallback")
+#: Relative tolerance of the check solve against ``daqp.solve`` (absolute: 1e-12). Structures
+#: declared wrong give another exit flag or an answer wrong in its leading digits; rounding
+#: (another build of the wrapper or of DAQP) is no reason to leave the C path.
+CHECK_RTOL = 1e-9
 
 _double_p = ctypes.POINTER(ctypes.c_double)
 
@@ -96,7 +101,8 @@ class GaussNewtonKernel:
         """The kernel in ``library`` (compiled with :data:`SOURCE`), checked against DAQP.
 
         None where it cannot serve: a daqp release whose structures it does not know, or one
-        check solve that does not reproduce ``daqp.solve``.
+        check solve that does not reproduce ``daqp.solve`` (its exit flag, and its solution to
+        :data:`CHECK_RTOL`).
         """
         daqp = _daqp_entry_points()
         if daqp is None:
@@ -143,7 +149,8 @@ class GaussNewtonKernel:
         ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_void_p)(self._quadprog)(
             ctypes.addressof(res), ctypes.addressof(qp), ctypes.addressof(settings)
         )
-        return res.exitflag == flag_ref and bool(np.array_equal(x, x_ref))
+        close = np.allclose(x, x_ref, rtol=CHECK_RTOL, atol=1e-12)
+        return res.exitflag == flag_ref and bool(close)
 
     def solve(
         self,

@@ -46,13 +46,21 @@ def test_short_runs_report_every_figure() -> None:
 BENCHMARKS = SCRIPT.parent
 
 
-def test_the_nmpc_parts_benchmark_reports_bit_equal_paths() -> None:
+def test_the_nmpc_parts_benchmark_reports_its_comparisons() -> None:
+    """With and without cse the C functions make the same operations (compiled without fused
+    multiply-adds, ``controllers.codegen.CFLAGS``): bit-equal by construction. The C iterations
+    against the Python ones are not (numpy's dot product sums in another order): the benchmark's
+    verdict on them is only reported; tests/test_nmpc.py holds them to 1e-9."""
     proc = subprocess.run(
         [sys.executable, str(BENCHMARKS / "bench_nmpc_parts.py"), "--steps", "20"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert proc.stdout.count("bit-equal") == 3 and "DIFFER" not in proc.stdout
+    lines = proc.stdout.splitlines()
+    cse = [line for line in lines if line.strip().startswith(("nmpc_lin", "nmpc_evaluate"))]
+    assert len(cse) == 2 and all(line.endswith("outputs bit-equal") for line in cse), cse
+    (solve,) = [line for line in lines if line.startswith("Nmpc.solve")]
+    assert solve.endswith(("results bit-equal", "results DIFFER")), solve
     assert "per solve of the Python iterations (20 problems)" in proc.stdout
 
 

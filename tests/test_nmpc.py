@@ -167,9 +167,32 @@ def test_bad_inner_parameters(changes, field):
     assert e.value.field == field
 
 
+#: How closely the C iterations reproduce the Python ones, per quantity in its unit: 1e-9
+#: relative, and an absolute floor for values near zero. Both run the same operations, but not
+#: bit for bit by construction: numpy's dot product (BLAS) sums in another order than the C
+#: loop, and the two call DAQP through different wrappers.
+RTOL = 1e-9
+U_ATOL = np.array([1e-6, 1e-12])  # F_x [N], delta_f [rad]
+X_ATOL = 1e-12  # v_x, v_y [m/s], gamma [rad/s]
+
+
+def assert_same_solution(a, b) -> None:
+    """Two inner solutions equal to rounding: inputs, predictions, cost and the checks on them."""
+    np.testing.assert_allclose(a.u[:, 0], b.u[:, 0], rtol=RTOL, atol=U_ATOL[0])
+    np.testing.assert_allclose(a.u[:, 1], b.u[:, 1], rtol=RTOL, atol=U_ATOL[1])
+    np.testing.assert_allclose(a.x, b.x, rtol=RTOL, atol=X_ATOL)
+    assert a.cost == pytest.approx(b.cost, rel=RTOL, abs=1e-12)
+    assert a.state_violation == pytest.approx(b.state_violation, rel=RTOL, abs=1e-12)
+    assert a.terminal_value == pytest.approx(b.terminal_value, rel=RTOL, abs=1e-12)
+
+
 @pytest.mark.parametrize("iterations", [1, 3])
 def test_compiled_iterations_equal_the_python_ones(inner, iterations):
-    """gauss_newton.c runs the Python iterations operation for operation: the same results."""
+    """gauss_newton.c runs the Python iterations operation for operation: the same results.
+
+    The same to rounding (:data:`RTOL`); the discrete outcomes (status, iterations) exactly: they
+    could differ only where a number sat within its last bits of a threshold.
+    """
     from controllers.envelope import InnerLimits
 
     if codegen.c_compiler() is None:
@@ -194,20 +217,38 @@ def test_compiled_iterations_equal_the_python_ones(inner, iterations):
             u_prev = (1.5e5, 0.0)
         limits = InnerLimits(-8e4, 4e4, 2.5e4, 0.3, u_prev) if k % 2 else None
         a, b = fast.solve(x, zeta, limits), slow.solve(x, zeta, limits)
-        np.testing.assert_array_equal(a.u, b.u)
-        np.testing.assert_array_equal(a.x, b.x)
-        assert (a.status, a.iterations, a.cost, a.state_violation, a.terminal_value) == (
-            b.status,
-            b.iterations,
-            b.cost,
-            b.state_violation,
-            b.terminal_value,
-        )
+        assert_same_solution(a, b)
+        assert (a.status, a.iterations) == (b.status, b.iterations)
         statuses.add(a.status)
         x0 = a.x[1] + rng.normal(0.0, [0.05, 0.005, 0.001])
     assert InnerStatus.STATE_SOFTENED in statuses  # the second QP, without (8)
     if iterations > 1:
         assert InnerStatus.ITERATION_LIMIT in statuses
+    for change in ({"u": a.u * (1.0 + 1e-7)}, {"x": a.x + 1e-9}, {"cost": a.cost * 1.000001}):
+        with pytest.raises(AssertionError):  # what the comparison would see
+            assert_same_solution(dataclasses.replace(a, **change), a)
+
+
+def test_the_daqp_check_accepts_rounding_not_a_wrong_answer(inner, monkeypatch):
+    """The load-time check solve against daqp.solve: to 1e-9 (``CHECK_RTOL``), not bit for bit."""
+    import daqp
+
+    from controllers import nmpc
+
+    if codegen.c_compiler() is None:
+        pytest.skip("no C compiler")  # pragma: no cover - CI has gcc
+    monkeypatch.setattr(nmpc, "_FUNCTIONS", {})
+    kernel = make(VehicleParams.default_truck(), inner)._kernel
+    assert kernel is not None and kernel._reproduces_daqp()
+    real = daqp.solve
+    for factor, reproduces in ((1.0 + 1e-13, True), (1.0 + 1e-6, False)):
+
+        def solve(*args, factor=factor):
+            x, fval, flag, info = real(*args)
+            return np.asarray(x) * factor, fval, flag, info
+
+        monkeypatch.setattr(daqp, "solve", solve)
+        assert kernel._reproduces_daqp() is reproduces, factor
 
 
 def test_the_c_iterations_step_aside_for_an_unknown_daqp(inner, monkeypatch, caplog):
@@ -225,11 +266,11 @@ def test_the_c_iterations_step_aside_for_an_unknown_daqp(inner, monkeypatch, cap
     monkeypatch.setattr(nmpc, "_FUNCTIONS", {})
     other = make(veh, inner)
     assert other._kernel is None
-    assert np.array_equal(other.solve(x0, zeta).u, reference.u)
+    assert_same_solution(other.solve(x0, zeta), reference)
     monkeypatch.undo()
     monkeypatch.setattr(nmpc, "_FUNCTIONS", {})
     monkeypatch.setattr(gauss_newton.GaussNewtonKernel, "_reproduces_daqp", lambda self: False)
     with caplog.at_level(logging.WARNING, logger="controllers.gauss_newton"):
         checked = make(veh, inner)
     assert checked._kernel is None and "do not reproduce daqp.solve" in caplog.text
-    assert np.array_equal(checked.solve(x0, zeta).u, reference.u)
+    assert_same_solution(checked.solve(x0, zeta), reference)
