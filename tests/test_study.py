@@ -272,14 +272,17 @@ def test_the_scheduler_path_with_separate_scheduler_and_worker_processes(tmp_pat
 
 
 def test_a_run_beyond_its_time_limit_fails_alone(tmp_path):
+    """A limit that no run keeps on any machine, whatever its speed: 1 ms, less than the run's
+    interpreter takes to start (0.15 s for ``python -c pass`` here, 0.9 s with the study's
+    imports), before 6 s of SUMO and controllers."""
     path = write(
-        tmp_path, TINY.replace("end = 6.0", "end = 6.0\ntime_limit = 0.5\nbaseline = false")
+        tmp_path, TINY.replace("end = 6.0", "end = 6.0\ntime_limit = 0.001\nbaseline = false")
     )
     out = tmp_path / "out"
     assert run_study(load_study(path), out, workers=2, progress=False) == {
         "done": 0, "failed": 2, "skipped": 0}  # fmt: skip
     t = table(out)
-    assert (t["status"] == "failed").all() and (t["error"] == "time limit 0.5 s exceeded").all()
+    assert (t["status"] == "failed").all() and (t["error"] == "time limit 0.001 s exceeded").all()
     assert set(t["mode"]) == {"platoon"}  # baseline = false
 
 
