@@ -243,6 +243,28 @@ def _straight_pose(k: int, x0: float, y0: float) -> tuple[float, float, float, f
 
 
 def test_pushed_poses_are_what_sumo_reports_and_writes(tmp_path: Path) -> None:
+    """In a fresh process: its first libsumo simulation, whatever ran before in this one.
+
+    libsumo keeps the fcd vehicle list of a process's first simulation
+    (``test_a_second_platoon_in_one_process_loses_no_fcd``): here the fcd must hold the watched
+    truck alone, which only a process's first simulation can be asked for.
+    """
+    import subprocess
+    import sys
+
+    here = str(Path(__file__).resolve().parent)
+    code = (f"import sys; from pathlib import Path; sys.path.insert(0, {here!r}); "
+            "from test_sumo_adapter import pushed_poses_and_their_fcd as check; "
+            "check(Path(sys.argv[1]))")  # fmt: skip
+    proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.stdout.strip().splitlines()[-1] == "checked 200 poses"
+
+
+def pushed_poses_and_their_fcd(tmp_path: Path) -> None:
+    """The poses pushed into SUMO are what it reports at each step and writes into its fcd."""
+    assert sa._libsumo_fcd_explicit is None, "not this process's first libsumo simulation"
     pushed: dict[float, tuple[float, float, float, float]] = {}
     with adapter("pose.rou.xml", output_dir=tmp_path, watch=("T",)) as sumo:
         assert sumo.step_length == pytest.approx(0.05)
@@ -265,11 +287,7 @@ def test_pushed_poses_are_what_sumo_reports_and_writes(tmp_path: Path) -> None:
             assert got.lane_id == "highway_1" and got.on_road
             pushed[round(t, 2)] = (*cog_to_sumo(x, y, psi, COG_TO_FRONT), v)
     fcd = read_fcd(tmp_path)
-    if sumo.fcd_written == "platoon":  # the watched vehicles only
-        assert set(fcd["id"]) == {"T"}
-    else:  # an earlier simulation of this process had another platoon: every vehicle
-        assert sumo.fcd_written == "all" and "T" in set(fcd["id"])
-    fcd = fcd[fcd["id"] == "T"]
+    assert sumo.fcd_written == "platoon" and set(fcd["id"]) == {"T"}  # the watched truck only
     seen = 0
     for r in fcd.itertuples():
         t = round(r.t, 2)
@@ -283,6 +301,7 @@ def test_pushed_poses_are_what_sumo_reports_and_writes(tmp_path: Path) -> None:
     assert seen == 200
     for name in ("tripinfo.xml", "summary.xml"):
         assert (tmp_path / name).stat().st_size > 0
+    print(f"checked {seen} poses")
 
 
 def test_speed_is_the_pushed_one_not_the_distance_moved() -> None:
