@@ -31,6 +31,7 @@ from controllers.hierarchical import TruckCommand, TruckController, TruckMeasure
 from controllers.kinematics import OuterLoopParams, Spacing
 from controllers.nmpc import InnerLoopParams, InnerStatus, Nmpc
 from controllers.qp import DEFAULT_BACKEND
+from controllers.speed_limits import SpeedLimits, TruckLimit, binding_limits, limit_text
 from controllers.supervisor import FaultMonitor, FaultParams, TruckReading
 from controllers.terminal import gamma_h, terminal_ingredients
 from controllers.topology import TopologyParams, neighbour_trajectories, neighbours
@@ -341,6 +342,7 @@ class PlatoonController:
         road_bounds: Mapping[str, Sequence[tuple[float, float]]] | None = None,
         obstacles: Mapping[str, RoadState] | None = None,
         k: int | None = None,
+        speed_limits: SpeedLimits | None = None,
     ) -> StepOutput:
         """One inner step of Algorithm 1 for every controlled truck.
 
@@ -374,6 +376,11 @@ class PlatoonController:
             Per truck, ``(e_y_min, e_y_max)`` per lane that keep it inside the road where it is
             (23) when its desired centreline is that lane; intersected with the per-centreline
             bounds of (24). A truck without an entry has only (24).
+        speed_limits
+            The speed limits of the controlled trucks (``controllers.speed_limits``): with the
+            envelope each truck keeps the lowest of them and ``v_x_max``, whoever it follows; a
+            truck without a row keeps ``v_x_max`` alone. Each episode of a binding limit is a
+            ``limit:`` event that names its source.
         """
         intruders = dict(intruders or {})
         p = self.params
@@ -388,6 +395,9 @@ class PlatoonController:
         if self.faults:  # a faulted truck outside the platoon, in its lane: the members follow it
             self._faulted_intruders(all_states, lane_offsets, platoon_lane, intruders)
         lanes = {vid: nearest_lane(all_states[vid].d, lane_offsets) for vid in self.trucks}
+        binding: dict[str, TruckLimit] = {}
+        if p.envelope is not None and speed_limits is not None:
+            binding = binding_limits(speed_limits, p.vehicle.v_x_max, p.envelope.d_speed_limit)
         if not self._last:  # first step: the assignments of the initial FSM state
             bare = fsm.Observation(
                 t=t,
@@ -518,11 +528,13 @@ class PlatoonController:
                     v_y_steady=self._steady_sideslip(me, kappa),
                     minimal_risk=self._minimal_risk(vid),
                     actuators=me.actuators,
+                    v_x_limit=binding[vid].speed if vid in binding else math.inf,
                 ),
                 k,
             )
             for name in cmd.limits:
-                self._limit(vid, name, t, me.v_x, decision.phase.value, extra_events)
+                self._limit(vid, name, t, me.v_x, decision.phase.value, extra_events,
+                            binding.get(vid))  # fmt: skip
             source = self._source(vid, a, float(errors[vid][0]), gap_manoeuvre, t)
             if source or vid == active or emergency is not None:
                 manoeuvring.add(vid)
@@ -790,11 +802,28 @@ class PlatoonController:
         return need
 
     def _limit(
-        self, vid: str, name: str, t: float, v_x: float, phase: str, events: list[fsm.Event]
+        self,
+        vid: str,
+        name: str,
+        t: float,
+        v_x: float,
+        phase: str,
+        events: list[fsm.Event],
+        speed: TruckLimit | None = None,
     ) -> None:
-        """Report a binding limit of the envelope (``TruckCommand.limits``) per episode."""
+        """Report a binding limit of the envelope (``TruckCommand.limits``) per episode.
+
+        ``"speed-limit"`` (the truck's cap below ``v_x_max``) is named by its source, ``speed``
+        (``controllers.speed_limits.SOURCES``): an episode per source and value (a lane limit
+        ahead that binds after another starts its own, and goes on where the truck reaches it).
+        """
+        v_top = self.params.vehicle.v_x_max
+        if name == "speed-limit" and speed is not None and speed.source != "top-speed":
+            self._episode(vid, f"{speed.source} {speed.limit:g}", t, phase, events,
+                          lambda: limit_text(vid, speed, v_top))  # fmt: skip
+            return
         what = {
-            "top-speed": f"held at its top speed {self.params.vehicle.v_x_max:g} m/s",
+            "top-speed": f"held at its top speed {v_top:g} m/s",
             "drive-power": f"acceleration limited by the engine's power at {v_x:.1f} m/s",
         }
         self._episode(vid, name, t, phase, events, lambda: f"limit: {vid} {what.get(name, name)}")

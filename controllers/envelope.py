@@ -73,11 +73,20 @@ class EnvelopeParams:
     # collision-avoidance braking [m/s^2]: above d_max, below the brakes and the friction limit
     d_emergency: float = 6.0
     jerk_emergency: float = 10.0  # jerk of collision-avoidance braking [m/s^3]
+    # deceleration planned for a lower speed limit [m/s^2], at most d_max: ahead, it is met by
+    # its start; below the truck's speed, the truck slows to it at this (controllers.speed_limits)
+    d_speed_limit: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("a_max", "d_max", "jerk_max", "a_lat_max", "jerk_lat_max", "d_emergency",
-                     "jerk_emergency"):  # fmt: skip
+                     "jerk_emergency", "d_speed_limit"):  # fmt: skip
             _checks.positive(name, getattr(self, name))
+        if self.d_speed_limit > self.d_max:
+            raise ParameterError(
+                "d_speed_limit",
+                f"expected at most d_max = {self.d_max!r} (slowing for a speed limit is normal "
+                f"driving), got {self.d_speed_limit!r}",
+            )
         if self.d_emergency < self.d_max:
             raise ParameterError(
                 "d_emergency",
@@ -149,6 +158,7 @@ def outer_bounds(
     v_pred: float | None = None,
     *,
     gap_manoeuvre: bool = False,
+    v_max: float | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """``(u_min, u_max, du_min, du_max)`` of the outer loop at speed ``v_x``.
 
@@ -159,9 +169,10 @@ def outer_bounds(
     * With ``vehicle``: the acceleration a plan may ask for, ``-du1 / tau1``, is at most what the
       engine gives at ``v_x`` (``(min(F_x_max, P / v) - R(v)) / m``, which falls below ``a_max``
       at speed: a loaded truck accelerates slowly on a highway), and with ``v_pred`` the speed
-      difference ``u1 = v_pred - v_x`` keeps ``v_x`` within ``[0, v_x_max]`` (no reversing, no
-      plan beyond the top speed). These two tighten the sets of the terminal ingredients; the
-      terminal increment (29g) keeps those.
+      difference ``u1 = v_pred - v_x`` keeps ``v_x`` within ``[0, v_max]`` (no reversing, no
+      plan beyond the top speed (8), ``v_x_max``, or beyond the speed limit ``v_max`` below it,
+      ``controllers.speed_limits``). These two tighten the sets of the terminal ingredients;
+      the terminal increment (29g) keeps those.
     * While a gap is opened or closed (``gap_manoeuvre``), the truck falls behind its predecessor
       by no more speed than its engine recovers in :data:`GAP_RECOVERY_S` (at least 1 m/s): a
       20 m gap is then opened in several seconds without a dip in speed that a power-limited
@@ -185,7 +196,8 @@ def outer_bounds(
         a_drive = vehicle.net_drive_force(v_x) / vehicle.m
         du_min[0] = max(du_min[0], -max(a_drive, 0.05) * base.tau1)
         if v_pred is not None:
-            u_min[0] = min(max(u_min[0], v_pred - vehicle.v_x_max), 0.0)
+            top = vehicle.v_x_max if v_max is None else min(v_max, vehicle.v_x_max)
+            u_min[0] = min(max(u_min[0], v_pred - top), 0.0)  # v_x^r = v_pred - u1 <= top, (8)
             u_max[0] = max(min(u_max[0], v_pred), 0.0)
         if gap_manoeuvre:
             u_max[0] = min(u_max[0], max(1.0, a_drive * GAP_RECOVERY_S))
@@ -211,6 +223,7 @@ def inner_limits(
     *,
     emergency_deceleration: float | None = None,
     u_prev: tuple[float, float] | None = None,
+    v_max: float | None = None,
 ) -> InnerLimits:
     """The inner loop's force bounds and rate limits at speed ``v_x``.
 
@@ -218,7 +231,8 @@ def inner_limits(
     truck's controller adds the resistance it expects (``VehicleParams.resistance``) to its
     command. So the net force lies in ``[max(F_x_min - R, -d m), min(F_drive(v) - R, a_max m)]``
     with ``d = d_max`` normally and the collision-avoidance deceleration when asked for; above the
-    top speed the drive is governed back to ``v_x_max``. Rates: the jerk limit times ``m``
+    top speed (``v_x_max``, or the speed limit ``v_max`` below it) the drive is governed back to
+    it. Rates: the jerk limit times ``m``
     (the emergency jerk while braking for a collision), and the steering actuator's rate.
 
     Parameters
@@ -231,6 +245,9 @@ def inner_limits(
         Deceleration [m/s^2] that collision avoidance needs now (above ``d_max``), if any.
     u_prev
         The previous command ``(F_net [N], delta_f [rad])``, for the rate limits.
+    v_max
+        The speed limit [m/s] the governor holds, if below ``v_x_max``
+        (``controllers.speed_limits``).
     """
     m = vehicle.m
     R = vehicle.resistance(v_x)
@@ -245,10 +262,11 @@ def inner_limits(
     F_max = min(drive, env.a_max * m)
     if drive < env.a_max * m and v_x > 0:
         active.append("drive-power")
-    governor = m * (vehicle.v_x_max - v_x) / _GOVERNOR_S
-    if governor < F_max:
+    top = vehicle.v_x_max if v_max is None else min(v_max, vehicle.v_x_max)
+    governor = m * (top - v_x) / _GOVERNOR_S
+    if governor < F_max:  # the governor is the bound, not the engine
         F_max = governor
-        active.append("top-speed")
+        active = ["top-speed"]
     F_max = max(F_max, F_min)
     rate = min(jerk * m, vehicle.F_x_rate_max)
     delta_rate = vehicle.delta_f_rate_max

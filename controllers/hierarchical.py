@@ -21,6 +21,13 @@ the sideslip of the planned yaw rate, ``u2 = -lever u3`` with the lever of
 steady turn of the model, which the inner loop can hold; and the speed reference is kept within
 the truck's reach while its force is at a bound (:func:`within_reach`).
 
+Speed limits (``controllers.speed_limits``; with the envelope): the truck keeps
+:attr:`TruckMeasurement.v_x_limit` (the lowest of the lane's, its speed limiter's and the trucks'
+legal limit) and ``v_x_max`` through a cap that falls to a lower limit at ``d_speed_limit``
+(:func:`~controllers.speed_limits.speed_cap`). The cap cuts the predecessor's speed of (33) and
+(16) (a leader faster than the limit is followed at the limit), the reference itself, the outer
+loop's bound ``v_x^r = v_pred - u1 <= cap`` of (8) and the inner loop's governor.
+
 Other topologies (Remark 6, (38), ``controllers.topology``): at an outer instant ``k`` a truck
 uses its neighbours' *assumed* trajectories ``x_j(1..h|k)``, passed in
 :attr:`TruckMeasurement.neighbours`. Timing convention: these come from the neighbours' solves
@@ -32,6 +39,7 @@ truck's ``assumed_trajectory()`` *before* it steps any truck at ``k``, not in be
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -48,6 +56,7 @@ from controllers.envelope import EnvelopeParams, InnerLimits, inner_limits, oute
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams, kinematic_input
 from controllers.nmpc import InnerResult, Nmpc
+from controllers.speed_limits import speed_cap
 from controllers.supervisor import braking_profile
 from controllers.vehicle import sideslip_lever
 
@@ -83,6 +92,10 @@ class TruckMeasurement:
     # what the actuators deliver now [F_x [N], delta_f [rad]] (the ECUs' reports), if known: the
     # rate limits of the first command after a take-over start from it
     actuators: tuple[float, float] | None = None
+    # the speed limit the truck keeps now [m/s] (controllers.speed_limits: the lane's, with the
+    # approach to a lower one ahead, its speed limiter's, the trucks' legal one); v_x_max always
+    # applies; inf: no other. Only with the envelope.
+    v_x_limit: float = math.inf
 
 
 @dataclass(frozen=True)
@@ -94,7 +107,10 @@ class TruckCommand:
     zeta: FloatArray  # reference used by the inner loop, shape (h~ + 1, 3)
     inner: InnerResult
     outer: OuterResult | None  # the outer result if the outer loop ran at this step
-    limits: tuple[str, ...] = ()  # envelope limits that bound the command ("top-speed", ...)
+    # limits that bound the command: "top-speed" (v_x_max), "speed-limit" (v_x_limit below it:
+    # the reference or the predecessor's speed was cut at the truck's cap, or the governor holds
+    # it), "drive-power"
+    limits: tuple[str, ...] = ()
 
 
 #: Largest lead of the outer plan's speed over the truck's [m/s] (anti-windup): a truck that
@@ -155,6 +171,7 @@ class TruckController:
         self.u_prev: FloatArray | None = None  # u(k-1) of (29b)
         self._last_outer: OuterResult | None = None  # the last outer solve's result
         self._last_v = 0.0  # the speed its prediction was made with [m/s]
+        self._cap: float | None = None  # the speed cap of the last step [m/s] (speed_cap)
 
     def reset(self) -> None:
         """Forget everything, including ``u(k-1)`` (a new truck, not a phase switch)."""
@@ -170,6 +187,7 @@ class TruckController:
         self._u_prev2 = None
         self._emergency = False
         self._mrm = None
+        self._cap = None
 
     def step(self, m: TruckMeasurement, k: int | None = None) -> TruckCommand:
         """One inner step; runs the outer loop first when step ``k`` is an outer instant.
@@ -188,10 +206,20 @@ class TruckController:
         outer loop restarts bumplessly from the realised input once the emergency is over. With
         ``m.minimal_risk``, the speed reference is at most a jerk-limited stop from the speed at
         its start (:func:`controllers.supervisor.braking_profile`); both loops keep the lane.
+        With the envelope the truck keeps ``m.v_x_limit`` and ``v_x_max`` (module docstring).
         """
         outer_result = None
         env = self.envelope
         v_now = float(m.xhat[0])
+        v_top = self.inner.vehicle.v_x_max  # (8)
+        cap, falling, cut = math.inf, False, False
+        v_pred = m.v_x_pred
+        if env is not None:
+            limit = min(m.v_x_limit, v_top)
+            cap, falling = speed_cap(self._cap, limit, v_now, env.d_speed_limit, self.tau2)
+            self._cap = cap
+            cut = v_pred > cap + _CUT_TOLERANCE
+            v_pred = min(v_pred, cap)  # the predecessor's speed of (16), (33), at most the cap
         a_e = m.emergency_deceleration if env is not None else None
         emergency = a_e is not None
         if self._emergency and not emergency:  # over: restart from what the truck does
@@ -206,11 +234,11 @@ class TruckController:
                 lever = float(sideslip_lever(self.inner.vehicle, v_now, m.gamma_des))
             if self.u_prev is None:  # start bumplessly from the input the state realises (16)
                 self._u_prev2 = None
-                self.u_prev = kinematic_input(m.v_x_pred, v_now, m.xhat[1], m.gamma_des, m.xhat[2])
+                self.u_prev = kinematic_input(v_pred, v_now, m.xhat[1], m.gamma_des, m.xhat[2])
                 if lever is not None:  # the tie's u2 at the truck's yaw rate
                     self.u_prev[1] = -lever * self.u_prev[2]
             elif env is not None:  # anti-windup: the plan's lead over the truck's speed is bounded
-                realised = m.v_x_pred - v_now  # u1 of (16) at the truck's speed
+                realised = v_pred - v_now  # u1 of (16) at the truck's speed
                 held = min(max(self.u_prev[0], realised - WINDUP_LEAD), realised + WINDUP_LEAD)
                 if self._u_prev2 is not None and held != self.u_prev[0]:
                     # u(k-2) moves with it: the jerk bound sees the last increment it had, not
@@ -224,8 +252,8 @@ class TruckController:
             if env is not None and isinstance(self.outer, Dmpc):
                 sets = outer_bounds(self.outer.params, env, v_now,
                                     self.outer_limits or self.outer.params,
-                                    self.inner.vehicle, m.v_x_pred,
-                                    gap_manoeuvre=m.gap_manoeuvre)  # fmt: skip
+                                    self.inner.vehicle, v_pred, gap_manoeuvre=m.gap_manoeuvre,
+                                    v_max=cap)  # fmt: skip
                 outer_result = self.outer.solve(
                     x, v_now, self.u_prev, bounds, neighbours=m.neighbours, input_bounds=sets,
                     u_prev2=self._u_prev2, lever=lever,
@@ -241,7 +269,7 @@ class TruckController:
             self._last_outer, self._last_v = outer_result, v_now
             self._u_fine = interpolate_inputs(outer_result.u, self.tau1, self.tau2)
             self._offset = 0
-        zeta = self.reference(m.v_x_pred, m.gamma_des)
+        zeta = self.reference(v_pred, m.gamma_des)
         if m.v_y_steady:
             zeta[:, 1] += m.v_y_steady
         limits = None
@@ -252,7 +280,14 @@ class TruckController:
             if self._u_inner is None and m.actuators is not None:  # taken over: start from these
                 self._u_inner = (m.actuators[0] - feedforward, m.actuators[1])
             limits = inner_limits(vehicle, env, v_now, emergency_deceleration=a_e,
-                                  u_prev=self._u_inner)  # fmt: skip
+                                  u_prev=self._u_inner, v_max=cap)  # fmt: skip
+            # the reference at most the cap (falling at d_speed_limit over the horizon)
+            caps = np.full(zeta.shape[0], cap)
+            if falling:
+                caps = np.maximum(cap - env.d_speed_limit * self.tau2 * np.arange(zeta.shape[0]),
+                                  min(m.v_x_limit, v_top))  # fmt: skip
+            cut = cut or bool(np.any(zeta[:, 0] > caps + _CUT_TOLERANCE))
+            zeta[:, 0] = np.minimum(zeta[:, 0], caps)
             if a_e is not None:  # brake along a ramp at the needed deceleration
                 a = min(a_e, env.d_emergency)
                 ramp = v_now - a * self.tau2 * np.arange(zeta.shape[0])
@@ -288,7 +323,11 @@ class TruckController:
             zeta=zeta,
             inner=inner_result,
             outer=outer_result,
-            limits=_binding(limits, F_net, self.inner.vehicle.m) if limits is not None else (),
+            limits=_speed_names(
+                _binding(limits, F_net, self.inner.vehicle.m) if limits is not None else (),
+                cut,
+                cap < v_top,
+            ),
         )
 
     def assumed_trajectory(self) -> FloatArray | None:
@@ -407,6 +446,23 @@ TURNING_YAW_RATE = 0.005
 _SATURATED = 0.01
 
 
+#: A reference or predecessor's speed more than this above the cap is cut by it [m/s] (below it,
+#: the rounding of a reference that sits at the cap).
+_CUT_TOLERANCE = 0.01
+
+
 def _binding(limits: InnerLimits, F_net: float, m: float) -> tuple[str, ...]:
     """The limits on the drive force that the command is at (within 0.01 m/s^2)."""
     return limits.active if F_net >= limits.F_max - _SATURATED * m else ()
+
+
+def _speed_names(binding: tuple[str, ...], cut: bool, below_top: bool) -> tuple[str, ...]:
+    """``binding`` with the speed cap's name, if the cap binds.
+
+    The cap binds when it cut the reference or the predecessor's speed, or the governor holds the
+    truck at it; it is ``"speed-limit"`` below ``v_x_max``, else ``"top-speed"``.
+    """
+    name = "speed-limit" if below_top else "top-speed"
+    held = cut or "top-speed" in binding
+    rest = tuple(b for b in binding if b != "top-speed")
+    return (*rest, name) if held else rest

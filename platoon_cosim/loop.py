@@ -14,7 +14,9 @@ Each step (tau2, index ``k``):
 3. drive the leader V_0 by the world's driver, on ``leader.speed_profile`` if given;
 4. build the step's one :class:`~platoon_cosim.world.Observation` in road coordinates
    (:func:`observe`): the trucks' plant states, the leader, the background vehicles near the
-   platoon, the trucks' leaders, detector passings, edges and routes;
+   platoon, the trucks' leaders, detector passings, edges and routes, and the trucks' speed
+   limits (:func:`speed_limits`: the lane's where each truck is and the lower ones ahead, its
+   vType's ``maxSpeed`` read once at its take-over, ``[platoon] truck_speed_limit``);
 5. fire the manoeuvre triggers against it (:mod:`platoon_cosim.triggers`);
 6. decide from it alone (:func:`decide`): intruders, the lane changer's target-lane neighbours,
    obstacles, then the decision layer, the supervisor, outer DMPC at the outer instants
@@ -31,7 +33,7 @@ from __future__ import annotations
 import functools
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Mapping
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +52,7 @@ from controllers.coordinator import (
     nearest_lane,
 )
 from controllers.plant import FaultInjector, TruckPlant
+from controllers.speed_limits import APPROACH_MARGIN_S, SpeedLimits
 from platoon_cosim.errors import SimulationError
 from platoon_cosim.recorder import Recorder
 from platoon_cosim.road import Road
@@ -83,6 +86,8 @@ class LoopState:
     removed: set[str] = field(default_factory=set)
     driven: set[str] = field(default_factory=set)  # trucks whose poses this loop pushed last step
     s_hints: dict[str, float] = field(default_factory=dict)  # last s of each vehicle [m]
+    # each controlled truck's speed limiter, its vType's maxSpeed, read at its take-over [m/s]
+    max_speeds: dict[str, float] = field(default_factory=dict)
 
 
 def road_bounds(
@@ -267,6 +272,7 @@ def drive(
             if v is not None and v.edge_id in road_edges and v.lane_position >= v.length:
                 world.take_over(vid)  # on the platoon's road: from now on the plant drives it
                 st.lengths[vid], st.widths[vid] = v.length, v.width
+                st.max_speeds[vid] = world.max_speed(vid)
                 _sync_plant(st, plant, platoon, step, vid)
                 if st.controller is not None and vid not in st.controller.trucks:
                     st.controller.add_truck(vid)
@@ -348,7 +354,7 @@ def observe(
 
     ``states`` has the leader (from the world's reading) and every truck the controller drives
     (from its plant); ``others`` every other vehicle within :data:`LOOK_AHEAD_M` of the platoon's
-    ends, in any lane.
+    ends, in any lane; ``speed_limits`` the driven trucks' (:func:`speed_limits`).
     """
     ctrl = st.controller
     assert ctrl is not None
@@ -382,6 +388,7 @@ def observe(
     for vid in [v for v in hints if v not in states and v not in others]:
         del hints[vid]
     platoon_ids = (platoon.leader, *ctrl.trucks)
+    limits = speed_limits(road, platoon, states, ctrl.trucks, st)
     return Observation(
         t=step.time, k=k, dt=dt, leader=platoon.leader, members=ctrl.state.members,
         states=states, others=others,
@@ -389,8 +396,79 @@ def observe(
         detections=step.detections,
         edges={vid: (v.edge_id, v.lane_position) for vid in platoon_ids
                if (v := step.vehicles.get(vid)) is not None},
-        routes=step.routes,
+        routes=step.routes, speed_limits=limits,
     )  # fmt: skip
+
+
+def preview_distance(platoon: Platoon) -> float:
+    """How far ahead of its front bumper a truck sees the lane's speed limits [m].
+
+    Far enough to slow from the top speed ``v_x_max`` to standstill at ``d_speed_limit`` and
+    :data:`~controllers.speed_limits.APPROACH_MARGIN_S` at ``v_x_max``: every lower limit that
+    can bind (:func:`controllers.speed_limits.approach_speed`) is in view. A map's electronic
+    horizon (ADASIS) gives a truck's controllers the limits ahead in the same way.
+    """
+    c = platoon.controller
+    b = c.envelope.d_speed_limit if c.envelope is not None else 1.0
+    top = c.vehicle.v_x_max
+    return top * top / (2.0 * b) + top * APPROACH_MARGIN_S
+
+
+@functools.lru_cache(maxsize=64)
+def lane_limits(road: Road, road_lane: int) -> tuple[tuple[float, float], ...]:
+    """``(s [m], limit [m/s])`` where road lane ``road_lane``'s speed limit changes, in order.
+
+    The limit is the network's per lane and edge (:meth:`Road.speed_limit`): it changes at an
+    edge's start (a junction counts to the edge before it). The first entry is the road's start.
+    Computed once per road and lane.
+    """
+    starts = sorted({road.edge_starts[e] for e in road.edges if e in road.edge_starts})
+    out: list[tuple[float, float]] = []
+    for s0 in starts or [0.0]:
+        v = road.speed_limit(s0, road_lane)
+        if not out or v != out[-1][1]:
+            out.append((s0, v))
+    return tuple(out)
+
+
+def speed_limits(
+    road: Road,
+    platoon: Platoon,
+    states: Mapping[str, RoadState],
+    trucks: Iterable[str],
+    st: LoopState,
+) -> SpeedLimits:
+    """The speed limits of the controlled trucks in ``states`` at this step (arrays over them).
+
+    Per truck: the lane's limit at its front bumper (its nearest road lane's,
+    :meth:`Road.speed_limit`), the lower limits of that lane ahead within
+    :func:`preview_distance` (each closer than any lower one), its vType's ``maxSpeed``
+    (:attr:`LoopState.max_speeds`), and ``[platoon] truck_speed_limit``.
+    """
+    ids = tuple(vid for vid in trucks if vid in states)
+    offsets = road.lane_offsets()
+    preview = preview_distance(platoon)
+    here = np.empty(len(ids))
+    ahead: list[list[tuple[float, float]]] = []
+    for i, vid in enumerate(ids):
+        me = states[vid]
+        front = me.s + cog_to_front(platoon, me.length)
+        lane = nearest_lane(me.d, offsets)
+        here[i] = low = road.speed_limit(front, lane)
+        row = []
+        for s0, v in lane_limits(road, lane):
+            if front < s0 <= front + preview and v < low:
+                row.append((s0 - front, v))
+                low = v
+        ahead.append(row)
+    k = max((len(r) for r in ahead), default=0)
+    gap, lim = np.full((len(ids), k), np.inf), np.full((len(ids), k), np.inf)
+    for i, row in enumerate(ahead):
+        for j, (g, v) in enumerate(row):
+            gap[i, j], lim[i, j] = g, v
+    vtype = np.array([st.max_speeds.get(vid, math.inf) for vid in ids], dtype=float)
+    truck = platoon.truck_speed_limit
+    return SpeedLimits(ids, here, gap, lim, vtype, math.inf if truck is None else truck)
 
 
 def decide(
@@ -430,7 +508,7 @@ def decide(
     return ctrl.step(
         obs.t, states, lanes, platoon_lane, target_leader=lead, target_follower=follow,
         intruders=intruders, requests=requests, road_bounds=bounds, obstacles=obstacles,
-        k=obs.k,
+        k=obs.k, speed_limits=obs.speed_limits,
     )  # fmt: skip
 
 

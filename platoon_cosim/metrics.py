@@ -102,6 +102,13 @@ EVENT_PREFIXES = {
     "injected:": "injected_fault",
     "trigger:": "trigger_not_fired",
 }
+#: Speed limits that name themselves at the end of a ``limit:`` event's reason, ``(speed-lane)``
+#: (``controllers.speed_limits.SOURCES``) -> their key in the counts (besides ``limit``).
+LIMIT_SOURCES = {
+    "speed-lane": "limit_speed_lane",
+    "speed-vtype": "limit_speed_vtype",
+    "speed-truck": "limit_speed_truck",
+}
 
 
 @dataclass(frozen=True, slots=True)
@@ -583,10 +590,12 @@ def event_counts(events: pd.DataFrame | None, vehicles: list[str] | None = None)
     -------
     dict
         ``overall``: ``{"limit": n, "abort": n, "fault": n, "emergency_braking": n,
-        "injected_fault": n, "trigger_not_fired": n}``;
+        "injected_fault": n, "trigger_not_fired": n, "limit_speed_lane": n,
+        "limit_speed_vtype": n, "limit_speed_truck": n}`` (the last three: the ``limit:``
+        events of each speed limit, :data:`LIMIT_SOURCES`, also counted in ``limit``);
         ``per_truck``: the same by truck id (the given ``vehicles`` and every event's vehicle).
     """
-    zero = dict.fromkeys(EVENT_PREFIXES.values(), 0)
+    zero = dict.fromkeys([*EVENT_PREFIXES.values(), *LIMIT_SOURCES.values()], 0)
     overall = dict(zero)
     per: dict[str, dict[str, int]] = {str(v): dict(zero) for v in vehicles or []}
     if events is not None and not events.empty:
@@ -596,6 +605,11 @@ def event_counts(events: pd.DataFrame | None, vehicles: list[str] | None = None)
                     overall[key] += 1
                     per.setdefault(str(vid), dict(zero))[key] += 1
                     break
+            if str(reason).startswith("limit:"):
+                for source, key in LIMIT_SOURCES.items():
+                    if str(reason).endswith(f"({source})"):
+                        overall[key] += 1
+                        per[str(vid)][key] += 1
     return {"overall": overall, "per_truck": per}
 
 

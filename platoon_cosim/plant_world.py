@@ -108,6 +108,8 @@ class PlatoonConfig:
     # initial perturbation of the first follower from its equilibrium, and of every follower's
     # lateral position and speed: [ds [m], dd [m], dv [m/s]] (shorthand for ``members``)
     initial_offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    # the trucks' legal speed limit [m/s] (Platoon.truck_speed_limit; the road has none)
+    truck_speed_limit: float | None = None
 
     def __post_init__(self) -> None:
         _checks.positive_int("n_followers", self.n_followers)
@@ -144,7 +146,7 @@ class PlatoonConfig:
             controller=ControllerConfig(vehicle=p.vehicle, outer_loop=p.outer,
                                         inner_loop=p.inner, envelope=p.envelope,
                                         supervisor=p.supervisor),
-            safety=p.safety, backend=p.backend,
+            safety=p.safety, backend=p.backend, truck_speed_limit=self.truck_speed_limit,
         )  # fmt: skip
 
 
@@ -255,6 +257,10 @@ class PlantWorld:
         """Put ``vid`` at the plant's pose (centre of gravity [m], heading [rad]) and speed."""
         b = self._bodies[vid]
         b.x, b.y, b.psi, b.v = float(x), float(y), float(psi), max(0.0, float(speed))
+
+    def max_speed(self, vid: str) -> float:
+        """No speed limiter: the plant's own top speed (``[vehicle] v_x_max``) applies [m/s]."""
+        return math.inf
 
     def set_speed(self, vid: str, speed: float) -> None:
         """The leader drives at ``speed`` [m/s] from the next step on (exactly)."""

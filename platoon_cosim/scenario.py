@@ -18,6 +18,7 @@ trucks' lengths at standstill (the vTypes of the routes files, plus
     topology = "predecessor-following"   # | "predecessor-leader-following"
                                          # | "two-predecessor-following"
     lane = 0                             # the platoon's lane index (0 = rightmost)
+    truck_speed_limit = 22.2             # optional: the trucks' legal limit [m/s] (80 km/h)
 
     [spacing]
     policy = "constant-spacing"          # | "constant-time-headway"
@@ -89,7 +90,7 @@ _T = TypeVar("_T")
 TOPOLOGIES = tuple(t.value for t in Topology)
 #: The keys of ``platoon.toml``'s own tables (the parameter tables :data:`TABLES` take their
 #: dataclasses' fields), and of each ``[[manoeuvre]]`` and ``[[fault]]`` entry.
-PLATOON_KEYS = frozenset({"leader", "members", "topology", "lane", "F"})
+PLATOON_KEYS = frozenset({"leader", "members", "topology", "lane", "F", "truck_speed_limit"})
 SPACING_KEYS = frozenset({"policy", "d0", "time_headway"})
 LEADER_KEYS = frozenset({"speed_profile"})
 MANOEUVRE_KEYS = frozenset({"kind", "vehicle", "behind", "target_lane", "trigger"})
@@ -173,6 +174,9 @@ class Platoon:
     truck: TruckGeometry = field(default_factory=TruckGeometry)
     faults: tuple[PlantFault, ...] = ()  # faults injected into the trucks' plants ([[fault]])
     backend: str = DEFAULT_BACKEND  # the outer loop's QP solver
+    # the trucks' legal speed limit [m/s] below the lanes' ([platoon] truck_speed_limit); None:
+    # the lanes' limits, the vTypes' maxSpeed and v_x_max alone (controllers.speed_limits)
+    truck_speed_limit: float | None = None
 
     @property
     def name(self) -> str:
@@ -408,6 +412,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
     lane = platoon.get("lane", 0)
     if isinstance(lane, bool) or not isinstance(lane, int) or lane < 0:
         raise ScenarioError(toml_path, "platoon.lane", f"expected a lane index >= 0, got {lane!r}")
+    truck_limit = _truck_speed_limit(platoon, toml_path, speeds)
     for key, vid in [
         ("platoon.leader", leader),
         *((f"platoon.members[{i}]", m) for i, m in enumerate(members)),
@@ -473,6 +478,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
         end=end, leader=leader, members=tuple(members), topology=topo, lane=lane,
         spacing=spacing, leader_profile=profile, manoeuvres=manoeuvres, controller=controller,
         safety=safety, truck=truck, routes=routes, additional_files=additional_files, road=road,
+        truck_speed_limit=truck_limit,
     )  # fmt: skip
     faults = tuple(
         _fault(f, i, toml_path, scenario.controlled)
@@ -561,6 +567,35 @@ class _SpeedRange:
     def bounds(self) -> str:
         """``v_x_min = .., v_x_max = .. m/s (origin)``."""
         return f"v_x_min = {self.lo} m/s, v_x_max = {self.hi} m/s of {self.origin}"
+
+
+def _truck_speed_limit(platoon: Mapping[str, Any], path: Path, speeds: _SpeedRange) -> float | None:
+    """``[platoon] truck_speed_limit``: a speed [m/s] above ``v_x_min``, or None if not given.
+
+    The trucks' legal limit below the lanes' (the EU's 80 km/h = 22.2 m/s): the trucks keep it
+    wherever the lane's limit is higher. Above ``v_x_max`` it never binds (allowed); at or below
+    ``v_x_min`` it would hold the trucks outside their speed range (8).
+
+    Raises
+    ------
+    ScenarioError
+        Naming ``platoon.truck_speed_limit``, the value and what was expected.
+    """
+    if "truck_speed_limit" not in platoon:
+        return None
+    v = platoon["truck_speed_limit"]
+    lo = max(speeds.lo, 0.0)
+    if not _is_number(v):
+        raise ScenarioError(
+            path, "platoon.truck_speed_limit",
+            f"expected a speed [m/s] (e.g. 22.2 for 80 km/h), got {v!r}",
+        )  # fmt: skip
+    if v <= lo:
+        raise ScenarioError(
+            path, "platoon.truck_speed_limit",
+            f"expected a speed above v_x_min = {lo} m/s ({speeds.bounds()}), got {v!r} m/s",
+        )  # fmt: skip
+    return float(v)
 
 
 def _check_profile_speeds(prof: Mapping[str, Any], path: Path, speeds: _SpeedRange) -> None:

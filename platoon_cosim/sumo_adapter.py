@@ -916,6 +916,17 @@ class SumoAdapter:
         except Exception as e:
             raise SimulationError(f"cannot set the speed of vehicle {vid!r}: {e}") from e
 
+    def max_speed(self, vid: str) -> float:
+        """Vehicle ``vid``'s speed limiter, SUMO's ``maxSpeed`` of it (its vType's) [m/s].
+
+        A query (``vehicle.getMaxSpeed``): the loop reads it once, at the truck's take-over.
+        """
+        api = self._require()
+        try:
+            return float(api.vehicle.getMaxSpeed(vid))
+        except Exception as e:
+            raise SimulationError(f"cannot read the maxSpeed of vehicle {vid!r}: {e}") from e
+
     def remove(self, vid: str) -> None:
         """Remove vehicle ``vid`` from the simulation (listed in the next step's ``arrived``)."""
         api = self._require()

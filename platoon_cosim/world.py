@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING, NamedTuple, Protocol
 
 if TYPE_CHECKING:
     from controllers.coordinator import RoadState
+    from controllers.speed_limits import SpeedLimits
 
 __all__ = ["Collision", "Observation", "VehicleReading", "World", "WorldStep"]
 
@@ -129,6 +130,13 @@ class World(Protocol):
         """Ask the world's driver of ``vid`` to drive at ``speed`` [m/s]."""
         ...
 
+    def max_speed(self, vid: str) -> float:
+        """Vehicle ``vid``'s speed limiter [m/s] (SUMO: its vType's ``maxSpeed``); inf if none.
+
+        Read once, when the loop takes the vehicle over.
+        """
+        ...
+
 
 @dataclass(frozen=True, slots=True)
 class Observation:
@@ -155,3 +163,5 @@ class Observation:
     # each platoon vehicle's edge and its front bumper's distance along its lane [m]
     edges: Mapping[str, tuple[str, float]]
     routes: Mapping[str, tuple[str, ...]]  # each platoon vehicle's route (edge ids)
+    # the speed limits of the driven trucks (controllers.speed_limits), arrays over them
+    speed_limits: SpeedLimits | None = None

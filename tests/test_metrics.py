@@ -316,15 +316,23 @@ def test_event_counts():
         (6.0, "V2", "vehicle-following", "gap-generation", "cut-in of V2 behind V1 requested"),
         (7.0, "X1", "", "", "limit: an intruder"),
         (8.0, "V1", "", "", "a limit: not a prefix"),
+        (9.0, "V2", "", "", "limit: V2 held at the lane's speed limit 25.0 m/s (speed-lane)"),
+        (9.5, "V4", "", "", "limit: V4 held at the trucks' speed limit 22.2 m/s (speed-truck)"),
+        (9.6, "V4", "", "", "a truck that says (speed-vtype) without the prefix"),
     )
     c = metrics.event_counts(ev, ["V1", "V2", "V3", "V4"])
-    assert c["overall"] == {"limit": 3, "abort": 1, "fault": 1, "emergency_braking": 1,
-                            "injected_fault": 0, "trigger_not_fired": 0}  # fmt: skip
+    speeds = {"limit_speed_lane": 0, "limit_speed_vtype": 0, "limit_speed_truck": 0}
+    assert c["overall"] == {"limit": 5, "abort": 1, "fault": 1, "emergency_braking": 1,
+                            "injected_fault": 0, "trigger_not_fired": 0, **speeds,
+                            "limit_speed_lane": 1, "limit_speed_truck": 1}  # fmt: skip
     assert c["per_truck"]["V1"] == {"limit": 2, "abort": 0, "fault": 0, "emergency_braking": 0,
-                                    "injected_fault": 0, "trigger_not_fired": 0}  # fmt: skip
+                                    "injected_fault": 0, "trigger_not_fired": 0,
+                                    **speeds}  # fmt: skip
+    assert c["per_truck"]["V2"]["limit_speed_lane"] == 1 and c["per_truck"]["V2"]["limit"] == 1
+    assert c["per_truck"]["V4"]["limit_speed_truck"] == 1 and c["per_truck"]["V4"]["limit"] == 1
     assert c["per_truck"]["V2"]["abort"] == 1 and c["per_truck"]["V3"]["fault"] == 1
     assert c["per_truck"]["V3"]["emergency_braking"] == 1
-    assert c["per_truck"]["V4"] == dict.fromkeys(c["overall"], 0)
+    assert c["per_truck"]["V3"]["limit"] == 0
     assert c["per_truck"]["X1"]["limit"] == 1
     none = metrics.event_counts(None, ["V1"])
     assert none["overall"] == dict.fromkeys(c["overall"], 0)

@@ -50,6 +50,10 @@ def edit(path: Path, old: str, new: str) -> None:
 
 CASES = [
     ("platoon.toml", "lane = 0", "lane = 0\ncolour = 1", "platoon.colour: unknown key"),
+    ("platoon.toml", "lane = 0", "lane = 0\ntruck_speed_limit = -1.0", r"platoon.truck_speed_limit: expected a speed above v_x_min = 0.0 m/s \(v_x_min = 0.0 m/s, v_x_max = 35.0 m/s of \[vehicle\] preset 'default'\), got -1.0 m/s"),
+    ("platoon.toml", "lane = 0", 'lane = 0\ntruck_speed_limit = "80 km/h"', r"platoon.truck_speed_limit: expected a speed \[m/s\] \(e.g. 22.2 for 80 km/h\), got '80 km/h'"),
+    ("platoon.toml", "lane = 0", "lane = 0\ntruck_speed_limit = inf", r"platoon.truck_speed_limit: expected a speed \[m/s\] .*got inf"),
+    ("platoon.toml", "lane = 0", "lane = 0\ntruck_speed_limit = true", r"platoon.truck_speed_limit: expected a speed \[m/s\] .*got True"),
     ("platoon.toml", '"V1", "V3"', '"V1", "V9"', r"platoon.members\[1\]: vehicle 'V9' is not defined"),
     ("platoon.toml", 'leader = "V0"', 'leader = "X"', "platoon.leader: vehicle 'X' is not defined"),
     ("platoon.toml", 'topology = "predecessor-following"', 'topology = "ring"', "platoon.topology: expected one of"),
@@ -87,6 +91,18 @@ def test_cut_in_and_cut_out_requests(scenario_dir):
     assert s.candidates == (("V2", "V1"),) and s.controlled == ("V1", "V3", "V2")
     s2 = load_scenario(ROOT / "cut_out_constant_speed")
     assert s2.manoeuvres[0].request == fsm.Request(fsm.Kind.CUT_OUT, "V2", None, 1)
+
+
+def test_truck_speed_limit(scenario_dir):
+    """``[platoon] truck_speed_limit``: optional, a speed above v_x_min (the paper's 10 m/s)."""
+    assert load_scenario(scenario_dir).truck_speed_limit is None
+    edit(scenario_dir / "platoon.toml", "lane = 0", "lane = 0\ntruck_speed_limit = 22.2")
+    assert load_scenario(scenario_dir).truck_speed_limit == 22.2
+    edit(scenario_dir / "platoon.toml", "truck_speed_limit = 22.2",
+         'truck_speed_limit = 8.0\n\n[vehicle]\npreset = "paper-table-ii"')  # fmt: skip
+    with pytest.raises(ScenarioError, match=r"platoon.truck_speed_limit: expected a speed above "
+                       r"v_x_min = 10.0 m/s .*got 8.0 m/s"):  # fmt: skip
+        load_scenario(scenario_dir)
 
 
 def test_missing_platoon_toml(scenario_dir):
