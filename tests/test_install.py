@@ -3,7 +3,9 @@
 A wheel of the project is built and installed into a fresh virtual environment; its
 dependencies come from the environment that runs the tests (a ``.pth`` line adds that one's
 ``site-packages``, after the fresh one's own), so that the test takes seconds and checks what the
-wheel carries: the code and the bundled scenarios as package data.
+wheel carries: the code and the bundled scenarios as package data. The wheel is built without
+pip's build isolation, with the setuptools and wheel of the environment that runs the tests (the
+dev extra's): nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -30,8 +32,8 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The ``platoon-cosim`` script of a fresh environment with the project's wheel installed."""
     root = tmp_path_factory.mktemp("install")
     wheels = root / "wheels"
-    run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "-w", str(wheels), str(ROOT)],
-        cwd=root)  # fmt: skip
+    run([sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation",
+         "--no-index", "-w", str(wheels), str(ROOT)], cwd=root)  # fmt: skip
     (wheel,) = wheels.glob("platoon_cosim-*.whl")
     env_dir = root / "env"
     venv.EnvBuilder(with_pip=True).create(env_dir)
