@@ -1,10 +1,12 @@
 """The bundled networks of ``sumo_scenarios/_networks``: ramp_highway's layout, the detector file,
-and a deterministic rebuild (sumolib and the wheel's netconvert; no SUMO run)."""
+and a rebuild that gives the committed networks (sumolib and the wheel's netconvert; no SUMO
+run)."""
 
 from __future__ import annotations
 
 import importlib.util
 import math
+import re
 import shutil
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -147,7 +149,95 @@ def test_ramp_sources_match_the_generator() -> None:
         assert (NETS / f"ramp_highway.{kind}.xml").read_text() == text
 
 
-def test_rebuild_is_byte_identical(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+#: netconvert writes coordinates and lengths to 1 mm (``--precision 3``): a last-bit difference
+#: in its geometry (another CPU, libm or netconvert build) moves a rounding by 1 mm.
+GEOMETRY_TOLERANCE = 2e-3  # m
+SPEED_TOLERANCE = 1e-3  # m/s
+
+
+def _numbers(text: str) -> list[float]:
+    """The coordinates of a shape (``"x,y x,y ..."``) or the numbers of a boundary, flat."""
+    return [float(v) for point in text.split() for v in point.split(",")]
+
+
+def network(path: Path) -> dict[str, dict[str, dict[str, str]]]:
+    """What a SUMO network says about the road, keyed by kind and id; its header left out.
+
+    Edges (internal ones too), lanes, junctions, their right-of-way requests and connections,
+    with the attributes that place and govern them (not netconvert's version, its options
+    comment or the file format's version).
+    """
+    root = ET.parse(path).getroot()  # XML comments (the header) are dropped
+    kinds: dict[str, dict[str, dict[str, str]]] = {
+        k: {} for k in ("location", "edge", "lane", "junction", "request", "connection")
+    }
+    location = root.find("location")
+    assert location is not None, path
+    kinds["location"][""] = {k: location.get(k, "") for k in ("netOffset", "convBoundary")}
+    for edge in root.iter("edge"):
+        keys = ("from", "to", "function", "priority")
+        kinds["edge"][edge.get("id", "")] = {k: edge.get(k, "") for k in keys}
+        for lane in edge.iter("lane"):
+            keys = ("index", "speed", "length", "width", "shape", "acceleration", "endOffset",
+                    "changeLeft", "changeRight")  # fmt: skip
+            attrs = {k: lane.get(k, "") for k in keys}
+            for k in ("allow", "disallow"):  # vehicle classes, in any order
+                attrs[k] = " ".join(sorted(lane.get(k, "").split()))
+            kinds["lane"][lane.get("id", "")] = attrs
+    for junction in root.iter("junction"):
+        keys = ("type", "x", "y", "incLanes", "intLanes", "shape")
+        jid = junction.get("id", "")
+        kinds["junction"][jid] = {k: junction.get(k, "") for k in keys}
+        for request in junction.iter("request"):
+            keys = ("response", "foes", "cont")
+            kinds["request"][f"{jid}/{request.get('index')}"] = {
+                k: request.get(k, "") for k in keys
+            }
+    for c in root.iter("connection"):
+        key = "/".join(c.get(k, "") for k in ("from", "fromLane", "to", "toLane"))
+        kinds["connection"][key] = {k: c.get(k, "") for k in ("via", "dir", "state")}
+    return kinds
+
+
+#: Attributes compared as numbers (coordinates, lengths, speeds), with their tolerance.
+NUMERIC = {
+    "x": GEOMETRY_TOLERANCE, "y": GEOMETRY_TOLERANCE, "shape": GEOMETRY_TOLERANCE,
+    "length": GEOMETRY_TOLERANCE, "width": GEOMETRY_TOLERANCE,
+    "netOffset": GEOMETRY_TOLERANCE, "convBoundary": GEOMETRY_TOLERANCE,
+    "speed": SPEED_TOLERANCE,
+}  # fmt: skip
+
+
+def network_differences(new: Path, old: Path) -> list[str]:
+    """What differs between two networks beyond the tolerances, a line per difference."""
+    a, b = network(new), network(old)
+    out = []
+    for kind in b:
+        if set(a[kind]) != set(b[kind]):
+            gone, added = sorted(set(b[kind]) - set(a[kind])), sorted(set(a[kind]) - set(b[kind]))
+            out.append(f"{kind}: missing {gone}, added {added}")
+            continue
+        for key, attrs in b[kind].items():
+            for name, value in attrs.items():
+                got = a[kind][key][name]
+                if name in NUMERIC and got and value:
+                    x, y = _numbers(got), _numbers(value)
+                    if len(x) != len(y):
+                        out.append(f"{kind} {key} {name}: {len(x)} numbers, stored {len(y)}")
+                        continue
+                    gap = max(abs(p - q) for p, q in zip(x, y, strict=True))
+                    if gap > NUMERIC[name]:
+                        out.append(f"{kind} {key} {name}: {gap:.4g} from the stored one")
+                elif got != value:
+                    out.append(f"{kind} {key} {name}: {got!r}, stored {value!r}")
+    return out
+
+
+def test_rebuild_gives_the_committed_networks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """build.py's output equals the committed network in what the road is, to 2 mm and 1 mm/s;
+    netconvert's header (its version) and the file format's version are not compared."""
     pytest.importorskip("sumo")  # the eclipse-sumo wheel (netconvert)
     build = _load_build()
     monkeypatch.setattr(build, "HERE", tmp_path)
@@ -155,9 +245,40 @@ def test_rebuild_is_byte_identical(tmp_path: Path, monkeypatch: pytest.MonkeyPat
         for src in NETS.glob(f"{name}.???.xml"):
             if not src.name.endswith(".net.xml"):
                 shutil.copyfile(src, tmp_path / src.name)
-        first = build.build(name).read_bytes()
-        assert build.build(name).read_bytes() == first
-        assert first == (NETS / f"{name}.net.xml").read_bytes(), name
+        built = build.build(name)
+        problems = network_differences(built, NETS / f"{name}.net.xml")
+        assert not problems, (name, problems[:20])
+
+
+def test_the_network_comparison_sees_what_matters(tmp_path: Path) -> None:
+    """Another version in the header is nothing, nor is a coordinate rounded the other way; a
+    point moved by 1 cm, a lane 1 cm narrower, another speed limit, a lost acceleration lane or
+    a lost connection is a difference."""
+    text = RAMP.read_text()
+    assert not network_differences(RAMP, RAMP)
+
+    def variant(name: str, pattern: str, replacement: str) -> Path:
+        changed = re.sub(pattern, replacement, text, count=1)
+        assert changed != text, name
+        path = tmp_path / f"{name}.net.xml"
+        path.write_text(changed)
+        return path
+
+    header = variant("header", r"netconvert \S+ ", "netconvert 9.99.0 ")
+    header.write_text(header.read_text().replace('<net version="', '<net version="9.', 1))
+    assert not network_differences(header, RAMP)
+    first_point = r'(id="main_in_0"[^>]* shape=")0\.000,-3\.750 '
+    assert not network_differences(variant("rounded", first_point, r"\g<1>0.001,-3.751 "), RAMP)
+    changes = {
+        "moved": (first_point, r"\g<1>0.000,-3.740 "),
+        "narrower": (r'(id="merge_0"[^>]* width=")3\.750"', r'\g<1>3.740"'),
+        "speed": (r'(id="onramp_0"[^>]* speed=")36\.100"', r'\g<1>33.330"'),
+        "no acceleration lane": (r'(id="merge_0"[^>]*) acceleration="1"', r"\g<1>"),
+        "connection": (r'\s*<connection from="onramp" [^>]*/>', ""),
+    }
+    for name, (pattern, replacement) in changes.items():
+        problems = network_differences(variant(name, pattern, replacement), RAMP)
+        assert len(problems) == 1, (name, problems)
 
 
 def test_detector_file_points_at_lane_0_and_writes_nothing() -> None:
