@@ -12,6 +12,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
 
 sumolib = pytest.importorskip("sumolib")
@@ -143,10 +144,19 @@ def test_ramp_arc_is_gentle(ramp: sumolib.net.Net) -> None:
     assert sorted(radii)[len(radii) // 2] == pytest.approx(1500.0, rel=0.02)
 
 
+_DECIMAL = re.compile(r"-?\d+\.\d+")
+
+
 def test_ramp_sources_match_the_generator() -> None:
+    """The committed sources are the generator's text; its coordinates, printed to 1 mm from
+    this machine's libm (sin, cos), within 2 mm (a rounding the other way)."""
     build = _load_build()
     for kind, text in zip(("nod", "edg", "con"), build.ramp_sources(), strict=True):
-        assert (NETS / f"ramp_highway.{kind}.xml").read_text() == text
+        committed = (NETS / f"ramp_highway.{kind}.xml").read_text()
+        assert _DECIMAL.sub("#", committed) == _DECIMAL.sub("#", text), kind
+        ours = np.array([float(v) for v in _DECIMAL.findall(text)])
+        theirs = np.array([float(v) for v in _DECIMAL.findall(committed)])
+        np.testing.assert_allclose(ours, theirs, rtol=0.0, atol=GEOMETRY_TOLERANCE, err_msg=kind)
 
 
 #: netconvert writes coordinates and lengths to 1 mm (``--precision 3``): a last-bit difference
