@@ -332,11 +332,15 @@ def compute_terminal(
     )
 
 
-def cache_dir() -> Path:
-    """Folder of the on-disk cache: ``$PLATOON_COSIM_CACHE`` or ``~/.cache/platoon-cosim``."""
+def cache_root() -> Path:
+    """The project's on-disk cache: ``$PLATOON_COSIM_CACHE`` or ``~/.cache/platoon-cosim``."""
     env = os.environ.get("PLATOON_COSIM_CACHE")
-    base = Path(env) if env else Path.home() / ".cache" / "platoon-cosim"
-    return base / "terminal"
+    return Path(env) if env else Path.home() / ".cache" / "platoon-cosim"
+
+
+def cache_dir() -> Path:
+    """Folder of the terminal ingredients in the on-disk cache (:func:`cache_root`)."""
+    return cache_root() / "terminal"
 
 
 def cache_key(params: OuterLoopParams, v_range: tuple[float, float], increments: bool) -> str:

@@ -266,14 +266,14 @@ def drive(
         _handle_arrivals(step, st, rec)
         # trucks not driven at the last step: the world moved them in this one, follow it
         for vid in [v for v in st.plants if v not in st.driven]:
-            _sync_plant(st, plant, platoon, step, vid)
+            _sync_plant(st, road, plant, platoon, step, vid)
         for vid in sorted(controlled - st.plants.keys() - st.removed):
             v = step.vehicles.get(vid)
             if v is not None and v.edge_id in road_edges and v.lane_position >= v.length:
                 world.take_over(vid)  # on the platoon's road: from now on the plant drives it
                 st.lengths[vid], st.widths[vid] = v.length, v.width
                 st.max_speeds[vid] = world.max_speed(vid)
-                _sync_plant(st, plant, platoon, step, vid)
+                _sync_plant(st, road, plant, platoon, step, vid)
                 if st.controller is not None and vid not in st.controller.trucks:
                     st.controller.add_truck(vid)
         here = platoon.leader in step.vehicles
@@ -542,19 +542,21 @@ def _reading_state(road: Road, v: VehicleReading, hints: dict[str, float]) -> Ro
         hint = road.edge_starts[v.edge_id] + v.lane_position - 0.5 * v.length
     pose = road.to_road(x, y, psi, s_hint=hint)
     hints[v.id] = pose.s
-    return RoadState(s=pose.s, d=pose.d, psi=pose.psi_rel, v_x=v.speed, curvature=pose.curvature,
+    v_x = v.speed * road.speed_scale(v.edge_id, v.lane_index)  # along the road's geometry
+    return RoadState(s=pose.s, d=pose.d, psi=pose.psi_rel, v_x=v_x, curvature=pose.curvature,
                      length=v.length, width=v.width)  # fmt: skip
 
 
 def _sync_plant(
-    st: LoopState, plant: TruckPlant, platoon: Platoon, step: WorldStep, vid: str
+    st: LoopState, road: Road, plant: TruckPlant, platoon: Platoon, step: WorldStep, vid: str
 ) -> None:
     """Set truck ``vid``'s plant to the world's pose and speed (at take-over, or not driven)."""
     v = step.vehicles.get(vid)
     if v is None:
         return
     x, y, psi = sumo_to_cog(v.x, v.y, v.angle, cog_to_front(platoon, v.length))
-    st.plants[vid] = plant.initial_state(x, y, psi, v.speed)
+    speed = v.speed * road.speed_scale(v.edge_id, v.lane_index)  # the ground it covers
+    st.plants[vid] = plant.initial_state(x, y, psi, speed)
 
 
 def _handle_arrivals(step: WorldStep, st: LoopState, rec: Recorder) -> None:

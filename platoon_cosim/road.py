@@ -22,29 +22,53 @@ lane ``j`` is SUMO's lane ``j`` of every edge and ``d ~ j * lane_width``. Edge `
 ``s`` from ``edge_starts[e]`` (its spine lane's start) to the next edge's start: a junction
 counts to the edge before it.
 
-The frame is a *smooth* one on the reference polyline: each vertex carries the unit bisector of
+**The reference line is a smooth curve fitted to SUMO's shapes** (:func:`fit_reference_line`).
+SUMO draws a curve as a polyline: netconvert and OpenStreetMap imports put a vertex every 10-30 m,
+with kinks of tenths of a degree on straights and jogs at junctions. A polyline's curvature is
+zero along each segment and a spike at each vertex, so any curvature read off the vertices is the
+drawing's, not the road's (a 25 m moving average of the polyline's heading, used before, read
+0.0014/0.0025 1/m alternating every 21 m on an arc of 0.00167 1/m drawn every 21 m, and drove
+trucks out of their lanes). The spine's joined shape is fitted with a **parametric cubic
+smoothing spline** ``x(u), y(u)`` over its chord length ``u`` (``scipy.interpolate.
+make_smoothing_spline``, one penalty ``lam`` on ``int |r''(u)|^2 du`` for both coordinates):
+
+* a cubic smoothing spline is C2, so its curvature is continuous;
+* of all C2 curves within a given distance of the vertices it is, with the penalty, the one that
+  bends least, so a drawing's ripple is smoothed out while a real arc, whose vertices lie on a
+  circle, keeps its radius (within 4 % for an arc drawn every 10-30 m, away from its ends);
+* ``lam`` is the largest (found by bisection in ``log lam``) that keeps every vertex within
+  :data:`FIT_TOLERANCE` (5 cm) of the curve. A step from straight to arc becomes a clothoid-like
+  transition over about ``sqrt(24 R tol)`` (25 m for R = 500 m), a kink of 0.3 deg on a straight
+  a bend of ~15 km radius;
+* between the vertices the curve lies on the arc the chords cut, within the chord's sagitta
+  ``L^2 / 8R`` of SUMO's lanes (0.16 m for 30 m chords on R = 700 m), so that the poses pushed to
+  SUMO stay on the lanes SUMO assigns.
+
+A clothoid fit would give piecewise-linear curvature too, but needs the segmentation of the
+road into straights, arcs and transitions, which a user's network does not carry; the smoothing
+spline needs none. Segments longer than 40 m (a straight drawn with two vertices) get collinear
+points every 10 m first, so that the spline keeps to them instead of bending along them where a
+long segment meets a short one. The curve is sampled every :data:`_SAMPLE_SPACING` (1 m; the
+chord error is ``1 / 8R`` m, 0.25 mm at R = 500 m) into the polyline all coordinates are computed
+on, and its exact curvature ``(x'y'' - y'x'') / |r'|^3`` at the samples, interpolated linearly on
+a 0.5 m grid, is :meth:`Road.curvature`. A road built from a network is fitted once and cached on
+disk (:func:`fit_reference_line`, ``$PLATOON_COSIM_CACHE/road``) by its shape and the tolerance.
+Every lane is the same curve shifted along its normal by the lane's offset, so the fit is the
+same for every lane and across lane-count changes; a lane at offset ``d`` has curvature
+``kappa / (1 - kappa d)``.
+
+The frame on the sampled polyline is a *smooth* one: each vertex carries the unit bisector of
 the normals of its two segments, and inside a segment the normal is interpolated linearly between
 the two vertex normals (then normalised). A point ``(s, d)`` is ``P(s) + d * N(s)``. This map is
 continuous and, near the road, one-to-one, so :meth:`Road.to_road` and :meth:`Road.to_xy` are exact
 inverses (no gaps or overlaps at the vertices, unlike the plain nearest-segment projection, which
-leaves fans on the outside of every bend); on straight segments it is the usual perpendicular
-projection. The tangent heading at ``s`` is the normal rotated by -90 deg, so it varies
-continuously along a bend instead of jumping at every shape point. Segments longer than 10 m get
-two extra (collinear) points 5 m from their ends, so that the normal turns within 5 m of a vertex
-and not along a whole kilometre-long straight.
+leaves fans on the outside of every bend). The tangent heading at ``s`` is the normal rotated by
+-90 deg.
 
 Projection (:meth:`Road.to_road`) finds the nearest segment (numpy over all segments, or only over
 those within 60 m of an ``s_hint``, found by bisection), then solves for the frame parameter on
 it and its two neighbours and keeps the smallest ``|d|``. It makes no assumption on the road's
-direction. Cost: ~20 us with a hint, ~50 us without on the curved network (350 segments).
-
-Curvature is a moving average of the polyline's heading over a window of
-:data:`CURVATURE_WINDOW` metres (25 m): ``kappa(s) = (h(s + w/2) - h(s - w/2)) / w`` with ``h`` the
-heading, interpolated linearly between segment midpoints. On a straight it is exactly 0, inside an
-arc of radius R it is 1/R (to O(step angle^2)), and a step from straight to arc becomes a 25 m ramp
-(a clothoid-like transition), smooth enough for gamma_des = v * kappa (13b). It is precomputed on
-a 0.5 m grid. The curvature is the reference line's (the spine's); a lane at offset d has
-1/(R - d).
+direction.
 
 Only ``sumolib`` is used (to read the network): this module never talks to a running SUMO.
 """
@@ -52,8 +76,12 @@ Only ``sumolib`` is used (to read the network): this module never talks to a run
 from __future__ import annotations
 
 import bisect
+import hashlib
 import itertools
 import math
+import os
+import tempfile
+import zipfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -63,21 +91,27 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from controllers.terminal import cache_root
 from platoon_cosim.errors import ScenarioError
 
-__all__ = ["CURVATURE_WINDOW", "Road", "RoadPose"]
+__all__ = ["FIT_TOLERANCE", "Road", "RoadPose", "fit_reference_line"]
 
-#: Length of the moving window over which the curvature is averaged [m].
-CURVATURE_WINDOW = 25.0
+#: Largest distance of a shape vertex from the fitted reference line [m] (module docstring).
+FIT_TOLERANCE = 0.05
+#: Spacing of the samples of the fitted curve: the polyline the frame is computed on [m].
+_SAMPLE_SPACING = 1.0
+#: Segments longer than this get collinear points every :data:`_DENSIFY_STEP` before the fit [m].
+_DENSIFY_ABOVE = 40.0
+#: Largest spacing of the collinear points added to a long segment [m].
+_DENSIFY_STEP = 10.0
+#: Bumped when the fit changes: cached fits of an earlier version are not reused.
+_FIT_VERSION = 1
 #: Spacing of the precomputed curvature table [m].
 _KAPPA_GRID = 0.5
 #: Shape points closer than this to their predecessor are dropped when shapes are joined [m].
 _MIN_POINT_DIST = 1e-3
 #: Half-width of the window of segments searched around ``s_hint`` [m].
 _HINT_WINDOW = 60.0
-#: Segments longer than twice this get extra (collinear) points this far from their ends, so that
-#: the frame's normal turns from one segment's to the next within this distance of the vertex [m].
-_NORMAL_BLEND = 5.0
 #: Lanes of two edges whose widths differ by more than this are not the same road lane [m].
 _WIDTH_TOLERANCE = 1e-3
 
@@ -103,6 +137,9 @@ class _EdgeLanes:
     end: float  # s of its last point [m]
     road_lanes: tuple[int, ...]  # road lane of each SUMO lane index (consecutive ints)
     speeds: tuple[float, ...] = ()  # SUMO's speed limit of each SUMO lane index [m/s]
+    # length of each SUMO lane's shape over SUMO's length of it (SUMO gives every lane of an edge
+    # the edge's length: on a curve the outer lanes are longer than SUMO counts them)
+    scales: tuple[float, ...] = ()
 
 
 class Road:
@@ -111,14 +148,15 @@ class Road:
     Parameters
     ----------
     points
-        The reference line (the spine's centreline) as an ``(n, 2)`` polyline [m], ``n >= 2``,
-        in driving order.
+        The reference line (the spine's centreline) as SUMO draws it, an ``(n, 2)`` polyline
+        [m], ``n >= 2``, in driving order; the road is the smooth curve fitted to it
+        (:func:`fit_reference_line`).
     lane_widths
         Width of each road lane, road lane 0 (rightmost) first [m].
     edges
         The route's edge ids (informative).
-    curvature_window
-        Length of the moving average of the heading that defines the curvature [m].
+    fit_tolerance
+        Largest distance of a vertex of ``points`` from the fitted curve [m].
     reference_lane
         The road lane whose centreline ``points`` is (``d = 0``); the other lanes lie beside it,
         side by side by their widths.
@@ -142,18 +180,18 @@ class Road:
         lane_widths: Sequence[float],
         *,
         edges: Sequence[str] = (),
-        curvature_window: float = CURVATURE_WINDOW,
+        fit_tolerance: float = FIT_TOLERANCE,
         reference_lane: int = 0,
+        cache: bool = False,
     ) -> None:
-        pts = _dedupe(np.asarray(points, dtype=float).reshape(-1, 2))
-        if len(pts) < 2:
+        vertices = _dedupe(np.asarray(points, dtype=float).reshape(-1, 2))
+        if len(vertices) < 2:
             raise ValueError("the reference line needs at least two distinct points")
-        pts = _pad_long_segments(pts, _NORMAL_BLEND)
+        if not fit_tolerance > 0.0:
+            raise ValueError(f"fit_tolerance must be positive, got {fit_tolerance}")
         widths = tuple(float(w) for w in lane_widths)
         if not widths or min(widths) <= 0.0:
             raise ValueError(f"lane widths must be positive, got {widths}")
-        if curvature_window <= 0.0:
-            raise ValueError(f"curvature_window must be positive, got {curvature_window}")
         if not 0 <= reference_lane < len(widths):
             raise ValueError(
                 f"reference_lane must be one of the lanes 0..{len(widths) - 1}, "
@@ -170,7 +208,11 @@ class Road:
         self.reference_lane: int = int(reference_lane)
         #: Mean lane width [m] (all lanes of the bundled networks are 3.75 m).
         self.lane_width: float = float(np.mean(widths))
-        self.curvature_window = float(curvature_window)
+        #: The vertices the reference line was fitted to (SUMO's joined shape) [m].
+        self.vertices: FloatArray = vertices
+        #: Largest distance of a vertex from the fitted curve allowed by the fit [m].
+        self.fit_tolerance = float(fit_tolerance)
+        pts, kappa = fit_reference_line(vertices, self.fit_tolerance, cache=cache)
 
         self._p = pts
         seg = pts[1:] - pts[:-1]
@@ -200,17 +242,9 @@ class Road:
             (float(a[0]), float(a[1]), float(b[0]), float(b[1]))
             for a, b in zip(normals[:-1], self._dn, strict=True)
         ]
-        # heading per segment (unwrapped), sampled at the segment midpoints
-        heading = np.unwrap(np.arctan2(seg[:, 1], seg[:, 0]))
-        mid = 0.5 * (self._s[:-1] + self._s[1:])
+        # the fitted curve's own curvature at the samples, on a 0.5 m grid
         grid = np.linspace(0.0, self.length, max(2, math.ceil(self.length / _KAPPA_GRID) + 1))
-        half = 0.5 * self.curvature_window
-        lo = np.clip(grid - half, 0.0, self.length)
-        hi = np.clip(grid + half, 0.0, self.length)
-        span = np.maximum(hi - lo, 1e-9)
-        self._kappa_l: list[float] = (
-            (np.interp(hi, mid, heading) - np.interp(lo, mid, heading)) / span
-        ).tolist()
+        self._kappa_l: list[float] = np.interp(grid, self._s, kappa).tolist()
         self._kappa_n = len(grid)
         self._kappa_step = float(grid[1] - grid[0])
         # side by side from the reference lane: the same sums as SUMO's for lane 0 (the old road)
@@ -234,7 +268,7 @@ class Road:
         route_edges: Sequence[str],
         *,
         spine_lane: int = 0,
-        curvature_window: float = CURVATURE_WINDOW,
+        fit_tolerance: float = FIT_TOLERANCE,
     ) -> Road:
         """Build the road of ``route_edges`` in the SUMO network ``net_file``.
 
@@ -248,7 +282,7 @@ class Road:
         spine_lane
             SUMO index, on the first edge, of the lane the reference line starts on (0: the
             rightmost). It must be a through lane: it is followed across every junction.
-        curvature_window
+        fit_tolerance
             See :class:`Road`.
 
         Returns
@@ -321,8 +355,9 @@ class Road:
             [p for piece in pieces for p in piece],
             widths,
             edges=edges,
-            curvature_window=curvature_window,
+            fit_tolerance=fit_tolerance,
             reference_lane=reference,
+            cache=True,
         )
         # s of each spine lane's ends: projected, with the raw polyline's length as a hint
         raw_s = 0.0
@@ -352,6 +387,7 @@ class Road:
                     end,
                     lanes,
                     tuple(float(lane.getSpeed()) for lane in edge.getLanes()),
+                    tuple(_length_scale(lane) for lane in edge.getLanes()),
                 )
                 for eid, (start, end), lanes, edge in zip(
                     edges, ends, per_edge, sumo_edges, strict=True
@@ -589,6 +625,32 @@ class Road:
                 return entry.speeds[index]
         return min(entry.speeds)
 
+    def speed_scale(self, edge_id: str, sumo_index: int) -> float:
+        """Geometric speed over SUMO's speed on lane ``{edge_id}_{sumo_index}``.
+
+        SUMO gives every lane of an edge the edge's length and moves a vehicle along a lane by
+        its speed in that length, so on a curve a vehicle on an outer lane covers more ground
+        than its speed says: on lane 0 of the bundled 500 m curve (radius 503.75 m) 0.75 % more.
+        The controllers measure along the road's geometry, so a SUMO-driven vehicle's speed is
+        read as ``speed * speed_scale``.
+
+        Parameters
+        ----------
+        edge_id
+            The edge the vehicle is on (an internal or unknown edge: 1).
+        sumo_index
+            SUMO's lane index on it.
+
+        Returns
+        -------
+        float
+            The length of the lane's shape over SUMO's length of the lane (1 where unknown).
+        """
+        entry = self._by_edge.get(edge_id)
+        if entry is None or not 0 <= sumo_index < len(entry.scales):
+            return 1.0
+        return entry.scales[sumo_index]
+
     def edge_at(self, s: float) -> str:
         """The route edge at ``s``: the last one whose spine lane starts at or before ``s``.
 
@@ -613,8 +675,8 @@ class Road:
     def curvature(self, s: float) -> float:
         """Curvature of the reference line at ``s`` [1/m], left turn positive.
 
-        The heading's moving average over :attr:`curvature_window` (module docstring), linearly
-        interpolated on a 0.5 m grid; ``s`` outside ``[0, length]`` is clamped.
+        The fitted curve's exact curvature (module docstring), linearly interpolated on a 0.5 m
+        grid; ``s`` outside ``[0, length]`` is clamped.
         """
         u = min(max(s, 0.0), self.length) / self._kappa_step
         i = min(int(u), self._kappa_n - 2)
@@ -795,16 +857,127 @@ class Road:
         return min(roots, key=lambda r: max(0.0, -r, r - 1.0))
 
 
-def _pad_long_segments(points: FloatArray, blend: float) -> FloatArray:
-    """Insert collinear points ``blend`` from both ends of every segment longer than ``2 blend``."""
+def fit_reference_line(
+    vertices: npt.ArrayLike, tolerance: float = FIT_TOLERANCE, *, cache: bool = False
+) -> tuple[FloatArray, FloatArray]:
+    """The smooth curve fitted to a polyline's vertices, sampled, and its curvature (module docs).
+
+    Parameters
+    ----------
+    vertices
+        An ``(n, 2)`` polyline [m], ``n >= 2`` distinct points in order (SUMO's lane shape).
+    tolerance
+        Largest distance of a vertex from the curve [m].
+    cache
+        Read and write the fit in the disk cache (``$PLATOON_COSIM_CACHE/road`` or
+        ``~/.cache/platoon-cosim/road``), keyed by the vertices, the tolerance and the fit's
+        version; a damaged entry is fitted anew.
+
+    Returns
+    -------
+    points : ndarray
+        The curve sampled every :data:`_SAMPLE_SPACING` or less, ``(m, 2)`` [m]; the first and
+        last samples are the curve's ends.
+    kappa : ndarray
+        Its curvature at the samples, left turn positive [1/m].
+    """
+    pts = np.ascontiguousarray(vertices, dtype=float).reshape(-1, 2)
+    path = None
+    if cache:
+        digest = hashlib.sha256(pts.tobytes())
+        digest.update(f"{tolerance!r}/{_FIT_VERSION}/{_SAMPLE_SPACING!r}".encode())
+        path = cache_root() / "road" / f"{digest.hexdigest()[:32]}.npz"
+        try:
+            with np.load(path) as entry:
+                points, kappa = entry["points"], entry["kappa"]
+            if points.ndim == 2 and points.shape[1] == 2 and kappa.shape == (len(points),):
+                return points, kappa
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+            pass
+    points, kappa = _fit(pts, tolerance)
+    if path is not None:
+        _write_npz(path, points=points, kappa=kappa)
+    return points, kappa
+
+
+def _fit(vertices: FloatArray, tolerance: float) -> tuple[FloatArray, FloatArray]:
+    """:func:`fit_reference_line` without the cache."""
+    from scipy.interpolate import make_smoothing_spline  # only on a cache miss (0.4 s import)
+
+    chord = vertices[-1] - vertices[0]
+    length = math.hypot(chord[0], chord[1])
+    if length > 0.0:
+        off = (vertices[:, 0] - vertices[0, 0]) * chord[1] - (
+            vertices[:, 1] - vertices[0, 1]
+        ) * chord[0]
+        along = (vertices - vertices[0]) @ chord
+        if np.max(np.abs(off)) <= 1e-9 * length and np.all(np.diff(along) > 0.0):
+            # a straight line (to rounding) is its own fit, exactly
+            n = max(2, math.ceil(length / _SAMPLE_SPACING) + 1)
+            t = np.linspace(0.0, 1.0, n)[:, None]
+            return vertices[0] + t * chord, np.zeros(n)
+    data = _densify(vertices, _DENSIFY_ABOVE, _DENSIFY_STEP)
+    while len(data) < 5:  # the spline needs five points: halve the longest segment
+        k = int(np.argmax(np.hypot(*np.diff(data, axis=0).T)))
+        data = np.insert(data, k + 1, 0.5 * (data[k] + data[k + 1]), axis=0)
+    origin = data.mean(axis=0)  # centred coordinates: better conditioned
+    xy = data - origin
+    u = np.concatenate(([0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))))
+
+    def spline(log_lam: float) -> tuple[Any, Any, float]:
+        lam = 10.0**log_lam
+        fx = make_smoothing_spline(u, xy[:, 0], lam=lam)
+        fy = make_smoothing_spline(u, xy[:, 1], lam=lam)
+        worst = float(np.max(np.hypot(fx(u) - xy[:, 0], fy(u) - xy[:, 1])))
+        return fx, fy, worst
+
+    # the largest penalty that keeps every vertex within the tolerance; a polyline that is
+    # straight within the tolerance everywhere gets the straightest curve tried
+    lo, hi = -6.0, 6.0  # beyond 1e6 m^3 the fit loses digits (1e-9 m at 6 km)
+    best = spline(lo)
+    top = spline(hi)
+    if top[2] <= tolerance:
+        best = top
+    else:
+        while hi - lo > 0.02:
+            mid = 0.5 * (lo + hi)
+            trial = spline(mid)
+            if trial[2] <= tolerance:
+                lo, best = mid, trial
+            else:
+                hi = mid
+    fx, fy, _ = best
+    n = max(2, math.ceil(u[-1] / _SAMPLE_SPACING) + 1)
+    uu = np.linspace(0.0, u[-1], n)
+    dx, dy = fx(uu, 1), fy(uu, 1)
+    ddx, ddy = fx(uu, 2), fy(uu, 2)
+    kappa = (dx * ddy - dy * ddx) / np.hypot(dx, dy) ** 3
+    points = np.column_stack((fx(uu), fy(uu))) + origin
+    return points, kappa
+
+
+def _densify(points: FloatArray, above: float, step: float) -> FloatArray:
+    """Collinear points every ``step`` or less on every segment longer than ``above``."""
     out = [points[0]]
     for a, b in itertools.pairwise(points):
         length = math.hypot(b[0] - a[0], b[1] - a[1])
-        if length > 2.0 * blend + _MIN_POINT_DIST:
-            u = (b - a) / length
-            out.extend((a + blend * u, b - blend * u))
+        if length > above:
+            k = math.ceil(length / step)
+            out.extend(a + (b - a) * (i / k) for i in range(1, k))
         out.append(b)
     return np.array(out, dtype=float)
+
+
+def _write_npz(path: Path, points: FloatArray, kappa: FloatArray) -> None:
+    """Write a cache entry atomically; a read-only cache is silently skipped."""
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".tmp")
+        with os.fdopen(fd, "wb") as f:
+            np.savez(f, points=points, kappa=kappa)
+        os.replace(tmp, path)
+    except OSError:
+        pass  # a read-only home must not stop a run: the fit is simply not cached
 
 
 def _dedupe(points: FloatArray) -> FloatArray:
@@ -949,6 +1122,14 @@ def _road_lanes(
             )
         per_edge.append(lanes)
     return widths, road_lane[0, spine[0].getIndex()], per_edge
+
+
+def _length_scale(lane: Any) -> float:
+    """A sumolib lane's shape length over SUMO's length of it (1 for a degenerate lane)."""
+    shape = _shape(lane)
+    drawn = sum(math.hypot(b[0] - a[0], b[1] - a[1]) for a, b in itertools.pairwise(shape))
+    length = float(lane.getLength())
+    return drawn / length if length > 0.0 and drawn > 0.0 else 1.0
 
 
 def _via_shape(net: Any, conn: Any) -> list[tuple[float, float]]:

@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from platoon_cosim.errors import ScenarioError
-from platoon_cosim.road import CURVATURE_WINDOW, Road, RoadPose
+from platoon_cosim.road import FIT_TOLERANCE, Road, RoadPose
 
 NETS = Path(__file__).resolve().parent.parent / "sumo_scenarios" / "_networks"
 STRAIGHT = NETS / "straight_highway.net.xml"
@@ -72,7 +73,7 @@ def test_curved_road_lanes_and_edges(curved: Road) -> None:
     # 1 km + the arc of lane 0 (radius 503.75 m over 3 rad) + 2 km, less the junction cut-backs
     assert curved.length == pytest.approx(1000 + 3 * (RADIUS + WIDTH) + 2000, abs=2.0)
     assert list(curved.edge_starts) == list(CURVED_EDGES)
-    assert curved.edge_starts["approach"] == 0.0
+    assert curved.edge_starts["approach"] == pytest.approx(0.0, abs=1e-9)
     assert curved.edge_starts["arc"] == pytest.approx(1000.0, abs=0.5)
     assert curved.edge_starts["exit"] == pytest.approx(1000 + 3 * (RADIUS + WIDTH), abs=2.0)
 
@@ -86,22 +87,30 @@ def test_lane_centrelines_lie_at_their_offsets(curved: Road) -> None:
     for eid in CURVED_EDGES:
         for j, lane in enumerate(net.getEdge(eid).getLanes()):
             for x, y in lane.getShape():
-                assert curved.to_road(x, y, 0.0).d == pytest.approx(offsets[j], abs=0.02)
+                # the fitted line passes within FIT_TOLERANCE of the vertices (road.py)
+                d = curved.to_road(x, y, 0.0).d
+                assert d == pytest.approx(offsets[j], abs=FIT_TOLERANCE + 1e-3)
 
 
 def test_curvature_in_the_arc_and_on_the_straights(curved: Road) -> None:
-    half = CURVATURE_WINDOW
-    for s in np.linspace(ARC[0] + half, curved.edge_starts["exit"] - half, 200):
-        # lane 0 is the outside of the left turn: 1 / 503.75, within 5 % of 1 / 500
-        assert curved.curvature(s) == pytest.approx(1.0 / (RADIUS + WIDTH), rel=0.01)
-        assert curved.curvature(s) == pytest.approx(1.0 / RADIUS, rel=0.05)
-    for s in [*np.linspace(0.0, ARC[0] - half, 50), *np.linspace(2540.0, curved.length, 50)]:
-        assert abs(curved.curvature(s)) < 1e-6
-    # the transition is a ramp over the window's length, monotonic up to the polygon's ripple
-    ramp = [curved.curvature(s) for s in np.linspace(ARC[0] - half, ARC[0] + half, 60)]
-    ripple = 0.01 / RADIUS
-    assert all(b >= a - ripple for a, b in itertools.pairwise(ramp))
-    assert ramp[0] == 0.0 and ramp[-1] == pytest.approx(1.0 / (RADIUS + WIDTH), rel=0.01)
+    # the transition from straight to arc spreads over about sqrt(24 R tol) = 25 m (road.py)
+    half = math.sqrt(24.0 * RADIUS * FIT_TOLERANCE) + 10.0
+    begin, end = curved.edge_starts["arc"], curved.edge_starts["exit"]
+    for s in np.linspace(begin + half, end - half, 200):
+        # lane 0 is the outside of the left turn: 1 / 503.75; the spline overshoots by 3 % just
+        # after the transition and settles within 1 % of it 80 m into the arc
+        inside = begin + 80.0 < s < end - 80.0
+        rel = 0.01 if inside else 0.05
+        assert curved.curvature(s) == pytest.approx(1.0 / (RADIUS + WIDTH), rel=rel)
+    for s in [
+        *np.linspace(0.0, begin - 4 * half, 50),
+        *np.linspace(end + 4 * half, curved.length, 50),
+    ]:
+        assert abs(curved.curvature(s)) < 1e-4 / RADIUS  # a radius beyond 5000 km
+    # continuous: no step between two samples of the 0.5 m grid larger than a smooth ramp's
+    grid = np.arange(0.0, curved.length, 0.5)
+    kappa = np.array([curved.curvature(s) for s in grid])
+    assert np.max(np.abs(np.diff(kappa))) < 0.5 / RADIUS * 0.5 / 10.0  # a 0 -> 1/R ramp in 10 m
 
 
 def test_round_trip_within_a_millimetre(curved: Road, straight: Road) -> None:
@@ -159,9 +168,13 @@ def test_psi_rel_along_each_lane_tangent_is_zero(curved: Road) -> None:
                 for f in (0.25, 0.5, 0.75):
                     p = a + f * (b - a)
                     psi = math.atan2(b[1] - a[1], b[0] - a[0])
-                    # the polyline's own heading differs from the smooth tangent by at most half
-                    # of its 0.5 deg step
-                    assert abs(curved.to_road(p[0], p[1], psi).psi_rel) < math.radians(0.3)
+                    # the chord's heading differs from the smooth tangent by |f - 1/2| L kappa
+                    # (the 20 m chords turn by 2.3 deg), and by L kappa / 8 in the 25 m
+                    # transition at the arc's ends
+                    pose = curved.to_road(p[0], p[1], psi)
+                    length = math.hypot(*(b - a))
+                    bound = abs(f - 0.5) * length * abs(pose.curvature) * 1.1 + 0.004
+                    assert abs(pose.psi_rel) < bound
 
 
 def test_errors_name_the_file_and_what_is_wrong(tmp_path: Path) -> None:
@@ -176,14 +189,11 @@ def test_errors_name_the_file_and_what_is_wrong(tmp_path: Path) -> None:
     with pytest.raises(ScenarioError, match=r"route_edges: edge ':arc_begin_0' is an internal"):
         Road.from_net(CURVED, [":arc_begin_0"])
     narrow = tmp_path / "narrow.net.xml"
-    narrow.write_text(
-        CURVED.read_text().replace(
-            'id="exit_0" index="0" disallow="pedestrian bicycle" '
-            'speed="36.100" length="1999.850" width="3.750"',
-            'id="exit_0" index="0" disallow="pedestrian bicycle" '
-            'speed="36.100" length="1999.850" width="3.000"',
-        )
+    text, n = re.subn(
+        r'(<lane id="exit_0"[^>]*?width=")3\.750"', r'\g<1>3.000"', CURVED.read_text()
     )
+    assert n == 1
+    narrow.write_text(text)
     with pytest.raises(ScenarioError, match="lane widths"):
         Road.from_net(narrow, CURVED_EDGES)
 
@@ -215,33 +225,6 @@ def test_road_bounds_23_of_the_bundled_highway():
     assert bounds[0] == pytest.approx((-8.1, 0.6), abs=1e-6)
     assert bounds[1] == pytest.approx((-4.35, 4.35), abs=1e-6)
     assert bounds[2] == pytest.approx((-0.6, 8.1), abs=1e-6)
-
-
-# ---------------------------------------------------------------- the bundled roads are unchanged
-BASELINE = Path(__file__).resolve().parent / "data" / "road_baseline.json"
-
-
-@pytest.mark.parametrize("name", ["straight_highway", "curved_highway"])
-def test_bundled_roads_are_those_of_the_lane_0_reference_line(name: str) -> None:
-    """The spine on lane 0 of a constant lane count gives the old road, bit for bit.
-
-    ``road_baseline.json`` was written by the ``road.py`` of before the spine (reference line =
-    lane 0, one lane count per route): 300 points per network, half drawn in ``x, y`` over the
-    network's box and half from ``(s, d)`` near the road, with their ``to_road`` and ``to_xy``.
-    """
-    import json
-
-    base = json.loads(BASELINE.read_text())[name]
-    road = Road.from_net(NETS / f"{name}.net.xml", base["edges"])
-    assert road.length == base["length"]
-    assert dict(road.edge_starts) == base["edge_starts"]
-    assert road.lane_offsets() == base["lane_offsets"]
-    assert list(road.boundaries()) == base["boundaries"]
-    assert road.reference_lane == 0
-    for (x, y, psi), pose, xy in zip(base["points"], base["poses"], base["to_xy"], strict=True):
-        got = road.to_road(x, y, psi)
-        assert [got.s, got.d, got.psi_rel, got.curvature] == pose
-        assert list(road.to_xy(got.s, got.d)) == xy
 
 
 def test_constant_lane_count_road_lanes_are_sumo_lanes(curved: Road) -> None:
@@ -425,7 +408,7 @@ def test_road_lanes_by_lateral_place(nets: dict[str, Path], name: str) -> None:
     assert road.lane_widths == pytest.approx([WIDTH] * len(offsets))
     assert road.reference_lane == offsets.index(0.0)
     assert list(road.edge_starts) == list(route)
-    assert road.edge_starts[route[0]] == 0.0
+    assert road.edge_starts[route[0]] == pytest.approx(0.0, abs=1e-9)
     starts = [road.edge_starts[e] for e in route]
     assert starts == sorted(starts)
     for eid, expected in lanes.items():
@@ -468,8 +451,13 @@ def test_every_lane_centreline_lies_at_its_road_lanes_offset(
                 for f in np.linspace(0.0, 1.0, n + 1):
                     x, y = a + f * (b - a)
                     pose = road.to_road(x, y, 0.0, s_hint=hint)
-                    assert pose.d == pytest.approx(offsets[r], abs=0.01), (lane.getID(), x, y)
-                    assert road.lane_of(pose.d, s=pose.s) == r
+                    # the fit's tolerance at the vertices, the chord's sagitta between them
+                    sag = math.hypot(*(b - a)) ** 2 / 8.0 * abs(road.curvature(pose.s)) * 1.1
+                    tol = FIT_TOLERANCE + sag + 1e-3
+                    assert pose.d == pytest.approx(offsets[r], abs=tol), (lane.getID(), x, y)
+                    # a point on the edge's first or last line may fall 1e-7 m beyond it
+                    start, end = road.edge_span(eid)
+                    assert road.lane_of(pose.d, s=min(max(pose.s, start + 1e-3), end)) == r
                     hint = pose.s
                     # and the round trip, in the curve too
                     x2, y2, _ = road.to_xy(pose.s, pose.d)
@@ -624,3 +612,141 @@ def test_speed_limit_is_the_networks_lane_speed(curved: Road) -> None:
     assert curved.speed_limit(10.0) == pytest.approx(36.1)
     assert curved.speed_limit(10.0, 2) == pytest.approx(36.1)
     assert Road([[0.0, 0.0], [100.0, 0.0]], [3.5]).speed_limit(50.0) == math.inf
+
+
+# ---------------------------------------------------------------- roads as users draw them
+#: Arcs drawn as netconvert and OpenStreetMap imports draw them: a vertex every 10-30 m.
+COARSE = [(r, h) for r in (500.0, 1000.0, 1500.0) for h in (10.0, 20.0, 30.0)]
+
+
+@pytest.fixture(scope="module")
+def coarse_arcs(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[float, float], Path]:
+    """A 400 m straight, a 60 deg left arc of radius R drawn every h metres, a 400 m straight."""
+    folder = tmp_path_factory.mktemp("coarse_arcs")
+    out = {}
+    for radius, spacing in COARSE:
+        theta = math.radians(60.0)
+        n = max(1, round(theta * radius / spacing))
+        arc = [(400.0 + radius * math.sin(theta * k / n), radius * (1.0 - math.cos(theta * k / n)))
+               for k in range(n + 1)]  # fmt: skip
+        end = (arc[-1][0] + 400.0 * math.cos(theta), arc[-1][1] + 400.0 * math.sin(theta))
+        nodes = "\n".join([_node("n0", 0, 0), _node("n1", *arc[0]), _node("n2", *arc[-1]),
+                           _node("n3", *end)])  # fmt: skip
+        shape = " ".join(f"{x:.3f},{y:.3f}" for x, y in arc)
+        edges = "\n".join([_edge("A", "n0", "n1", 3), _edge("C", "n1", "n2", 3, shape),
+                           _edge("B", "n2", "n3", 3)])  # fmt: skip
+        out[radius, spacing] = _netconvert(folder, f"arc{radius:g}_{spacing:g}", nodes, edges)
+    return out
+
+
+def _sumo_lanes(path: Path, edges: tuple[str, ...]) -> list[tuple[str, np.ndarray]]:
+    import sumolib
+
+    net = sumolib.net.readNet(str(path))
+    return [(lane.getID(), np.array(lane.getShape())[:, :2])
+            for eid in edges for lane in net.getEdge(eid).getLanes()]  # fmt: skip
+
+
+@pytest.mark.parametrize(("radius", "spacing"), COARSE)
+def test_a_coarse_arc_reads_its_own_curvature(
+    coarse_arcs: dict[tuple[float, float], Path], radius: float, spacing: float
+) -> None:
+    """The curvature read is the arc's (within 10 %, as issue #19 asks; 4 % measured), not the
+    drawing's: the polyline's spikes at the vertices are gone, and it is continuous."""
+    road = Road.from_net(coarse_arcs[radius, spacing], ["A", "C", "B"])
+    # the edges' line is the carriageway's left edge (spreadType right): the spine, lane 0,
+    # runs 2.5 lane widths right of it, on the outside of the left turn
+    r0 = radius + 2.5 * WIDTH
+    begin, end = road.edge_span("C")
+    inside = np.arange(begin + 60.0, end - 60.0, 0.5)
+    kappa = np.array([road.curvature(s) for s in inside])
+    assert np.max(np.abs(kappa * r0 - 1.0)) < 0.05
+    # the straights, 150 m away from the arc, are straight (a radius above 100 km)
+    for s in (*np.arange(0.0, begin - 150.0, 5.0), *np.arange(end + 150.0, road.length, 5.0)):
+        assert abs(road.curvature(s)) < 1e-5
+    grid = np.arange(0.0, road.length, 0.5)
+    steps = np.abs(np.diff([road.curvature(s) for s in grid]))
+    assert steps.max() < 0.5 / r0 / 20.0  # no step: 0 -> 1/R over at least 20 m
+
+
+@pytest.mark.parametrize(("radius", "spacing"), COARSE)
+def test_a_coarse_arc_keeps_to_sumos_lanes(
+    coarse_arcs: dict[tuple[float, float], Path], radius: float, spacing: float
+) -> None:
+    """Every lane passes within a few cm of SUMO's vertices and within the chord's sagitta
+    ``L^2 / 8R`` between them, so that the poses pushed to SUMO stay on SUMO's lanes."""
+    edges = ("A", "C", "B")
+    road = Road.from_net(coarse_arcs[radius, spacing], edges)
+    offsets = road.lane_offsets()
+    hint = 0.0
+    for lane_id, shape in _sumo_lanes(coarse_arcs[radius, spacing], edges):
+        d_lane = offsets[int(lane_id.rsplit("_", 1)[1])]
+        for a, b in itertools.pairwise(shape):
+            length = math.hypot(*(b - a))
+            pose = road.to_road(*a, 0.0, s_hint=hint)
+            hint = pose.s
+            assert abs(pose.d - d_lane) < FIT_TOLERANCE + 1e-3, (lane_id, a)
+            sagitta = length**2 / (8.0 * (radius - 2.0 * WIDTH))  # the tightest lane's radius
+            for f in (0.25, 0.5, 0.75):
+                mid = road.to_road(*(a + f * (b - a)), 0.0, s_hint=hint)
+                assert abs(mid.d - d_lane) < FIT_TOLERANCE + sagitta, (lane_id, a, f)
+
+
+def test_kinks_on_a_straight_are_smoothed_out(tmp_path: Path) -> None:
+    """A straight drawn with kinks of +-0.3 deg every 50 m (an OSM way): no curve is read
+    into it. The polyline's own heading jumps by 0.005 rad at every vertex; a 25 m average of it
+    (the curvature of before) read 2.1e-4 1/m."""
+    pts, heading = [(0.0, 0.0)], 0.0
+    for k in range(40):
+        heading += math.radians(0.3) * (1 if k % 2 else -1)
+        x, y = pts[-1]
+        pts.append((x + 50.0 * math.cos(heading), y + 50.0 * math.sin(heading)))
+    nodes = _node("n0", *pts[0]) + "\n" + _node("n1", *pts[-1])
+    shape = " ".join(f"{x:.3f},{y:.3f}" for x, y in pts)
+    road = Road.from_net(
+        _netconvert(tmp_path, "kinks", nodes, _edge("A", "n0", "n1", 3, shape)), ["A"]
+    )
+    kappa = np.array([road.curvature(s) for s in np.arange(0.0, road.length, 1.0)])
+    assert np.max(np.abs(kappa)) < 1e-4  # a radius above 10 km
+    assert (
+        max(abs(road.to_road(x, y, 0.0).d - 2.5 * WIDTH) for x, y in pts[1:-1])
+        < FIT_TOLERANCE + 1e-3
+    )
+
+
+def test_the_curvature_is_continuous_across_a_lane_count_change(nets: dict[str, Path]) -> None:
+    """The curved on-ramp: an acceleration lane ends in the middle of an arc drawn every 10.5 m;
+    the spine goes on through the junction and its curvature does not jump there."""
+    road = _road(nets, "onramp_curved")
+    m_end = road.edge_span("M")[1]
+    r_spine = ARC_R + 1.5 * WIDTH  # the spine, A_0 -> M_1 -> B_0, at 1.5 lane widths from the line
+    around = np.arange(m_end - 40.0, m_end + 40.0, 0.5)
+    kappa = np.array([road.curvature(s) for s in around])
+    assert np.max(np.abs(kappa * r_spine - 1.0)) < 0.1
+
+
+def test_the_fit_is_cached_per_network(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PLATOON_COSIM_CACHE", str(tmp_path / "cache"))
+    first = Road.from_net(CURVED, CURVED_EDGES)
+    (entry,) = (tmp_path / "cache" / "road").glob("*.npz")
+    again = Road.from_net(CURVED, CURVED_EDGES)  # from the cache: the same curve
+    assert again.length == first.length
+    assert again.curvature(1500.0) == first.curvature(1500.0)
+    entry.write_bytes(b"damaged")  # a damaged entry is fitted anew and rewritten
+    refit = Road.from_net(CURVED, CURVED_EDGES)
+    assert refit.length == pytest.approx(first.length, abs=1e-9)
+    assert entry.stat().st_size > 100
+    Road.from_net(CURVED, CURVED_EDGES, fit_tolerance=0.02)  # another tolerance: another entry
+    assert len(list((tmp_path / "cache" / "road").glob("*.npz"))) == 2
+
+
+def test_speed_scale_is_the_lanes_drawn_over_sumos_length(curved: Road) -> None:
+    """SUMO gives every lane of the arc the centre line's length: lane 0, outside of the left
+    turn, covers 503.75 / 500 times the ground its speed says (the cause of a steady 0.4 m
+    spacing error behind a SUMO-driven leader on the curve, README)."""
+    assert curved.speed_scale("arc", 0) == pytest.approx((RADIUS + WIDTH) / RADIUS, rel=2e-4)
+    assert curved.speed_scale("arc", 1) == pytest.approx(1.0, abs=2e-4)
+    assert curved.speed_scale("arc", 2) == pytest.approx((RADIUS - WIDTH) / RADIUS, rel=2e-4)
+    assert curved.speed_scale("approach", 0) == pytest.approx(1.0, abs=1e-6)
+    assert curved.speed_scale(":arc_begin_0", 0) == 1.0  # not a route edge
+    assert curved.speed_scale("arc", 7) == 1.0

@@ -15,16 +15,18 @@ from typing import Any
 
 import numpy as np
 import pytest
+import variants
 
 from platoon_cosim import sumo_adapter as sa
 from platoon_cosim.errors import ScenarioError, SimulationError
 from platoon_cosim.outputs import read_fcd
-from platoon_cosim.road import Road
+from platoon_cosim.road import FIT_TOLERANCE, Road
 from platoon_cosim.sumo_adapter import SumoAdapter, cog_to_sumo, sumo_to_cog
 from platoon_cosim.world import Collision, VehicleReading, WorldStep
 
 DATA = Path(__file__).resolve().parent / "data" / "sumo"
 NETWORKS = Path(__file__).resolve().parent.parent / "sumo_scenarios" / "_networks"
+build = variants.build  # the bundled networks' geometry constants
 CFG = DATA / "straight.sumocfg"
 COG_TO_FRONT = 6.0  # the tests' trucks: CoG in the middle of a 12 m truck [m]
 TRUCK_LENGTH, TRUCK_WIDTH = 12.0, 2.55
@@ -553,9 +555,13 @@ def test_push_along_the_curved_road() -> None:
                 worst_car_d = max(worst_car_d, abs(pose.d - offsets[car.lane_index]))
                 worst_car_psi = max(worst_car_psi, abs(pose.psi_rel))
     assert [e for e in edges if not e.startswith(":")] == ["approach", "arc", "exit"]
-    assert worst_lat < 0.05  # SUMO's lane polyline vs the road's smooth frame
-    assert worst_car_d < 0.15  # the car's CoG cuts the 0.5 deg polygon corners slightly
-    assert worst_car_psi < math.radians(1.0)
+    # SUMO's lane polyline vs the road's smooth curve: the fit's tolerance at the vertices, the
+    # chord's sagitta L^2 / 8R between them (road.py); the arc is drawn every 20 m on R = 500 m
+    chord, r_min = build.CURVE_VERTEX_SPACING, build.CURVE_RADIUS - build.LANE_WIDTH
+    sagitta = chord**2 / (8.0 * r_min)  # 0.10 m
+    assert worst_lat < FIT_TOLERANCE + sagitta
+    assert worst_car_d < FIT_TOLERANCE + sagitta + 0.01  # SUMO's car drives the chords
+    assert worst_car_psi < 0.5 * chord / r_min + 0.004  # a chord's heading: half its turn off
 
 
 # ---------------------------------------------------------------- (d) neighbours

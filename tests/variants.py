@@ -127,11 +127,12 @@ def curve_sources(
     approach: float = build.CURVE_APPROACH,
     arc_length: float = build.CURVE_ARC_LENGTH,
     exit_length: float = build.CURVE_EXIT,
+    vertex_spacing: float = build.CURVE_VERTEX_SPACING,
 ) -> tuple[str, str]:
     """Plain-XML nodes and edges of a left-hand curve, the layout of ``curved_highway``.
 
     A straight ``approach`` along +x (edge ``approach``), a left arc of ``radius`` and
-    ``arc_length`` (edge ``arc``, a shape point every ``build.CURVE_STEP_DEG``), a straight
+    ``arc_length`` (edge ``arc``, a shape point every ``vertex_spacing`` of arc), a straight
     ``exit_length`` (edge ``exit``); the cross-section of ``build.py`` (lanes, width, speed,
     ``spreadType="center"``: the shapes are the carriageway's centre, lane 1).
 
@@ -139,6 +140,9 @@ def curve_sources(
     ----------
     radius, approach, arc_length, exit_length
         Geometry [m].
+    vertex_spacing
+        Arc length between two shape points of the arc [m] (``build.py``'s: 20 m, as OSM and
+        netconvert draw arcs).
 
     Returns
     -------
@@ -146,7 +150,7 @@ def curve_sources(
         The ``.nod.xml`` and ``.edg.xml`` texts.
     """
     theta = arc_length / radius  # swept angle [rad]
-    n = round(math.degrees(theta) / build.CURVE_STEP_DEG)
+    n = max(1, round(arc_length / vertex_spacing))
     arc = [
         (approach + radius * math.sin(theta * k / n), radius - radius * math.cos(theta * k / n))
         for k in range(n + 1)
@@ -166,7 +170,8 @@ def curve_sources(
     shape = " ".join(f"{f(x)},{f(y)}" for x, y in arc)
     edg = [
         '<?xml version="1.0" encoding="UTF-8"?>',
-        f"<!-- left arc R = {radius:g} m over {arc_length:g} m (tests/variants.py) -->",
+        f"<!-- left arc R = {radius:g} m over {arc_length:g} m, a vertex every "
+        f"{arc_length / n:.3g} m (tests/variants.py) -->",
         "<edges>",
         f'    <edge id="approach" from="start" to="arc_begin" {common}/>',
         f'    <edge id="arc" from="arc_begin" to="arc_end" {common} shape="{shape}"/>',

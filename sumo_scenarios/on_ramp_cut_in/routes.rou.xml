@@ -7,7 +7,7 @@
     <vType id="truck" vClass="truck" length="12.0" width="2.55" maxSpeed="25.0" speedFactor="normc(1.0,0.05,0.9,1.1)" sigma="0.5" emissionClass="HBEFA4/RT_gt14-20t_Euro-VI_A-C"/>
     <vType id="car_r" vClass="passenger" length="4.5" width="1.8" maxSpeed="36.1" speedFactor="normc(1.0,0.1,0.8,1.2)" sigma="0.5" lcStrategic="3.0" lcCooperative="1.0"/>
     <vType id="truck_r" vClass="truck" length="12.0" width="2.55" maxSpeed="25.0" speedFactor="normc(1.0,0.05,0.9,1.1)" sigma="0.5" emissionClass="HBEFA4/RT_gt14-20t_Euro-VI_A-C" lcStrategic="3.0"/>
-    <vType id="ramp_truck" vClass="truck" length="12.0" width="2.55" minGap="2.5" maxSpeed="25.0" accel="1.0" decel="6.0" emergencyDecel="12.0" sigma="0.0" color="1,0,0" emissionClass="HBEFA4/RT_gt14-20t_Euro-VI_A-C"/>
+    <vType id="ramp_truck" vClass="truck" length="12.0" width="2.55" minGap="2.5" maxSpeed="30.0" desiredMaxSpeed="25.0" speedFactor="1.0" speedDev="0.0" accel="1.0" decel="6.0" emergencyDecel="12.0" sigma="0.0" color="1,0,0" emissionClass="HBEFA4/RT_gt14-20t_Euro-VI_A-C"/>
     <route id="main" edges="main_in merge main_mid diverge main_out"/>
     <route id="through" edges="main_in merge main_mid diverge main_out"/>
     <route id="exit" edges="main_in merge main_mid diverge offramp"/>
