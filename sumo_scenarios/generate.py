@@ -73,10 +73,14 @@ VTYPES = [
     ('truck', 'vClass="truck" length="12.0" width="2.55" maxSpeed="25.0" '
      f'speedFactor="normc(1.0,0.05,0.9,1.1)" sigma="0.5" emissionClass="{HEAVY_TRUCK}"'),
 ]  # fmt: skip
-#: A controlled truck that SUMO drives on an on-ramp until it reaches the platoon's road: its
-#: speed limiter at the platoon's speed, so that it arrives beside its slot.
+#: A controlled truck that SUMO drives on an on-ramp until it reaches the platoon's road: the
+#: platoon's trucks' speed limiter (maxSpeed, which the controllers keep once they drive it), and
+#: a driver who wishes the platoon's speed (SUMO's desiredMaxSpeed, exactly: no speedFactor
+#: spread), so that it arrives beside its slot. (Its maxSpeed at the platoon's speed, as before
+#: desiredMaxSpeed existed, would leave it no speed to close a gap to its slot.)
 RAMP_TRUCK = ('ramp_truck', 'vClass="truck" length="12.0" width="2.55" minGap="2.5" '
-              'maxSpeed="{speed}" accel="1.0" decel="6.0" emergencyDecel="12.0" sigma="0.0" '
+              'maxSpeed="30.0" desiredMaxSpeed="{speed}" speedFactor="1.0" speedDev="0.0" '
+              'accel="1.0" decel="6.0" emergencyDecel="12.0" sigma="0.0" '
               f'color="1,0,0" emissionClass="{HEAVY_TRUCK}"')  # fmt: skip
 #: Background drivers around ramps: with the sublane model, exit traffic changes lanes late and
 #: queues at the deceleration lane's end unless its strategic lane changing is stronger.
@@ -197,7 +201,7 @@ VARYING = ([0.0, 20.0, 30.0, 60.0, 70.0, 100.0, 110.0], [20.0, 20.0, 24.0, 24.0,
 CURVE_PROFILE = ([0.0, 20.0, 40.0, 70.0, 90.0], [20.0, 20.0, 25.0, 25.0, 20.0])
 CUT_IN = {"kind": '"cut-in"', "vehicle": '"V2"', "behind": '"V1"', "trigger": "{ time = 40.0 }"}
 CUT_OUT = {"kind": '"cut-out"', "vehicle": '"V2"', "target_lane": "1", "trigger": "{ time = 40.0 }"}
-RAMP_SPEED = 25.0  # the ramp scenarios' platoon speed [m/s] (a truck's 90 km/h limiter)
+RAMP_SPEED = 25.0  # the ramp scenarios' platoon speed [m/s] (90 km/h)
 RAMP_EDGES = "main_in merge main_mid diverge main_out"
 
 SCENARIOS = {
