@@ -83,12 +83,10 @@ def test_table_iii_gamma_x_loses_the_heading():
     cfg = PlatoonConfig(
         n_followers=1, controller=CoordinatorParams(inner=inner), initial_offset=(0.0, 0.3, 0.0)
     )
-    try:
-        r = simulate_platoon(cfg, 20.0)
-        lost = np.abs(r.error["V1"][:, 1]).max() > 1.0
-    except ValueError:  # the truck spun round (v_x <= 0)
-        lost = True
-    assert lost
+    r = simulate_platoon(cfg, 20.0)  # no exception: a configuration error would not pass
+    e_y = np.abs(r.error["V1"][:, 1])
+    assert e_y.max() > 1.0  # lost: 123 m off its line measured, from 1.75 s on
+    assert e_y[r.t < 1.0].max() < 0.5  # it started on its line (0.3 m off)
 
 
 def test_start_interpolation_would_shift_the_input():
