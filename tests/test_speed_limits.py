@@ -276,3 +276,23 @@ def test_the_truck_limit_is_a_study_knob(tmp_path):
     with pytest.raises(ScenarioError, match=r"no key 'speed_limit': expected one of .*"
                        r"truck_speed_limit"):  # fmt: skip
         load_study(path)
+
+
+def test_the_keys_and_counts_are_documented():
+    """STYLE.md 15: ``[platoon]``'s keys, ``[envelope]``'s and the summary's counts of the speed
+    limits are in the README's tables, where users read them."""
+    import dataclasses
+
+    from platoon_cosim.scenario import PLATOON_KEYS
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    for key in PLATOON_KEYS:
+        assert f"| `[platoon] {key}` |" in readme, key
+    envelope = readme[readme.index("`[envelope]` (`controllers.envelope.EnvelopeParams`") :]
+    envelope = envelope[: envelope.index("\n\n", envelope.index("| key |"))]
+    for f in dataclasses.fields(EnvelopeParams):
+        assert f"`{f.name}`" in envelope, f.name
+    for key in metrics.LIMIT_SOURCES.values():
+        assert key in readme, key
+    for source in ("speed-lane", "speed-vtype", "speed-truck"):
+        assert f"({source})" in readme, source
