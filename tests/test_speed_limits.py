@@ -245,6 +245,24 @@ def test_followers_keep_the_trucks_limit_behind_a_faster_leader():
     assert counts["limit_speed_truck"] == 2
 
 
+def test_an_intruder_faster_than_the_limit_is_followed_at_the_limit():
+    """A car at 26 m/s squeezes in between V1 and V2 (22 m/s, trucks' limit 22.2 m/s) and
+    drives on through the platoon: each truck follows it as its predecessor in turn, at its
+    limit, not at the car's speed."""
+    from platoon_cosim.plant_world import ForeignVehicle
+
+    car = ForeignVehicle("car", 1, -70.0, 26.0, moves=((10.0, 0),))  # 30 m behind V2, then in
+    cfg = PlatoonConfig(n_followers=2, controller=params(), leader=SpeedProfile((0.0,), (22.0,)),
+                        truck_speed_limit=22.2, foreign=(car,))  # fmt: skip
+    r = simulate_platoon(cfg, 30.0)
+    for vid in ("V1", "V2"):
+        assert "car" in r.predecessor[vid], vid
+        assert r.state[vid][:, 3].max() <= 22.2 + SPEED_TOL, vid
+        reasons = [e.reason for e in r.events if e.vehicle == vid]
+        assert "intruder car ahead: following it" in reasons, reasons
+        assert f"limit: {vid} held at the trucks' speed limit 22.2 m/s (speed-truck)" in reasons
+
+
 # -- the knobs ----------------------------------------------------------------------------------------
 def test_the_truck_limit_is_a_study_knob(tmp_path):
     """``platoon.truck_speed_limit`` in a study's grid: checked on load, written into each run's
