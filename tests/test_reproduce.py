@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
+from platoon_cosim.config import ControllerConfig
 from platoon_cosim.reproduce import CASES, COLUMNS, reproduce_outer_loop
 
 
@@ -93,3 +96,73 @@ def test_failure_leaves_nothing(tmp_path, monkeypatch):
     with pytest.raises(RuntimeError):
         reproduce_outer_loop(1, out)
     assert list(tmp_path.iterdir()) == []
+
+
+# --- the README's table (section "Section V.A reproduced") ----------------------------------
+README = Path(__file__).resolve().parent.parent / "README.md"
+#: README column -> controller name in summary.json
+README_CONTROLLERS = {"proposed DMPC": "dmpc", "Controller B": "dmpc-no-increment",
+                      "Controller A (PID)": "pid"}  # fmt: skip
+#: README row (after "Case N: ") -> summary.json key
+README_ROWS = {"settles into C_i (20) at": "settling_time_s",
+               "steps violating increment bounds": "increment_violations",
+               "steps violating state bounds": "state_violations"}  # fmt: skip
+
+
+def readme_section_va(text: str) -> dict[tuple[int, str, str], float]:
+    """The README's Section V.A table: ``(case, summary key, controller) -> figure``.
+
+    A settling time is the number before ``s``, a count the leading integer of its cell
+    (``2 (softened, the infeasible start)`` is 2).
+    """
+    section = text.split("## Section V.A reproduced", 1)[1].split("\n## ", 1)[0]
+    lines = [ln for ln in section.splitlines() if ln.startswith("|")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")][1:]
+    assert [README_CONTROLLERS.get(h) for h in header] == ["dmpc", "dmpc-no-increment", "pid"]
+    table: dict[tuple[int, str, str], float] = {}
+    for line in lines[2:]:
+        label, *cells = (c.strip() for c in line.strip("|").split("|"))
+        m = re.fullmatch(r"Case (\d): (.+)", label)
+        assert m and m.group(2) in README_ROWS, label
+        for head, cell in zip(header, cells, strict=True):
+            figure = re.match(r"(\d+(?:\.\d+)?)( s)?\b", cell)
+            assert figure, cell
+            key = (int(m.group(1)), README_ROWS[m.group(2)], README_CONTROLLERS[head])
+            table[key] = float(figure.group(1))
+    return table
+
+
+def test_the_readmes_section_va_table(reproduced):
+    """Each figure of the README's table as measured: settling times [s] within one outer step
+    (tau1 = 0.5 s: C_i (20) is entered at a sample, and a trajectory 2 % away can enter it one
+    sample earlier or later: Controller A's last step outside is 1.8 % beyond e_x^s in Case 1,
+    3.4 % in Case 2), the counts exactly (every counted step is at least 0.85 beyond its bound,
+    every other at least 0.09 inside it or held at it to 1e-15, against the 1e-6 of the count:
+    no count sits at its tolerance)."""
+    case, _, doc = reproduced
+    table = {k: v for k, v in readme_section_va(README.read_text()).items() if k[0] == case}
+    assert len(table) == (6 if case == 1 else 9)  # Case 1 has no row of state violations
+    tau1 = ControllerConfig().outer_loop.tau1
+    for (_, key, controller), figure in table.items():
+        measured = doc["controllers"][controller][key]
+        if key == "settling_time_s":
+            assert measured == pytest.approx(figure, abs=tau1), (case, controller)  # [s]
+        else:
+            assert measured == figure, (case, key, controller)
+    if case == 1:  # no row: none violated
+        assert all(s["state_violations"] == 0 for s in doc["controllers"].values())
+
+
+def test_the_readmes_section_va_claims(reproduced):
+    """README: "all three converge; Controller B converges fastest ...; Controller A converges
+    slowest and violates constraints; the proposed DMPC never violates an input or increment
+    bound", in both cases (the orders are strict: 1.0 s and 0.5 s between B and the DMPC, 18.5
+    and 26.5 s between the DMPC and A)."""
+    _, _, doc = reproduced
+    c = doc["controllers"]
+    assert all(s["final_abs_max"] < 0.1 for s in c.values())  # converged [m, m, rad]
+    settle = {k: s["settling_time_s"] for k, s in c.items()}
+    assert None not in settle.values()
+    assert settle["dmpc-no-increment"] < settle["dmpc"] < settle["pid"]
+    assert c["pid"]["increment_violations"] > 0
+    assert c["dmpc"]["increment_violations"] == 0 and c["dmpc"]["input_violations"] == 0
