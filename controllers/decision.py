@@ -28,6 +28,16 @@ Beyond the paper:
   and a margin); otherwise the phase stays in gap-generation with the reason in the decision.
 * **Intruders.** A foreign vehicle between V_{i-1} and V_i in the platoon's lane becomes V_i's
   predecessor until it leaves, with an event on each switch.
+* **An intruder in the gap being opened** for a cut-in (between the slot's front member and the
+  member V_{c+1} that drops back) holds gap-generation, with an event. If it is still there
+  ``SafetyParams.gap_intruder_wait`` after it came in, the plan changes (a ``"replan: "``
+  event): the slot moves one member back, behind V_{c+1} (which keeps following the intruder),
+  and the member behind V_{c+1}, if any, opens the gap instead; the manoeuvre's clock restarts
+  with the new plan (each slot move is one member back, so there are at most N of them). A car
+  that has taken the gap chose that lane: waiting for it to leave is open-ended, while the slot
+  behind V_{c+1} is always there (the candidate drops back one more gap); the short wait lets a
+  vehicle that only crosses the lane pass. If V_{c+1} has a manoeuvre of its own queued, the
+  slot cannot move and the cut-in is aborted at once (``"abort: "``, naming the intruder).
 * **One manoeuvre at a time** (Remark 2): requests queue; a request naming a non-member, or one
   that conflicts with the manoeuvre in progress or a queued one, is rejected with a reason.
 * **Supervisor: manoeuvres that cannot finish.** A manoeuvre not completed more than
@@ -154,6 +164,9 @@ class SafetyParams:
     manoeuvre_timeout: float = 60.0
     # a lane-changing phase lasting longer than this is aborted (UN R79: < 10 s) [s]
     lane_change_timeout: float = 10.0
+    # an intruder this long in the gap being opened for a cut-in moves the slot one member
+    # back (about the time a car takes to finish its lane change into the gap) [s]
+    gap_intruder_wait: float = 2.0
 
     def __post_init__(self) -> None:
         _checks.positive("deceleration", self.deceleration)
@@ -162,6 +175,7 @@ class SafetyParams:
         _checks.positive("leave_tolerance", self.leave_tolerance)
         _checks.positive("manoeuvre_timeout", self.manoeuvre_timeout)
         _checks.positive("lane_change_timeout", self.lane_change_timeout)
+        _checks.nonnegative("gap_intruder_wait", self.gap_intruder_wait)
 
     def safe_distance(self, v_rear: float, v_front: float) -> float:
         """Gap [m] the rear vehicle needs behind the front one: braking distances, time gap, margin.
@@ -185,7 +199,7 @@ class Assignment:
 
 @dataclass(frozen=True, slots=True)
 class Event:
-    """A phase switch or a predecessor switch, for ``events.csv``."""
+    """A phase switch, a predecessor switch or a new plan, for ``events.csv``."""
 
     t: float
     vehicle: str
@@ -231,6 +245,9 @@ class FsmState:
     slot: str | None = None
     # trucks an abort sends back to a lane they are not (observed) in yet: (id, lane)
     returning: tuple[tuple[str, int], ...] = ()
+    # a cut-in's gap-generation: the intruder in the gap being opened, and since when the gap
+    # has held one [s] (None: the gap is free)
+    gap_intruder: tuple[str, float] | None = None
 
 
 def initial_state(
@@ -298,6 +315,17 @@ def step(
     target lane <lane>: completed, not aborted; <what was unmet>"``. ``<t>`` is the time since
     the manoeuvre started (``manoeuvre_timeout``) or since lane-changing began
     (``lane_change_timeout``).
+
+    An intruder in the gap being opened for a cut-in (in ``obs.intruders``, keyed by the member
+    that drops back) holds gap-generation; once the gap has held one for ``gap_intruder_wait``,
+    the slot moves one member back: an event and the decision's reason ``"replan: <manoeuvre>:
+    intruder <id> stayed in the gap <t> s (gap_intruder_wait <wait> s); slot moved behind
+    <member>, <its follower> opens the gap"`` (or ``"..., at the back of the platoon"``), and the
+    new plan has its own ``manoeuvre_timeout``. The instant of a new plan switches no phase
+    (its errors were observed against the old plan). If the member that dropped back has a
+    manoeuvre of its own queued, the cut-in is aborted instead: ``"abort: <manoeuvre>: intruder
+    <id> stayed in the gap <t> s (gap_intruder_wait <wait> s): the slot cannot move behind
+    <member>, which has a manoeuvre of its own queued"``.
     """
     params = params or SafetyParams()
     events: list[Event] = []
@@ -344,6 +372,7 @@ def step(
             origin=(veh.lane if veh else None) if req.kind is Kind.CUT_IN else obs.platoon_lane,
             slot=next((o[1] for o in st.outsiders if o[0] == req.vehicle), None),
             returning=tuple(r for r in st.returning if r[0] != req.vehicle),
+            gap_intruder=None,
         )
         if req.kind is Kind.CUT_IN:
             # the candidate tracks the slot it was asked for (behind req.behind)
@@ -387,11 +416,13 @@ def step(
         req = st.active
         # what the switch to lane-changing waits for: the decision's reason, and with figures
         hold = detail = ""
+        plan = ""  # the reason of a new plan (or an abort) after an intruder took the gap
         safe, why = _target_safe(obs, req.vehicle, params)
         if req.kind is Kind.CUT_IN:
             behind_c = _member_after(st.members, req.behind)
-            waiting = [v for v in (req.vehicle, behind_c) if v is not None and not in_c(v)]
             in_gap = dict(obs.intruders).get(behind_c or "")
+            st, events, plan = _gap_intruder(st, obs, behind_c, in_gap, params, events)
+            waiting = [v for v in (req.vehicle, behind_c) if v is not None and not in_c(v)]
             followed = dict(st.intruder_of).get(behind_c or "")
             if in_gap is not None or followed is not None:
                 # the gap holds a foreign vehicle (or just did: behind_c's errors are stale)
@@ -405,8 +436,10 @@ def step(
                 hold = detail = why
         elif not safe:
             hold = detail = why
-        expired = _expired(st, obs.t, params)
-        if expired:
+        expired = None if plan else _expired(st, obs.t, params)
+        if plan:  # the errors observed are the old plan's: judged from the next instant on
+            reason = plan
+        elif expired:
             st, events, reason = _abort(st, obs, _overdue(st, expired), _unmet(detail), events)
         elif hold:
             reason = hold
@@ -578,7 +611,14 @@ def _switch(
 def _done(st: FsmState) -> FsmState:
     """``st`` with no manoeuvre in progress (after a completion or an abort)."""
     return replace(
-        st, active=None, left=False, started=None, lc_started=None, origin=None, slot=None
+        st,
+        active=None,
+        left=False,
+        started=None,
+        lc_started=None,
+        origin=None,
+        slot=None,
+        gap_intruder=None,
     )
 
 
@@ -674,6 +714,76 @@ def _abort(
     st = replace(st, outsiders=outsiders, returning=returning)
     st, events = _switch(st, Phase.VEHICLE_FOLLOWING, obs.t, req.vehicle, why, events)
     return _done(st), events, why
+
+
+def _gap_intruder(
+    st: FsmState,
+    obs: Observation,
+    behind_c: str | None,
+    in_gap: Neighbour | None,
+    params: SafetyParams,
+    events: list[Event],
+) -> tuple[FsmState, list[Event], str]:
+    """An intruder in the gap being opened for the active cut-in: wait for it, then a new plan.
+
+    ``in_gap`` is the foreign vehicle that V_{c+1} (``behind_c``, the member that drops back) has
+    ahead of it in the platoon's lane, behind the slot's front member. An intruder's first
+    instant there is an event (the cut-in waits up to ``gap_intruder_wait`` for the gap to
+    clear), and so is a gap that clears. Once the gap has held an intruder (or one after another)
+    for ``gap_intruder_wait``, the plan changes: the slot moves behind ``behind_c``
+    (:func:`_move_slot`), with a ``"replan: "`` event, or, if ``behind_c`` has a manoeuvre of its
+    own queued (it may not become the slot's front member), the cut-in is aborted.
+
+    Returns
+    -------
+    tuple
+        The state, the events, and the reason of the new plan or the abort (``''`` if none).
+    """
+    req = st.active
+    assert req is not None and req.kind is Kind.CUT_IN
+    phase, what, wait = st.phase.value, _manoeuvre(req), params.gap_intruder_wait
+    if in_gap is None or behind_c is None:
+        if st.gap_intruder is not None:
+            iid, since = st.gap_intruder
+            why = (f"{what}: intruder {iid} left the gap after {obs.t - since:.2f} s: "
+                   "gap-generation goes on")  # fmt: skip
+            events = [*events, Event(obs.t, req.vehicle, phase, phase, why)]
+            st = replace(st, gap_intruder=None)
+        return st, events, ""
+    since = obs.t if st.gap_intruder is None else st.gap_intruder[1]
+    held = obs.t - since
+    if st.gap_intruder is None or st.gap_intruder[0] != in_gap.id:
+        why = (
+            f"{what}: intruder {in_gap.id} in the gap ({in_gap.gap:.1f} m ahead of {behind_c}): "
+            f"waiting up to {max(wait - held, 0.0):.2f} s for it to leave (gap_intruder_wait "
+            f"{wait:g} s)"
+        )
+        events = [*events, Event(obs.t, req.vehicle, phase, phase, why)]
+    st = replace(st, gap_intruder=(in_gap.id, since))
+    if held < wait - _T_TOL:
+        return st, events, ""
+    stayed = f"intruder {in_gap.id} stayed in the gap {held:.2f} s (gap_intruder_wait {wait:g} s)"
+    if behind_c in {r.vehicle for r in st.queue}:
+        cannot = f"the slot cannot move behind {behind_c}, which has a manoeuvre of its own queued"
+        return _abort(st, obs, f"{what}: {stayed}", cannot, events)
+    st = _move_slot(st, behind_c, obs.t)
+    after = _member_after(st.members, behind_c)
+    opens = f"{after} opens the gap" if after is not None else "at the back of the platoon"
+    why = f"replan: {what}: {stayed}; slot moved behind {behind_c}, {opens}"
+    return st, [*events, Event(obs.t, req.vehicle, phase, phase, why)], why
+
+
+def _move_slot(st: FsmState, behind: str, t: float) -> FsmState:
+    """The active cut-in's slot moved behind member ``behind``: a new plan from ``t`` on.
+
+    The candidate tracks the new slot in its own lane, the manoeuvre's clock restarts, and
+    ``slot`` (the candidate's slot before the request, which an abort restores) is kept.
+    """
+    req = st.active
+    assert req is not None and req.kind is Kind.CUT_IN
+    outsiders = tuple((o[0], behind, o[2]) if o[0] == req.vehicle else o for o in st.outsiders)
+    return replace(st, active=replace(req, behind=behind), outsiders=outsiders, started=t,
+                   gap_intruder=None)  # fmt: skip
 
 
 def _complete(

@@ -515,6 +515,8 @@ def test_safe_distance_formula(
         {"time_gap": -0.1},
         {"margin": -1.0},
         {"margin": math.inf},
+        {"gap_intruder_wait": -0.1},
+        {"gap_intruder_wait": math.inf},
     ],
 )
 def test_safety_params_are_validated(kw: dict) -> None:
@@ -625,11 +627,16 @@ def test_intruder_during_gap_generation_then_back_to_v_c_minus_1_at_twice_the_sp
     d = sim.step(errors={"V2": EX_OUT}, intruders=(("V2", Neighbour("car9", 5.0, SPEED)),))
     assert d.phase is GG
     assert d.assignments["V2"] == Assignment("car9", 1, PL, 0, True)
-    assert [e.vehicle for e in d.events] == ["V2"]
-    assert d.events[0].from_phase == d.events[0].to_phase == "gap-generation"
+    # the cut-in waits for the gap to clear (C's event), V2 follows the intruder (V2's)
+    assert [e.vehicle for e in d.events] == ["C", "V2"]
+    assert all(e.from_phase == e.to_phase == "gap-generation" for e in d.events)
     d = sim.step(errors={"V2": EX_OUT})
     assert d.assignments["V2"] == Assignment("V1", 2, PL, 0, True)
-    assert [e.vehicle for e in d.events] == ["V2"]
+    assert [e.vehicle for e in d.events] == ["C", "V2"]
+    assert d.events[0].reason == (
+        "cut-in of C behind V1: intruder car9 left the gap after 0.05 s: gap-generation goes on"
+    )
+    assert sim.state.active == cut_in("C", "V1")  # the plan is unchanged
 
 
 def test_intruder_keyed_to_a_non_member_is_ignored() -> None:
@@ -645,6 +652,197 @@ def test_cut_in_does_not_lane_change_into_a_gap_occupied_by_an_intruder() -> Non
     sim.step(errors={"V2": EX_OUT}, intruders=intruder)  # V2 now follows car9
     d = sim.step(errors={"V2": IN_20}, intruders=intruder)  # in (20) w.r.t. car9
     assert d.phase is GG
+
+
+# --- an intruder in the gap being opened for a cut-in: a new plan -----------------------------
+
+
+def hold_intruder(
+    sim: Sim,
+    member: str,
+    until: float,
+    iid: str = "car9",
+    also: tuple[tuple[str, Neighbour], ...] = (),
+) -> Decision:
+    """Step ``sim`` with ``iid`` in the gap ahead of ``member`` (and the intruders ``also``)
+    until a step at ``until`` or later [s], or until a ``replan:``/``abort:`` decision; that
+    step's decision."""
+    intruders = (*also, (member, Neighbour(iid, 6.0, SPEED)))
+    for _ in range(1000):
+        d = sim.step(intruders=intruders)
+        if d.reason.startswith(("replan: ", "abort: ")) or sim.t > until + 1e-9:
+            return d
+    raise AssertionError("no step at the time asked for")
+
+
+def test_an_intruder_that_stays_in_the_gap_moves_the_slot_one_member_back() -> None:
+    """Cut-in of C behind V1; car9 takes the gap V2 opens: after gap_intruder_wait (2 s) the
+    slot is behind V2 and V3 opens the gap; C then cuts in between V2 and V3."""
+    sim = sim_in(GG, "V1")  # requested at t = 0
+    t_in = sim.t  # car9 comes in at 0.05 s
+    d = sim.step(intruders=(("V2", Neighbour("car9", 6.0, SPEED)),))
+    assert [(e.vehicle, e.reason) for e in d.events] == [
+        ("C", "cut-in of C behind V1: intruder car9 in the gap (6.0 m ahead of V2): waiting up "
+              "to 2.00 s for it to leave (gap_intruder_wait 2 s)"),
+        ("V2", "intruder car9 ahead: following it"),
+    ]  # fmt: skip
+    assert d.reason == "intruder car9 in the gap"
+    # everyone else ready: it waits, and the plan holds until the wait is over
+    d = hold_intruder(sim, "V2", until=t_in + 2.0 - 0.05)
+    assert d.phase is GG and d.events == () and sim.state.active == cut_in("C", "V1")
+    d = hold_intruder(sim, "V2", until=t_in + 2.0)
+    assert sim.t - 0.05 == pytest.approx(t_in + 2.0)  # at the wait, not later
+    why = (
+        "replan: cut-in of C behind V1: intruder car9 stayed in the gap 2.00 s "
+        "(gap_intruder_wait 2 s); slot moved behind V2, V3 opens the gap"
+    )
+    assert [(e.vehicle, e.from_phase, e.to_phase, e.reason) for e in d.events] == [
+        ("C", "gap-generation", "gap-generation", why)
+    ]
+    assert d.phase is GG and d.reason == why
+    assert sim.state.active == cut_in("C", "V2")
+    assert sim.state.started == pytest.approx(t_in + 2.0)  # the new plan's clock
+    assert sim.state.slot == "V1"  # what an abort would restore
+    # the new plan: C tracks its slot behind V2 (its own lane), V3 keeps two gaps to V2, V2
+    # keeps following car9
+    assert d.assignments == chain(MEMBERS) | {
+        "C": Assignment("V2", 1, SIDE, 0, False),
+        "V2": Assignment("car9", 1, PL, 0, True),
+        "V3": Assignment("V2", 2, PL, 0, True),
+    }
+    # car9 stays: it is no longer in the gap being opened; (20) of C and V3 starts the lane change
+    d = sim.step(intruders=(("V2", Neighbour("car9", 6.0, SPEED)),))
+    assert phase_events(d) == [("C", "gap-generation", "lane-changing")]
+    assert d.assignments["V3"] == Assignment("C", 1, PL, 0, True)
+    d = sim.step(lanes={"C": PL}, intruders=(("V2", Neighbour("car9", 6.0, SPEED)),))
+    assert phase_events(d) == [("C", "lane-changing", "vehicle-following")]
+    assert sim.state.members == ("V1", "V2", "C", "V3")
+
+
+def test_the_new_plan_is_not_judged_on_the_old_plans_errors() -> None:
+    """At the replan the observed errors refer to the old assignments (C in (20) behind V1): no
+    lane change at that instant."""
+    sim = sim_in(GG, "V1")
+    d = hold_intruder(sim, "V2", until=10.0)
+    assert d.reason.startswith("replan: ") and d.phase is GG
+    sim.errors |= {"C": (-30.0, 0.0), "V3": (25.0, 0.0)}  # against the new slot: far from it
+    d = sim.step(intruders=(("V2", Neighbour("car9", 6.0, SPEED)),))
+    assert d.phase is GG and d.reason == "waiting for (20): C, V3"
+
+
+def test_an_intruder_that_leaves_within_the_wait_leaves_the_plan_as_it_was() -> None:
+    sim = sim_in(GG, "V1")
+    d = hold_intruder(sim, "V2", until=1.0)
+    assert d.phase is GG and sim.state.gap_intruder == ("car9", pytest.approx(0.05))
+    d = sim.step()
+    assert d.events[0].reason == (
+        "cut-in of C behind V1: intruder car9 left the gap after 1.00 s: gap-generation goes on"
+    )
+    assert sim.state.gap_intruder is None and sim.state.active == cut_in("C", "V1")
+    assert d.phase is GG  # V2's errors still refer to car9: judged at the next instant
+    d = sim.step()
+    assert phase_events(d) == [("C", "gap-generation", "lane-changing")]
+    # a later intruder has the whole wait again
+    assert sim.state.active == cut_in("C", "V1")
+
+
+def test_intruders_one_after_another_in_the_gap_count_as_one_wait() -> None:
+    sim = sim_in(GG, "V1")
+    hold_intruder(sim, "V2", until=1.0, iid="car9")
+    d = sim.step(intruders=(("V2", Neighbour("car5", 6.0, SPEED)),))
+    assert d.events[0].reason == (
+        "cut-in of C behind V1: intruder car5 in the gap (6.0 m ahead of V2): waiting up to "
+        "1.00 s for it to leave (gap_intruder_wait 2 s)"
+    )
+    d = hold_intruder(sim, "V2", until=10.0, iid="car5")
+    assert d.reason.startswith(
+        "replan: cut-in of C behind V1: intruder car5 stayed in the gap 2.00"
+    )
+    assert sim.t - 0.05 == pytest.approx(2.05)
+
+
+def test_an_intruder_ahead_of_the_last_member_moves_the_slot_to_the_back() -> None:
+    sim = sim_in(GG, "V2")  # C behind V2, V3 opens the gap
+    d = hold_intruder(sim, "V3", until=10.0)
+    assert d.reason == (
+        "replan: cut-in of C behind V2: intruder car9 stayed in the gap 2.00 s "
+        "(gap_intruder_wait 2 s); slot moved behind V3, at the back of the platoon"
+    )
+    assert d.assignments == chain(MEMBERS) | {
+        "C": Assignment("V3", 1, SIDE, 0, False),
+        "V3": Assignment("car9", 1, PL, 0, True),
+    }
+    d = sim.step(intruders=(("V3", Neighbour("car9", 6.0, SPEED)),))
+    assert phase_events(d) == [("C", "gap-generation", "lane-changing")]
+    sim.step(lanes={"C": PL}, intruders=(("V3", Neighbour("car9", 6.0, SPEED)),))
+    assert sim.state.members == ("V1", "V2", "V3", "C")
+
+
+def test_an_intruder_behind_the_leader_moves_the_slot_behind_the_first_member() -> None:
+    sim = sim_in(GG, LEADER)  # C behind V0, V1 opens the gap
+    d = hold_intruder(sim, "V1", until=10.0)
+    assert d.reason.endswith("slot moved behind V1, V2 opens the gap")
+    assert d.assignments["C"] == Assignment("V1", 1, SIDE, 0, False)
+    assert d.assignments["V2"] == Assignment("V1", 2, PL, 0, True)
+    assert d.assignments["V1"] == Assignment("car9", 1, PL, 0, True)
+
+
+def test_a_second_intruder_in_the_new_gap_moves_the_slot_again() -> None:
+    sim = sim_in(GG, "V1")
+    hold_intruder(sim, "V2", until=10.0)
+    d = hold_intruder(sim, "V3", until=10.0, iid="car5", also=(("V2", Neighbour("car9", 6, 20)),))
+    assert d.reason == (
+        "replan: cut-in of C behind V2: intruder car5 stayed in the gap 2.00 s "
+        "(gap_intruder_wait 2 s); slot moved behind V3, at the back of the platoon"
+    )
+    assert sim.state.active == cut_in("C", "V3")
+
+
+def test_the_new_plan_has_its_own_manoeuvre_timeout() -> None:
+    """Each plan gets manoeuvre_timeout; never the timeout of the plan an intruder spoilt."""
+    params = replace(CLASSIC, manoeuvre_timeout=3.0, gap_intruder_wait=2.0)
+    sim = Sim(candidates=(("C", "V1"),), params=params)
+    sim.step(cut_in("C", "V1"))  # t = 0
+    sim.errors |= {"V3": EX_OUT}  # the new gap never opens
+    hold_intruder(sim, "V2", until=10.0)  # the replan at 2.05 s
+    d = run_until_phase_change(sim, intruders=(("V2", Neighbour("car9", 6.0, SPEED)),))
+    assert sim.t - 0.05 == pytest.approx(5.1)  # 3 s after the replan, not after the request
+    assert d.reason == (
+        "abort: cut-in of C behind V2 not done after 3.05 s (manoeuvre_timeout 3.0 s) in "
+        "gap-generation: spacing error of V3 3.00 m > e_x^s 0.5 m"
+    )
+    assert d.assignments["C"] == Assignment("V1", 1, SIDE, 0, False)  # its slot of before
+
+
+def test_the_slot_cannot_move_behind_a_member_with_a_queued_manoeuvre_abort_at_once() -> None:
+    sim = Sim(candidates=(("C", "V1"),))
+    sim.step(cut_in("C", "V1"), cut_out("V2"))  # V2's cut-out queues
+    d = hold_intruder(sim, "V2", until=10.0)
+    why = (
+        "abort: cut-in of C behind V1: intruder car9 stayed in the gap 2.00 s (gap_intruder_wait "
+        "2 s): the slot cannot move behind V2, which has a manoeuvre of its own queued"
+    )
+    assert d.phase is VF and d.reason == why
+    assert sim.t - 0.05 == pytest.approx(2.05)  # at once, not at the manoeuvre's timeout
+    assert phase_events(d) == [("C", "gap-generation", "vehicle-following")]
+    assert d.assignments["C"] == Assignment("V1", 1, SIDE, 0, False)
+    assert sim.state.queue == (cut_out("V2"),) and sim.state.gap_intruder is None
+
+
+def test_no_wait_moves_the_slot_at_the_intruders_first_instant() -> None:
+    sim = Sim(candidates=(("C", "V1"),), params=replace(CLASSIC, gap_intruder_wait=0.0))
+    sim.step(cut_in("C", "V1"))
+    d = sim.step(intruders=(("V2", Neighbour("car9", 6.0, SPEED)),))
+    assert [e.vehicle for e in d.events] == ["C", "C", "V2"]
+    assert d.reason.startswith("replan: cut-in of C behind V1: intruder car9 stayed in the gap 0")
+
+
+def test_an_intruder_elsewhere_does_not_change_the_plan() -> None:
+    sim = sim_in(GG, "V1")
+    for member in ("V1", "V3"):  # ahead of the slot's front member, behind the gap
+        d = hold_intruder(sim, member, until=sim.t + 3.0)
+        assert sim.state.active == cut_in("C", "V1") and sim.state.gap_intruder is None
+        assert not any(e.vehicle == "C" for e in d.events)
 
 
 # --- requests (Remark 2) -----------------------------------------------------------------------
@@ -1247,7 +1445,31 @@ def _check_step(
         expired = obs.t - before.started > params.manoeuvre_timeout + 1e-9 or (
             before.phase is LC and obs.t - before.lc_started > params.lane_change_timeout + 1e-9
         )
-        assert expired, (why, obs.t, before)
+        # or an intruder stayed in the gap being opened and the slot could not move back
+        stuck = aborted and " stayed in the gap " in why and why.endswith("of its own queued")
+        assert expired or stuck, (why, obs.t, before)
+        if stuck:
+            assert before.phase is GG and before.active.kind is Kind.CUT_IN
+            assert before.gap_intruder is not None or params.gap_intruder_wait == 0.0
+
+    # an intruder in the gap being opened: never held beyond gap_intruder_wait; a new plan moves
+    # the slot one member back, on its own clock, while an intruder is in the gap
+    if after.gap_intruder is not None:
+        assert after.phase is GG and after.active is not None
+        assert after.active.kind is Kind.CUT_IN
+        assert obs.t - after.gap_intruder[1] < params.gap_intruder_wait
+    replans = [e for e in d.events if e.reason.startswith("replan: ")]
+    assert len(replans) <= 1
+    if replans:
+        old, new = before.active, after.active
+        assert before.phase is GG and after.phase is GG and old is not None and new is not None
+        assert old.kind is Kind.CUT_IN and (new.kind, new.vehicle) == (old.kind, old.vehicle)
+        dropping = before.members[before.members.index(old.behind) + 1 if old.behind in
+                                  before.members else 0]  # fmt: skip
+        assert new.behind == dropping and after.started == obs.t
+        assert replans[0].vehicle == old.vehicle
+        assert f"intruder {dict(obs.intruders)[dropping].id} stayed" in replans[0].reason
+        assert d.reason == replans[0].reason
     for e in d.events:  # only the phase change's reason can start with these
         assert e in phase_change or not e.reason.startswith(("abort: ", "timeout: "))
 
@@ -1342,12 +1564,16 @@ def _check_step(
     assert d.reason
 
 
-#: The supervisor's timeouts of the random sequences (0.05 s per step, up to 50 steps): short
-#: ones that expire often, and the defaults, which never do.
+#: The supervisor's timeouts and the wait for an intruder in a cut-in's gap of the random
+#: sequences (0.05 s per step, up to 50 steps): short ones that expire often, and the defaults,
+#: which rarely or never do.
 _timeouts = st.builds(
-    lambda m, lc: replace(CLASSIC, manoeuvre_timeout=m, lane_change_timeout=lc),
+    lambda m, lc, w: replace(
+        CLASSIC, manoeuvre_timeout=m, lane_change_timeout=lc, gap_intruder_wait=w
+    ),
     st.sampled_from((0.3, 0.5, 1.0, 60.0)),
     st.sampled_from((0.1, 0.25, 10.0)),
+    st.sampled_from((0.0, 0.1, 0.3, 2.0)),
 )
 
 
