@@ -612,18 +612,22 @@ class Road:
         Returns
         -------
         float
-            The limit [m/s]; ``inf`` on a synthetic road (no network, no limit).
+            The limit over the ground [m/s]: SUMO's, which SUMO measures along its length of
+            the lane, times :meth:`speed_scale` (on the outer lane of a curve a vehicle at SUMO's
+            limit covers more ground than the limit says: 0.75 % on the bundled 500 m curve);
+            ``inf`` on a synthetic road (no network, no limit).
         """
         if not self._layout:
             return math.inf
         entry = self._layout[self._edge_index(s)]
         if not entry.speeds:
             return math.inf
+        ground = [v * k for v, k in zip(entry.speeds, entry.scales, strict=True)]
         if road_lane is not None:
             index = road_lane - entry.road_lanes[0]
-            if 0 <= index < len(entry.speeds):
-                return entry.speeds[index]
-        return min(entry.speeds)
+            if 0 <= index < len(ground):
+                return ground[index]
+        return min(ground)
 
     def speed_scale(self, edge_id: str, sumo_index: int) -> float:
         """Geometric speed over SUMO's speed on lane ``{edge_id}_{sumo_index}``.

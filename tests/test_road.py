@@ -609,8 +609,13 @@ def test_lane_queries_reject_what_is_not_there(nets: dict[str, Path]) -> None:
 
 
 def test_speed_limit_is_the_networks_lane_speed(curved: Road) -> None:
+    """SUMO's lane speed, over the ground (SUMO's own length of an outer lane is short)."""
     assert curved.speed_limit(10.0) == pytest.approx(36.1)
     assert curved.speed_limit(10.0, 2) == pytest.approx(36.1)
+    arc = curved.edge_starts["arc"] + 100.0
+    assert curved.speed_limit(arc, 0) == pytest.approx(36.1 * curved.speed_scale("arc", 0))
+    assert curved.speed_limit(arc, 2) == pytest.approx(36.1 * curved.speed_scale("arc", 2))
+    assert curved.speed_limit(arc) == curved.speed_limit(arc, 2)  # the lowest over the ground
     assert Road([[0.0, 0.0], [100.0, 0.0]], [3.5]).speed_limit(50.0) == math.inf
 
 
