@@ -397,6 +397,28 @@ def test_intruders_squeeze_into_the_gaps_of_aggressive_traffic(tmp_path_factory)
     assert summary["collisions_platoon"] == 0
 
 
+def test_the_readmes_intrusion_counts(tmp_path_factory):
+    """README, "The co-simulation, measured": aggressive_traffic (seed 1, 180 s) has N
+    ``intruder ... ahead`` events and M ``increment_violations``, each within 20 % of the
+    README's figure. Traffic counts, not physics: SUMO's seeded drivers react to the trucks, so
+    the same tree on one machine repeats them exactly (measured 32 and 41, twice), the outer
+    loop's Q[0] 1 % higher gave 32 and 40, another seed 19 and 24 (seed 2). The band admits the
+    few lane changes another machine's last bits may turn the other way; a change that makes the
+    gaps twice as inviting or half as, or another seed, fails."""
+    readme = (ROOT.parent / "README.md").read_text()
+    quoted = re.search(r"between trucks\s+(\d+) times, each an `intruder \.\.\. ahead` event"
+                       r"[^.]*?`increment_violations` \((\d+) in that run\)", readme, re.S)  # fmt: skip
+    assert quoted, "the README's sentence on aggressive_traffic changed: change it here too"
+    intrusions, violations = (int(g) for g in quoted.groups())
+    _, _, out, summary = run_once("aggressive_traffic", tmp_path_factory)
+    assert CASES["aggressive_traffic"][0] == 180.0 and summary["seed"] == 1
+    events = pd.read_csv(out / "events.csv")
+    found = events["reason"].str.match(r"^intruder \S+ ahead: following it$").sum()
+    assert abs(found - intrusions) <= 0.2 * intrusions, (found, intrusions)  # [events]
+    assert abs(summary["increment_violations"] - violations) <= 0.2 * violations, (
+        summary["increment_violations"], violations)  # [outer steps]  # fmt: skip
+
+
 def test_the_leaving_truck_reaches_its_off_ramp(tmp_path_factory):
     """V2 of off_ramp_cut_out cuts out into the deceleration lane, SUMO's driver takes it from
     there, and SUMO's tripinfo has it arrive at the end of its own route, not teleported."""
