@@ -165,6 +165,8 @@ class PlatoonController:
         self._last: dict[str, fsm.Assignment] = {}
         # e_x^max raised by the gap a truck closes after its predecessor changed (ratchets down)
         self._closing: dict[str, float] = {}
+        # e_x^min lowered by the gap a candidate opens after its slot moved back (ratchets up)
+        self._opening: dict[str, float] = {}
         self._episodes: dict[tuple[str, str], float] = {}  # (truck, limit) -> last seen [s]
         self.faults: dict[str, Fault] = {}  # trucks in their minimal-risk manoeuvre
         self._monitor = (
@@ -503,7 +505,13 @@ class PlatoonController:
             if allowance > 0:
                 x_max = x_max.copy()
                 x_max[0] += allowance
-            gap_manoeuvre = a.positions_apart > 1 or allowance > 0 or forming
+            # a candidate whose slot moved back (an intruder took its gap): e_x starts a gap
+            # short, and the lower bound follows it up as the candidate drops back
+            opening = self._opening_allowance(vid, a, float(x[0]), float(x_min[0]))
+            if opening > 0:
+                x_min = x_min.copy()
+                x_min[0] -= opening
+            gap_manoeuvre = a.positions_apart > 1 or allowance > 0 or opening > 0 or forming
             # neighbours only while the platoon is steady: during a manoeuvre the members'
             # error states refer to different predecessors and centrelines
             nbrs: tuple[FloatArray, ...] = ()
@@ -760,6 +768,28 @@ class PlatoonController:
         else:
             self._closing[vid] = min(self._closing.get(vid, 0.0), need)
         return self._closing[vid]
+
+    def _opening_allowance(self, vid: str, a: fsm.Assignment, e_x: float, e_min: float) -> float:
+        """How far below its e_x lower bound ``e_min`` candidate ``vid`` may start [m].
+
+        A truck outside the platoon (a cut-in candidate) given another predecessor than at the
+        previous step (its slot moved one member back: an intruder took the gap being opened)
+        starts a gap short of its new slot, below e_x^min: without this the softened outer loop
+        braked it out of the gap and beyond it (measured in ``tests/test_gap_intruder.py``:
+        -3.4 m/s^2, 7 m/s below the platoon, then 38 m behind its slot). Set at that switch,
+        then only shrinks with the error, 1 m below it, as :meth:`_closing_allowance` does above
+        e_x^max; while it lasts the truck drops back as a gap manoeuvre (``gap_manoeuvre``).
+        Members keep e_x^min: an intruder close ahead of a member is braked for.
+        """
+        need = max(0.0, e_min - (e_x - 1.0))
+        last = self._last.get(vid)
+        if last is None or a.member:
+            self._opening[vid] = 0.0
+        elif last.predecessor != a.predecessor:
+            self._opening[vid] = need
+        else:
+            self._opening[vid] = min(self._opening.get(vid, 0.0), need)
+        return self._opening[vid]
 
     def _collision_avoidance(
         self,
