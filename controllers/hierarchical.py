@@ -111,6 +111,9 @@ class TruckCommand:
     # the reference or the predecessor's speed was cut at the truck's cap, or the governor holds
     # it), "drive-power"
     limits: tuple[str, ...] = ()
+    # collision-avoidance braking at this step (``TruckMeasurement.emergency_deceleration`` was
+    # given: the envelope's d_emergency and jerk_emergency bound the command instead)
+    emergency: bool = False
 
 
 #: Largest lead of the outer plan's speed over the truck's [m/s] (anti-windup): a truck that
@@ -328,6 +331,7 @@ class TruckController:
                 cut,
                 cap < v_top,
             ),
+            emergency=emergency,
         )
 
     def assumed_trajectory(self) -> FloatArray | None:

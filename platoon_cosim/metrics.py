@@ -19,6 +19,12 @@ middle.
 
 :func:`envelope` gathers everything into the ``envelope`` entry of ``summary.json``; the other
 functions are its parts (and :func:`accelerations` feeds the acceleration panel of ``run.png``).
+
+Collision-avoidance braking (the rows whose command the emergency envelope bounded, which the
+recorder hands over beside the time series) is held to the emergency envelope, not to the normal
+one: ``envelope``'s ``normal_driving`` block gives the acceleration figures with each truck's
+emergency-braking intervals, widened by the longest averaging window, left out
+(:func:`emergency_intervals`, :func:`normal_driving`).
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from controllers.vehicle import VehicleParams, peak_slip_angle, slip_angles
 
@@ -48,10 +54,12 @@ __all__ = [
     "STRING_RATIO_MAX",
     "EnvelopeLimits",
     "accelerations",
+    "emergency_intervals",
     "envelope",
     "event_counts",
     "lane_changes",
     "nominal_step",
+    "normal_driving",
     "slip_fractions",
     "string_stability",
 ]
@@ -339,6 +347,107 @@ def _acceleration_stats(
         "lateral_excess_05s_max_mps2": _peak(series["excess_avg"]["value"].to_numpy(float)),
     }
     return stats, series
+
+
+# -- normal driving: the emergency-braking intervals left out -----------------------------------
+def emergency_intervals(ts: pd.DataFrame, emergency: ArrayLike | None) -> list[dict[str, Any]]:
+    """Each truck's intervals of collision-avoidance braking.
+
+    An interval is a run of consecutive rows of one truck flagged in ``emergency``.
+
+    Parameters
+    ----------
+    ts
+        Time series with columns ``t`` [s] and ``vehicle``.
+    emergency
+        Per row of ``ts``, in its order: the truck's command was bounded by the emergency
+        envelope at that step (``controllers.hierarchical.TruckCommand.emergency``, which the
+        recorder keeps); ``None``: no collision-avoidance braking.
+
+    Returns
+    -------
+    list of dict
+        In order of start: ``vehicle``, ``t_start``, ``t_end`` (the first and the last row of
+        the run) [s].
+    """
+    if emergency is None or ts.empty:
+        return []
+    flags = np.asarray(emergency, dtype=bool)
+    if flags.shape != (len(ts),):
+        raise ValueError(f"emergency: expected one flag per row ({len(ts)}), got {flags.shape}")
+    if not flags.any():
+        return []
+    ts = ts.assign(_emergency=flags)
+    out: list[dict[str, Any]] = []
+    for vid, g in _by_vehicle(ts).items():
+        flag = g["_emergency"].to_numpy(bool)
+        if not flag.any():
+            continue
+        t = g["t"].to_numpy(float)
+        edges = np.diff(np.concatenate([[0], flag.astype(np.int8), [0]]))
+        starts, stops = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1) - 1
+        out.extend({"vehicle": vid, "t_start": float(t[i]), "t_end": float(t[j])}
+                   for i, j in zip(starts, stops, strict=True))  # fmt: skip
+    out.sort(key=lambda iv: (iv["t_start"], iv["vehicle"]))
+    return out
+
+
+def _left_out(acc: pd.DataFrame, intervals: list[dict[str, Any]], margin_s: float) -> pd.DataFrame:
+    """``acc`` without the steps of each interval widened by ``margin_s`` [s] on both sides.
+
+    What is left out is a break: the stretches on either side get segments of their own, so
+    that no averaging window reaches across it.
+    """
+    cut = np.zeros(len(acc), dtype=bool)
+    vehicle, t = acc["vehicle"].astype(str).to_numpy(), acc["t"].to_numpy(float)
+    for iv in intervals:
+        cut |= (
+            (vehicle == iv["vehicle"])
+            & (t >= iv["t_start"] - margin_s)
+            & (t <= iv["t_end"] + margin_s)
+        )
+    segment = acc["segment"].to_numpy()
+    new = np.ones(len(acc), dtype=bool)  # a new stretch starts here
+    new[1:] = cut[1:] | cut[:-1] | (segment[1:] != segment[:-1]) | (vehicle[1:] != vehicle[:-1])
+    return acc.assign(segment=np.cumsum(new))[~cut]
+
+
+def normal_driving(
+    acc: pd.DataFrame,
+    intervals: list[dict[str, Any]],
+    dt: float,
+    limits: EnvelopeLimits | None = None,
+) -> dict[str, Any]:
+    """The acceleration figures of a run outside its trucks' collision-avoidance braking.
+
+    The steps of each truck within each of its emergency-braking intervals, widened on both
+    sides by the longest averaging window of ``limits`` (2 s by default: the 2 s mean of a_x,
+    and the transition into and out of the emergency ramp), are left out, and what is left out
+    is a break (no averaged figure reaches across it). The normal envelope (ISO 15622, UN R79)
+    applies to what remains; the emergency-braking intervals are bounded by the emergency
+    envelope (``controllers.envelope.EnvelopeParams``: ``d_emergency``, ``jerk_emergency``).
+
+    Parameters
+    ----------
+    acc
+        :func:`accelerations` of the run.
+    intervals
+        :func:`emergency_intervals` of the run.
+    dt
+        Nominal step [s].
+    limits
+        The envelope (its averaging windows).
+
+    Returns
+    -------
+    dict
+        ``overall``: the figures of :func:`envelope`'s ``overall`` over the steps left
+        [m/s^2, m/s^3]; ``emergency_intervals``: ``intervals``; ``margin_s``: the widening [s].
+    """
+    lim = EnvelopeLimits() if limits is None else limits
+    margin = max(lim.deceleration_window_s, lim.jerk_window_s, lim.lateral_jerk_window_s)
+    stats, _ = _acceleration_stats(_left_out(acc, intervals, margin), dt, lim)
+    return {"overall": stats, "emergency_intervals": intervals, "margin_s": margin}
 
 
 # -- lane changes ----------------------------------------------------------------------------------
@@ -661,6 +770,7 @@ def envelope(
     vehicle: VehicleParams,
     limits: EnvelopeLimits | None = None,
     dt: float | None = None,
+    emergency: ArrayLike | None = None,
 ) -> dict[str, Any]:
     """The physical envelope of a run: the ``envelope`` entry of ``summary.json``.
 
@@ -676,6 +786,9 @@ def envelope(
         The envelope measured against (default :class:`EnvelopeLimits`).
     dt
         Nominal step [s]; by default :func:`nominal_step`.
+    emergency
+        Per row of ``ts``: collision-avoidance braking at that row
+        (:func:`emergency_intervals`); ``None``: none.
 
     Returns
     -------
@@ -687,7 +800,9 @@ def envelope(
         ``peak_slip_fraction`` and ``events``), ``lane_changes`` (:func:`lane_changes`),
         ``string_stability`` (:func:`string_stability`), ``peak_slip_fraction`` (``front``,
         ``rear``, over all trucks), ``events`` (counts by kind, :func:`event_counts`),
-        ``exceeded`` (names of the limits gone beyond) and ``limits`` (as used).
+        ``normal_driving`` (the ``overall`` figures without the emergency-braking intervals,
+        :func:`normal_driving`), ``exceeded`` (names of the limits gone beyond, judged on
+        ``overall``) and ``limits`` (as used).
     """
     lim = EnvelopeLimits() if limits is None else limits
     step = nominal_step(ts) if dt is None else dt
@@ -717,6 +832,7 @@ def envelope(
         "string_stability": strings,
         "peak_slip_fraction": slip_all,
         "events": counts["overall"],
+        "normal_driving": normal_driving(acc, emergency_intervals(ts, emergency), step, lim),
         "exceeded": _exceeded(overall, changes, strings, slip_all, lim),
         "limits": asdict(lim),
     }

@@ -46,6 +46,8 @@ class Recorder:
         self.scenario = scenario
         self.end = end
         self.rows: list[tuple[Any, ...]] = []
+        # per row: the command was collision-avoidance braking (TruckCommand.emergency)
+        self.emergency: list[bool] = []
         self.events: list[fsm.Event] = []
         self.rejected: list[tuple[float, fsm.Request, str]] = []  # (t, request, why)
         self.collisions: list[Any] = []
@@ -129,6 +131,7 @@ class Recorder:
                 vid in out.manoeuvring, lane_gap,
                 outer.status.value if outer is not None else "", cmd.inner.status.value,
             ))  # fmt: skip
+            self.emergency.append(cmd.emergency)
 
     def finish(self, wall_s: float) -> None:
         """Close the run with its wall time."""
@@ -230,6 +233,7 @@ class Recorder:
                 self.events_frame(),
                 self.scenario.controller.vehicle,
                 dt=self.scenario.step_length,
+                emergency=self.emergency,
             ),
         }
 

@@ -32,11 +32,11 @@ from platoon_cosim.sumo_adapter import cog_to_sumo
 ROOT = Path(__file__).resolve().parent.parent / "sumo_scenarios"
 
 
-def run_cli(scenario: Path, out: Path, end: float) -> dict:
+def run_cli(scenario: Path, out: Path, end: float, seed: int = 1) -> dict:
     """``platoon-cosim run`` in its own process (libsumo runs one simulation per process)."""
     proc = subprocess.run(
         [sys.executable, "-m", "platoon_cosim.cli", "run", str(scenario), "--out", str(out),
-         "--end", str(end), "--seed", "1", "--quiet"],
+         "--end", str(end), "--seed", str(seed), "--quiet"],
         capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -78,8 +78,9 @@ CASES = {
 #: predecessor then becomes a vehicle of another speed: its outer input (16) refers to the new
 #: predecessor and restarts within reach of what the truck realises (increments beyond (27),
 #: counted in ``increment_violations``); collision-avoidance braking, if needed, is an
-#: ``emergency braking:`` event and is held to the emergency envelope (d_emergency,
-#: jerk_emergency of [envelope]); string stability is only reported.
+#: ``emergency braking:`` event, and its rows (``emergency``) are held to the emergency envelope
+#: (d_emergency, jerk_emergency of [envelope]), the rest of the run to the normal one; string
+#: stability is only reported.
 INTRUSIONS = {"aggressive_traffic"}
 _RUNS: dict[str, tuple] = {}
 
@@ -326,18 +327,16 @@ def test_gui_runs_the_same_co_simulation(tmp_path):
 
 
 def test_envelope_holds(run):
-    """ISO 15622 and UN R79 figures (DESIGN.md section 8) in every bundled scenario, from the plant."""
-    name, scenario, _, summary = run
+    """ISO 15622 and UN R79 figures (DESIGN.md section 8) in every bundled scenario, from the plant.
+
+    Normal driving (``envelope.normal_driving``: every truck's rows but those of its own
+    collision-avoidance braking, the rows whose command the emergency envelope bounded, widened
+    by the 2 s window) is held to
+    the normal envelope in every scenario; the emergency envelope (``d_emergency``,
+    ``jerk_emergency`` of [envelope]) applies inside the emergency intervals alone."""
+    name, scenario, out, summary = run
+    assert_envelope_holds(name, scenario, out, summary)
     env = summary["envelope"]
-    overall = env["overall"]
-    d_max, jerk_max = 3.5, 2.5
-    if name in INTRUSIONS and env["events"]["emergency_braking"]:  # collision avoidance only
-        e = scenario.controller.envelope
-        d_max, jerk_max = e.d_emergency, e.jerk_emergency
-    assert overall["a_x_max_mps2"] <= 2.0, name
-    assert overall["a_x_2s_min_mps2"] >= -d_max, name
-    assert overall["jerk_1s_max_mps3"] <= jerk_max + 1e-6, name
-    assert overall["lateral_jerk_05s_max_mps3"] <= 5.0, name
     for lc in env["lane_changes"]:
         assert lc["finished"] and lc["duration_s"] < 10.0, lc
         assert lc["lateral_excess_05s_max_mps2"] <= 1.0, lc
@@ -345,6 +344,48 @@ def test_envelope_holds(run):
     if name not in INTRUSIONS:
         assert env["events"]["emergency_braking"] == 0, name  # normal driving needs none
     assert env["peak_slip_fraction"]["front"] < 1.0 and env["peak_slip_fraction"]["rear"] < 1.0
+
+
+def assert_envelope_holds(name: str, scenario, out: Path, summary: dict) -> None:
+    """The normal envelope on ``normal_driving``, the emergency one on the whole run."""
+    env = summary["envelope"]
+    overall, normal = env["overall"], env["normal_driving"]["overall"]
+    for figures in (overall, normal):
+        assert figures["a_x_max_mps2"] <= 2.0, name
+        assert figures["lateral_jerk_05s_max_mps3"] <= 5.0, name
+    assert normal["a_x_2s_min_mps2"] >= -3.5, name
+    assert normal["jerk_1s_max_mps3"] <= 2.5 + 1e-6, name
+    intervals = env["normal_driving"]["emergency_intervals"]
+    # each "emergency braking:" event starts an interval of that truck's emergency rows
+    events = pd.read_csv(out / "events.csv")
+    braking = events[events["reason"].str.startswith("emergency braking:")]
+    starts = {(iv["vehicle"], round(iv["t_start"], 2)) for iv in intervals}
+    began = {(v, round(t, 2)) for v, t in zip(braking["vehicle"], braking["t"], strict=True)}
+    assert began <= starts, (began, starts)
+    assert len(intervals) >= len(braking) == env["events"]["emergency_braking"]
+    if intervals:  # what is left: the emergency intervals, within the emergency envelope
+        e = scenario.controller.envelope
+        assert overall["a_x_2s_min_mps2"] >= -e.d_emergency, name
+        assert overall["jerk_1s_max_mps3"] <= e.jerk_emergency + 1e-6, name
+    else:
+        assert normal == overall, name
+
+
+def test_collision_avoidance_braking_within_the_emergency_envelope(tmp_path):
+    """README, "The co-simulation, measured": aggressive_traffic with seed 2 needs
+    collision-avoidance braking once (V4 at 39.8 s, for 0.4 s, an intruder 2.5 m ahead): that
+    interval is held to the emergency envelope, the rest of the run to the normal one. Its 1 s
+    jerk (measured 3.3 m/s^3) is beyond the normal 2.5 m/s^3: the normal limits on the whole run
+    would fail here; without the interval, 2.0 m/s^3."""
+    out = tmp_path / "out"
+    summary = run_cli(ROOT / "aggressive_traffic", out, 45.0, seed=2)
+    env = summary["envelope"]
+    assert summary["collisions_platoon"] == 0
+    assert env["events"]["emergency_braking"] >= 1
+    assert env["normal_driving"]["emergency_intervals"]
+    assert_envelope_holds("aggressive_traffic", load_scenario(ROOT / "aggressive_traffic"), out,
+                          summary)  # fmt: skip
+    assert env["overall"]["jerk_1s_max_mps3"] > 2.5  # the run needs the emergency envelope
 
 
 def test_string_stable_under_constant_time_headway(run):

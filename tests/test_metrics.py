@@ -340,6 +340,52 @@ def test_event_counts():
     assert env["events"] == c["overall"] and env["per_truck"]["V1"]["events"]["limit"] == 2
 
 
+def braking_frame(vehicle: str, decel: float) -> pd.DataFrame:
+    """25 m/s; from 5 to 6 s braking at ``decel``, from 6 to 7 s at 4 m/s^2 (the way back), from
+    7 to 12 s at 1 m/s^2."""
+    t = grid(0.0, 20.0)
+    a = np.where(t < 5.0, 0.0, np.where(t < 6.0, decel, np.where(t < 7.0, 4.0,
+                 np.where(t < 12.0, 1.0, 0.0))))  # fmt: skip
+    v_x = 25.0 - np.concatenate([[0.0], np.cumsum(a[:-1] * DT)])  # [m/s]
+    return frame(t, vehicle=vehicle, v_x=v_x)
+
+
+def test_normal_driving_leaves_out_the_emergency_braking():
+    """The emergency rows of one truck, widened by the 2 s window on both sides, are left out of
+    ``normal_driving`` for that truck alone, as a break; everything else counts."""
+    ts = pd.concat([braking_frame("V1", 5.5), braking_frame("V2", 3.0)], ignore_index=True)
+    ts = ts.sample(frac=1.0, random_state=1).reset_index(drop=True)  # any row order
+    flags = (ts["vehicle"] == "V1") & (ts["t"] >= 5.0) & (ts["t"] < 6.0 - 1e-9)  # V1's emergency
+    env = metrics.envelope(ts, None, VehicleParams(), emergency=flags.to_numpy())
+    nd = env["normal_driving"]
+    assert nd["margin_s"] == 2.0
+    assert nd["emergency_intervals"] == [{"vehicle": "V1", "t_start": 5.0, "t_end": 5.95}]
+    assert metrics.emergency_intervals(ts, list(flags)) == nd["emergency_intervals"]
+    with pytest.raises(ValueError, match="one flag per row"):
+        metrics.emergency_intervals(ts, flags.to_numpy()[1:])
+    o, n = env["overall"], nd["overall"]
+    assert o["a_x_min_mps2"] == pytest.approx(-5.5) and o["a_x_2s_min_mps2"] < -3.5
+    # V1's braking and its way back (5-8 s) are out; V2's 3 m/s^2 and 4 m/s^2 are normal driving
+    assert n["a_x_min_mps2"] == pytest.approx(-4.0)
+    assert n["a_x_2s_min_mps2"] == pytest.approx(-3.5)  # V2, 5-7 s: (3 + 4) / 2
+    v1 = metrics.normal_driving(metrics.accelerations(ts[ts["vehicle"] == "V1"]),
+                                nd["emergency_intervals"], DT)["overall"]  # fmt: skip
+    assert v1["a_x_min_mps2"] == pytest.approx(-1.0)  # V1 left: its 1 m/s^2 from 8 s on
+    assert v1["a_x_2s_min_mps2"] == pytest.approx(-1.0)
+    assert v1["jerk_1s_max_mps3"] == pytest.approx(1.0)  # the end of it at 12 s, nothing across
+    # the way back is within the widening: windows of 0.5 s would have let its 4 m/s^2 in
+    narrow = metrics.EnvelopeLimits(deceleration_window_s=0.5, jerk_window_s=0.5,
+                                    lateral_jerk_window_s=0.5)  # fmt: skip
+    acc1 = metrics.accelerations(ts[ts["vehicle"] == "V1"])
+    assert metrics.normal_driving(acc1, nd["emergency_intervals"], DT, narrow)["overall"][
+        "a_x_min_mps2"] == pytest.approx(-4.0)  # fmt: skip
+    # without emergency rows: as overall
+    for none in (None, np.zeros(len(ts), dtype=bool)):
+        plain = metrics.envelope(ts, None, VehicleParams(), emergency=none)
+        assert plain["normal_driving"]["overall"] == plain["overall"] == o
+        assert plain["normal_driving"]["emergency_intervals"] == []
+
+
 def test_envelope_is_json_without_nan():
     ts = pd.concat([chain(), lane_change_frame().assign(vehicle="V4")], ignore_index=True)
     ts.loc[ts.index[:5], "e_x"] = np.nan  # NaN in the inputs becomes no NaN in the outputs
@@ -348,7 +394,8 @@ def test_envelope_is_json_without_nan():
     text = json.dumps(env, allow_nan=False)
     assert json.loads(text) == env
     assert set(env) == {"overall", "per_truck", "lane_changes", "string_stability",
-                        "peak_slip_fraction", "events", "exceeded", "limits"}  # fmt: skip
+                        "peak_slip_fraction", "events", "normal_driving", "exceeded",
+                        "limits"}  # fmt: skip
     assert set(env["per_truck"]) == {"V1", "V2", "V3", "V4"}
     assert env["per_truck"]["V4"]["peak_slip_fraction"] == {"front": None, "rear": None}
     # an empty run: every figure None, nothing exceeded
