@@ -254,11 +254,6 @@ def test_no_collision_and_the_envelope_holds(run, intrusion):
     assert run.summary["envelope"]["events"]["emergency_braking"] == 0
 
 
-@pytest.mark.xfail(
-    strict=True,
-    raises=KeyError,
-    reason="issue #19: summary.json counts events by prefix (platoon_cosim.metrics."
-    "EVENT_PREFIXES), which has no 'replan:' kind yet: reported, not added here",
-)
 def test_the_new_plan_is_counted_in_the_summary(run, intrusion):
     assert run.summary["envelope"]["events"]["replan"] == 1
+    assert run.summary["envelope"]["per_truck"]["V2"]["events"]["replan"] == 1

@@ -323,10 +323,10 @@ def test_event_counts():
     c = metrics.event_counts(ev, ["V1", "V2", "V3", "V4"])
     speeds = {"limit_speed_lane": 0, "limit_speed_vtype": 0, "limit_speed_truck": 0}
     assert c["overall"] == {"limit": 5, "abort": 1, "fault": 1, "emergency_braking": 1,
-                            "injected_fault": 0, "trigger_not_fired": 0, **speeds,
+                            "injected_fault": 0, "trigger_not_fired": 0, "replan": 0, **speeds,
                             "limit_speed_lane": 1, "limit_speed_truck": 1}  # fmt: skip
     assert c["per_truck"]["V1"] == {"limit": 2, "abort": 0, "fault": 0, "emergency_braking": 0,
-                                    "injected_fault": 0, "trigger_not_fired": 0,
+                                    "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
                                     **speeds}  # fmt: skip
     assert c["per_truck"]["V2"]["limit_speed_lane"] == 1 and c["per_truck"]["V2"]["limit"] == 1
     assert c["per_truck"]["V4"]["limit_speed_truck"] == 1 and c["per_truck"]["V4"]["limit"] == 1
