@@ -5,10 +5,11 @@ templates) on the bundled straight highway and on a curve of 600 m radius built 
 netconvert, with background traffic of 600 veh/h per lane.
 
 1. A sweep: leader speed 15 / 25 / 33 m/s x straight / 600 m curve x cut-in / cut-out x constant
-   spacing (d0 = 20 m) / constant time headway (d0 = 15 m, T_h = 0.8 s). No platoon collision;
-   the manoeuvre ends inside the run (completed, or ended by the supervisor with a reason); the
-   envelope figures of ``tests/test_cosim.py::test_envelope_holds``; no truck leaves its lane
-   other than by a lane change.
+   spacing (d0 = 20 m) / constant time headway (d0 = 15 m, T_h = 0.8 s), the curve drawn with a
+   vertex every 20 m as OSM and netconvert draw arcs. No platoon collision; every manoeuvre
+   completes inside the run; the envelope figures of ``tests/test_cosim.py::test_envelope_holds``;
+   plain following within e_y^s of the lane centre (but at 33 m/s on the curve, open); no truck
+   leaves its lane other than by a lane change.
 2. Stop-and-go: the leader stops for 10 s and drives off again; a cut-in is requested while the
    platoon stands.
 3. A SUMO-driven leader faster than the trucks' top speed.
@@ -55,12 +56,14 @@ from platoon_cosim.scenario import load_scenario
 
 # -- the variants ----------------------------------------------------------------------------------
 TRIGGER = 15.0  # [s]
-#: The sweep's supervisor: a manoeuvre not done 30 s after its request is ended (aborted, or
-#: completed if its lane changer has crossed; default 60 s), so that every manoeuvre must have
-#: ended, with a reason, inside the short run. SWEEP_END leaves a lane change that the end
-#: starts (an abort sends the lane changer back) lane_change_timeout = 10 s to finish, plus 1 s.
-SWEEP_SAFETY = {"manoeuvre_timeout": 30.0}
-SWEEP_END = TRIGGER + 30.0 + 10.0 + 1.0
+#: The sweep's supervisor: the default, a manoeuvre not done 60 s after its request is ended
+#: (aborted, or completed if its lane changer has crossed), so that every manoeuvre must have
+#: ended, with a reason, inside the run. SWEEP_END leaves a lane change that the end starts (an
+#: abort sends the lane changer back) lane_change_timeout = 10 s to finish, plus 1 s. (A 30 s
+#: timeout ended manoeuvres that were waiting for a safe gap in traffic or in the middle of
+#: their lane change: 9 of the 24.)
+SWEEP_SAFETY = {"manoeuvre_timeout": 60.0}
+SWEEP_END = TRIGGER + 60.0 + 10.0 + 1.0
 POLICIES = {"cs": "constant-spacing", "cth": "constant-time-headway"}
 
 SWEEP: dict[str, dict[str, Any]] = {
@@ -193,14 +196,21 @@ def test_sweep_no_platoon_collision(runs, variant):
     assert s["collisions_platoon"] == 0, f"min_gap_m = {s['min_gap_m']}"
 
 
+#: Sweep variants whose manoeuvre the physics rules out inside the run, and why (none: every
+#: manoeuvre of the sweep must complete).
+CANNOT_COMPLETE: dict[str, str] = {}
+
+
 @sweep
-def test_sweep_manoeuvre_ends(runs, variant):
-    """Completed (lane-changing back to vehicle-following), or ended by the supervisor with an
-    ``abort:`` or ``timeout:`` reason, inside the run."""
+def test_sweep_manoeuvre_completes(runs, variant):
+    """Every manoeuvre of the sweep completes (lane-changing back to vehicle-following) inside
+    the run, but those of :data:`CANNOT_COMPLETE`, which must end with the supervisor's reason."""
     run = runs.get(variant)
     outcome, reason = manoeuvre_outcome(run.events, run.variant.trigger_time)
-    assert outcome in ("completed", "timeout", "aborted"), f"{outcome}: {reason}"
-    assert reason, outcome
+    if variant in CANNOT_COMPLETE:
+        assert outcome in ("timeout", "aborted") and reason, f"{outcome}: {reason}"
+    else:
+        assert outcome == "completed", f"{outcome}: {reason}"
 
 
 @sweep
@@ -220,6 +230,43 @@ def assert_stays_in_lane(run: Run) -> None:
     assert abs(worst["e_y"]) <= LANE_DEPARTURE_M, (
         f"{worst['vehicle']} e_y = {worst['e_y']:.2f} m at {worst['t']:.2f} s "
         f"({worst['phase']}, v_x = {worst['v_x']:.2f} m/s)"
+    )
+
+
+#: Plain following (vehicle-following, no manoeuvre of the truck's own: ``manoeuvring`` False)
+#: keeps |e_y| within e_y^s of Table III from this long after the start on (the trucks are
+#: taken over at 0 s) [s], curves and their ends included (issue #19).
+SETTLED_AFTER_S = 10.0
+
+
+#: Sweep variants whose plain following leaves e_y^s, and why (issue #19, open): at 33 m/s on the
+#: 600 m curve (1.8 m/s^2 of lateral acceleration) the arc's entry and exit, a step of the
+#: curvature smoothed over 25 m (0.75 s), leave a transient of 0.056-0.067 m (measured); the
+#: controllers read the curvature where each truck is. A preview made it worse (measured on a
+#: 600 m arc drawn every 21 m at 35 m/s: 0.063 m without, 0.106 m with the desired yaw rate
+#: 0.15 s ahead, 0.54 m with the whole road state 0.3 s ahead): the trucks cut into the turn.
+PLAIN_FOLLOWING_OPEN = {
+    f"33mps-curve600-{m}-{p}": "issue #19: arc entry/exit transient 0.056-0.067 m > e_y^s at 33 m/s"
+    for m in ("cut-in", "cut-out")
+    for p in POLICIES
+}
+
+
+@pytest.mark.parametrize("variant", [
+    pytest.param(v, marks=pytest.mark.xfail(strict=True, reason=PLAIN_FOLLOWING_OPEN[v]))
+    if v in PLAIN_FOLLOWING_OPEN else v
+    for v in SWEEP
+])  # fmt: skip
+def test_sweep_plain_following_keeps_the_lane_centre(runs, variant):
+    run = runs.get(variant)
+    ts = run.ts
+    plain = ts[(ts["t"] >= SETTLED_AFTER_S) & (ts["phase"] == "vehicle-following")
+               & ~ts["manoeuvring"].astype(bool)]  # fmt: skip
+    e_y_s = load_scenario(run.variant.folder).controller.outer_loop.e_y_s
+    worst = plain.loc[plain["e_y"].abs().idxmax()]
+    assert abs(worst["e_y"]) <= e_y_s, (
+        f"{worst['vehicle']} e_y = {worst['e_y']:.3f} m at {worst['t']:.2f} s "
+        f"(v_x = {worst['v_x']:.2f} m/s, kappa = {worst['kappa']:.5f} 1/m)"
     )
 
 
@@ -314,6 +361,11 @@ def test_curve_bias(runs):
     window = ts[ts["t"].between(lo, hi)]
     worst = window.groupby("vehicle")["e_y"].agg(lambda e: e.abs().max())
     assert (worst <= e_y_s / 2).all(), f"max |e_y| in [{lo:.1f}, {hi:.1f}] s: {worst.to_dict()}"
+    # and no steady spacing error behind the SUMO-driven leader (V1), whose speed SUMO reports in
+    # its own length of lane 0, 0.63 % short of the ground it covers on this arc (road.py,
+    # Road.speed_scale): read as reported, it held V1 0.4 m behind its spacing (notebook 03)
+    spacing = window.groupby("vehicle")["e_x"].agg(lambda e: e.abs().max())
+    assert (spacing <= 0.05).all(), f"max |e_x| in [{lo:.1f}, {hi:.1f}] s: {spacing.to_dict()}"
 
 
 # -- the generator ---------------------------------------------------------------------------------
