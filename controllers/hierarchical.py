@@ -24,9 +24,15 @@ the truck's reach while its force is at a bound (:func:`within_reach`).
 Speed limits (``controllers.speed_limits``; with the envelope): the truck keeps
 :attr:`TruckMeasurement.v_x_limit` (the lowest of the lane's, its speed limiter's and the trucks'
 legal limit) and ``v_x_max`` through a cap that falls to a lower limit at ``d_speed_limit``
-(:func:`~controllers.speed_limits.speed_cap`). The cap cuts the predecessor's speed of (33) and
-(16) (a leader faster than the limit is followed at the limit), the reference itself, the outer
-loop's bound ``v_x^r = v_pred - u1 <= cap`` of (8) and the inner loop's governor.
+(:func:`~controllers.speed_limits.speed_cap`). The cap cuts the reference (33) over the inner
+horizon, holds the inner loop's governor and bounds the outer loop's plan,
+``v_x^r = v_pred - u1 <= cap`` of (8). A predecessor faster than the cap (a leader or an
+intruder beyond the limit) is followed at the cap: its speed in (16) and (33) is cut at the cap
+(:func:`predecessor_speed`) as far as the plan can reach it, so that a truck at its limit sees
+neither the predecessor's speed nor its changes above the limit (measured: uncut, a SUMO leader
+at 1.2 times the limits that braked for a lower one took the trucks behind it from -1.83 to
+-2.85 m/s^2), while a truck more than :data:`WINDUP_LEAD` below its cap is planned as without
+it, with the true predecessor's speed in its error model (15a).
 
 Other topologies (Remark 6, (38), ``controllers.topology``): at an outer instant ``k`` a truck
 uses its neighbours' *assumed* trajectories ``x_j(1..h|k)``, passed in
@@ -221,8 +227,8 @@ class TruckController:
             limit = min(m.v_x_limit, v_top)
             cap, falling = speed_cap(self._cap, limit, v_now, env.d_speed_limit, self.tau2)
             self._cap = cap
-            cut = v_pred > cap + _CUT_TOLERANCE
-            v_pred = min(v_pred, cap)  # the predecessor's speed of (16), (33), at most the cap
+            v_pred = predecessor_speed(m.v_x_pred, cap, v_now)  # of (16), (33)
+            cut = v_pred < m.v_x_pred - _CUT_TOLERANCE  # followed at the cap, not at its speed
         a_e = m.emergency_deceleration if env is not None else None
         emergency = a_e is not None
         if self._emergency and not emergency:  # over: restart from what the truck does
@@ -289,7 +295,10 @@ class TruckController:
             if falling:
                 caps = np.maximum(cap - env.d_speed_limit * self.tau2 * np.arange(zeta.shape[0]),
                                   min(m.v_x_limit, v_top))  # fmt: skip
-            cut = cut or bool(np.any(zeta[:, 0] > caps + _CUT_TOLERANCE))
+            # reported where the truck is within its plan's reach of the cap (a reference above
+            # it far beyond the truck's speed is the plan of a new predecessor's first step)
+            near = v_now >= cap - WINDUP_LEAD
+            cut = cut or (near and bool(np.any(zeta[:, 0] > caps + _CUT_TOLERANCE)))
             zeta[:, 0] = np.minimum(zeta[:, 0], caps)
             if a_e is not None:  # brake along a ramp at the needed deceleration
                 a = min(a_e, env.d_emergency)
@@ -379,6 +388,33 @@ class TruckController:
         zeta[:, 0] += v_x_pred
         zeta[:, 2] += gamma_des
         return zeta
+
+
+def predecessor_speed(v_pred: float, cap: float, v_x: float) -> float:
+    """The predecessor's speed of (16), (33) for a truck whose speed is capped at ``cap``.
+
+    ``min(v_pred, cap + max(0, cap - WINDUP_LEAD - v_x))`` [m/s]: at the cap for a truck that
+    its plan can take there (the anti-windup keeps the plan within :data:`WINDUP_LEAD` of the
+    truck's speed), unchanged for one that is more than that below it; in between the cut rises
+    with the distance to the cap, so that it is continuous in the truck's speed.
+
+    Parameters
+    ----------
+    v_pred
+        The desired predecessor's speed [m/s].
+    cap
+        The truck's speed cap [m/s] (:func:`controllers.speed_limits.speed_cap`).
+    v_x
+        The truck's speed [m/s].
+
+    Returns
+    -------
+    float
+        The speed [m/s].
+    """
+    if not v_pred > cap:
+        return v_pred
+    return min(v_pred, cap + max(0.0, cap - WINDUP_LEAD - v_x))
 
 
 def within_reach(

@@ -129,6 +129,17 @@ def test_speed_cap_falls_at_the_planned_deceleration():
     assert speed_cap(30.0, 22.2, 24.0, b, dt)[0] == pytest.approx(24.0 - b * dt)
 
 
+def test_a_faster_predecessor_is_seen_at_the_cap_within_the_plans_reach():
+    from controllers.hierarchical import WINDUP_LEAD, predecessor_speed
+
+    assert predecessor_speed(20.0, 25.0, 20.0) == 20.0  # slower than the cap: its own speed
+    assert predecessor_speed(30.0, 25.0, 25.0) == 25.0  # a truck at its cap: at the cap
+    assert predecessor_speed(30.0, 25.0, 25.0 - WINDUP_LEAD) == 25.0
+    assert predecessor_speed(30.0, 25.0, 21.0) == pytest.approx(27.0)  # continuous in v_x
+    # far below its cap (the plan leads the truck by WINDUP_LEAD at most): as without one
+    assert predecessor_speed(33.0, 30.0, 20.0) == 33.0
+
+
 # -- the envelope with a limit ----------------------------------------------------------------------
 def test_outer_bound_and_governor_at_the_limit():
     base = outer_params(OuterLoopParams(), ENV, TRUCK.v_x_max)
