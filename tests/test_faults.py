@@ -9,6 +9,7 @@ manoeuvres stop, and no platoon truck collides with anything.
 
 from __future__ import annotations
 
+import re
 import shutil
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -23,6 +24,7 @@ from controllers.supervisor import FaultParams
 from platoon_cosim import metrics
 
 MRM = FaultParams()
+
 #: case -> (the [[fault]] table, end [s])
 CASES = {
     "drive-lost": ('vehicle = "V1"\nt = 20.0\nkind = "actuator"\nactuator = "drive"\n'
@@ -33,6 +35,11 @@ CASES = {
     "spin": ('vehicle = "V1"\nt = 20.0\nkind = "yaw-disturbance"\nyaw_rate = 3.0', 45.0),
     "small-gust": ('vehicle = "V1"\nt = 20.0\nkind = "yaw-disturbance"\nyaw_rate = 0.05', 70.0),
 }  # fmt: skip
+
+
+def injected(name: str) -> float:
+    """When case ``name``'s fault is injected: its table's ``t`` [s]."""
+    return float(re.search(r"^t = ([\d.]+)$", CASES[name][0], re.M)[1])
 
 
 class Run:
@@ -92,7 +99,10 @@ def test_lost_drive_is_found_and_the_truck_stops_in_its_lane(runs):
     why = run.reasons("fault: V1 ")["reason"].iloc[0]
     assert why.startswith("fault: V1 drive/brake force 0.0 kN where the commands give")
     assert "minimal-risk manoeuvre: braking to standstill in lane 0" in why
-    assert 20.5 <= t_f <= 23.0  # found once it needs its drive, after deviation_time
+    # README: "found 2 s after it fails, when the truck needs it" (measured 2.00 s): the twin's
+    # deviation rises to force_deviation on a ramp of about 0.17 m/s^2 per s (the truck slows
+    # and asks for more drive), so 0.2 s is 0.03 m/s^2 of it, a tenth of the threshold [s]
+    assert t_f - injected("drive-lost") == pytest.approx(2.0, abs=0.2)
     v1 = run.ts[run.ts["vehicle"] == "V1"].set_index("t")
     # the stop: about the manoeuvre's deceleration (2 s averages; the actuators' lags add a
     # little when it tracks the ramp), then standing
@@ -117,7 +127,10 @@ def test_lost_drive_is_found_and_the_truck_stops_in_its_lane(runs):
 def test_yaw_disturbance_beyond_the_tyres_is_a_fault(runs):
     run = runs["yaw-disturbance"]
     t_f = fault_time(run, "V1")
-    assert 20.0 <= t_f <= 21.0
+    # README: "found in 0.3 s (slip beyond the tyre's peak)", measured 0.30 s: the rear slip
+    # is 0.997 of the peak one step (0.05 s) before and 1.069 at it, 0.911 two steps before, so
+    # the tolerance is two steps [s]
+    assert t_f - injected("yaw-disturbance") == pytest.approx(0.3, abs=0.1)
     assert "slip angle" in run.reasons("fault: V1 ")["reason"].iloc[0]
     v1 = run.ts[run.ts["vehicle"] == "V1"].set_index("t")
     assert v1.loc[t_f + 14.0 :, "v_x"].max() < 0.1  # stopped
@@ -128,7 +141,10 @@ def test_yaw_disturbance_beyond_the_tyres_is_a_fault(runs):
 def test_a_stuck_steering_in_a_lane_change_aborts_it_and_the_follower_keeps_clear(runs):
     run = runs["steering-stuck-in-lane-change"]
     t_f = fault_time(run, "V2")
-    assert 50.0 < t_f <= 51.5
+    # README: "found within 0.6 s" (measured 0.55 s): a deviation must last deviation_time
+    # (0.5 s), and the commanded angle leaves the stuck one by steer_deviation within a step
+    # (0.0202 rad at the injection, 0.035 rad a step later) [s]
+    assert MRM.deviation_time <= t_f - injected("steering-stuck-in-lane-change") <= 0.6 + 1e-9
     why = run.reasons("fault: V2 ")["reason"].iloc[0]
     assert why.startswith("fault: V2 steering angle") and why.endswith(
         f"at {MRM.mrm_steering_deceleration:g} m/s^2"
@@ -152,11 +168,14 @@ def test_a_spinning_truck_is_handed_back_to_sumo(runs):
     assert run.ts[(run.ts["vehicle"] == "V1") & (run.ts["t"] > t_r)].empty  # no longer ours
     # the run carries on with the others, which keep clear of it: SUMO puts the spun truck
     # 5.6 m ahead of V2 in its lane, closing at 6 m/s; V2's collision avoidance (an emergency
-    # braking event) stops short of it
+    # braking event) stops short of it, 0.6 m (README; measured 5.6 m and 0.61 m)
     after = run.ts[run.ts["t"] > t_r + 10.0]
     assert set(after["vehicle"]) == {"V2", "V3"}
-    assert len(run.reasons("emergency braking: V2")) >= 1
-    assert run.summary["min_gap_m"] > 0.3
+    braking = run.reasons("emergency braking: V2")
+    assert len(braking) >= 1
+    gap = float(re.search(r"gap ([\d.]+) m", braking["reason"].iloc[0])[1])
+    assert gap == pytest.approx(5.6, abs=0.3)  # [m]
+    assert run.summary["min_gap_m"] == pytest.approx(0.6, abs=0.3)  # [m]
 
 
 def test_a_small_gust_is_no_fault(runs):
