@@ -220,10 +220,10 @@ class TruckController:
         outer_result = None
         env = self.envelope
         v_now = float(m.xhat[0])
-        v_top = self.inner.vehicle.v_x_max  # (8)
-        cap, falling, cut = math.inf, False, False
+        v_top, cap, falling, cut = math.inf, math.inf, False, False
         v_pred = m.v_x_pred
         if env is not None:
+            v_top = self.inner.vehicle.v_x_max  # (8)
             limit = min(m.v_x_limit, v_top)
             cap, falling = speed_cap(self._cap, limit, v_now, env.d_speed_limit, self.tau2)
             self._cap = cap
