@@ -433,6 +433,7 @@ class PlatoonController:
                 fsm.VehicleObs(
                     id=vid, s=me.s, v=me.v_x, lane=lanes[vid], e_x=float(e[0]), e_y=float(e[1]),
                     length=me.length,
+                    at_cap=vid in binding and me.v_x >= binding[vid].speed - AT_CAP_TOLERANCE,
                 )
             )  # fmt: skip
         obs = fsm.Observation(
@@ -877,6 +878,9 @@ class PlatoonController:
         self._episodes[key] = t
 
 
+#: A truck this close below its binding speed limit is held at its cap (``VehicleObs.at_cap``):
+#: it closes no gap faster [m/s].
+AT_CAP_TOLERANCE = 0.1
 #: Bumper-to-bumper gap collision avoidance keeps at standstill [m].
 STANDSTILL_GAP = 2.0
 #: Lateral offset below which two vehicles' bodies overlap [m] (a truck's width).

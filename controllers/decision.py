@@ -114,6 +114,10 @@ class VehicleObs:
     e_x: float = 0.0  # spacing error (14) to its current desired predecessor [m]
     e_y: float = 0.0  # lateral error to its current desired centreline [m]
     length: float = 12.0  # vehicle length [m]
+    # held at its speed cap (its binding limit: top speed, limiter, legal limit, lane, curve): it
+    # cannot close a gap to a predecessor at the same cap, so a spacing error behind its slot
+    # (e_x > e_x^s) does not hold up (20); it closes the gap when the speed ahead falls below
+    at_cap: bool = False
 
 
 @dataclass(frozen=True, slots=True)
@@ -344,9 +348,14 @@ def step(
             queue.append(req)
     st = replace(state, queue=tuple(queue))
 
-    def in_c(vid: str) -> bool:  # (20)
+    def in_c(vid: str) -> bool:  # (20), a truck held at its cap behind its slot included
         v = obs.vehicle(vid)
-        return v is not None and abs(v.e_x) <= e_x_s and abs(v.e_y) <= e_y_s
+        return (v is not None and abs(v.e_y) <= e_y_s
+                and (abs(v.e_x) <= e_x_s or (v.at_cap and v.e_x > e_x_s)))  # fmt: skip
+
+    def capped(*vids: str | None) -> str:
+        """What (20) let pass for trucks held at their cap: ``""`` if nothing."""
+        return _cap_note(obs, [v for v in vids if v], e_x_s)
 
     reason = ""
     if fault and st.active is not None:  # the manoeuvre stops: aborted, or done if crossed
@@ -450,6 +459,7 @@ def step(
                 obs.t,
                 req.vehicle,
                 "gap generated, (20) holds, target lane safe"
+                + capped(req.vehicle, _member_after(st.members, req.behind or ""))
                 if req.kind is Kind.CUT_IN
                 else "target lane safe",
                 events,
@@ -467,7 +477,8 @@ def step(
                         Phase.VEHICLE_FOLLOWING,
                         obs.t,
                         req.vehicle,
-                        f"{req.vehicle} in the platoon's lane, (20) holds",
+                        f"{req.vehicle} in the platoon's lane, (20) holds"
+                        + capped(req.vehicle, nxt),
                         events,
                     )
                     st = _done(st)
@@ -506,7 +517,8 @@ def step(
                         Phase.VEHICLE_FOLLOWING,
                         obs.t,
                         req.vehicle,
-                        f"{req.vehicle} in its target lane, (20) holds",
+                        f"{req.vehicle} in its target lane, (20) holds"
+                        + capped(req.vehicle, after),
                         events,
                     )
                     st = _done(st)
@@ -857,6 +869,16 @@ def _leave(st: FsmState, req: Request, obs: Observation) -> FsmState:
     )
 
 
+def _cap_note(obs: Observation, vids: list[str], e_x_s: float) -> str:
+    """``"; V3 0.75 m behind its spacing, held at its speed cap"`` for each such truck."""
+    out = [
+        f"; {v.id} {v.e_x:.2f} m behind its spacing, held at its speed cap"
+        for vid in vids
+        if (v := obs.vehicle(vid)) is not None and v.at_cap and v.e_x > e_x_s
+    ]
+    return "".join(out)
+
+
 def _outside_20(obs: Observation, vids: list[str], e_x_s: float, e_y_s: float) -> str:
     """Which errors of ``vids`` are outside the switching set (20), with figures ('' if none)."""
     out = []
@@ -869,7 +891,7 @@ def _outside_20(obs: Observation, vids: list[str], e_x_s: float, e_y_s: float) -
             ("e_x", "spacing", v.e_x, e_x_s),
             ("e_y", "lateral", v.e_y, e_y_s),
         ):
-            if e > tol:
+            if e > tol and not (name == "e_x" and v.at_cap):  # behind at its cap: (20) holds
                 out.append(f"{what} error of {vid} {e:.2f} m > {name}^s {tol} m")
             elif e < -tol:
                 out.append(f"{what} error of {vid} {e:.2f} m < -{name}^s -{tol} m")

@@ -76,10 +76,15 @@ class EnvelopeParams:
     # deceleration planned for a lower speed limit [m/s^2], at most d_max: ahead, it is met by
     # its start; below the truck's speed, the truck slows to it at this (controllers.speed_limits)
     d_speed_limit: float = 1.0
+    # steady lateral acceleration a curve may ask of the truck [m/s^2]: the speed reference
+    # yields to sqrt(a_lat_curve / kappa) where the lane's curvature kappa asks for more
+    # (controllers.speed_limits, "speed-curve"); comfort for a heavy vehicle, well below the
+    # rollover threshold of a laden truck (about 3.5 m/s^2, 0.35 g)
+    a_lat_curve: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("a_max", "d_max", "jerk_max", "a_lat_max", "jerk_lat_max", "d_emergency",
-                     "jerk_emergency", "d_speed_limit"):  # fmt: skip
+                     "jerk_emergency", "d_speed_limit", "a_lat_curve"):  # fmt: skip
             _checks.positive(name, getattr(self, name))
         if self.d_speed_limit > self.d_max:
             raise ParameterError(

@@ -9,13 +9,16 @@ source             what                                                       ev
 vType maxSpeed     the truck's speed limiter, as SUMO has it                  ``speed-vtype``
 truck limit        the legal limit of trucks (``[platoon] truck_speed_limit``)  ``speed-truck``
 lane limit         the network's lane speed where the truck is, and ahead     ``speed-lane``
+curve speed        ``sqrt(a_lat_curve / kappa)`` of the lane's curvature,     ``speed-curve``
+                   where the truck is and ahead (``[envelope] a_lat_curve``)
 =================  =========================================================  ==============
 
 The world reads them (the co-simulation: ``platoon_cosim.loop``) and hands them over each step
 as :class:`SpeedLimits`, arrays over the trucks (STYLE.md 18); nothing here knows where they come
 from. Two rules make the limits drivable inside the envelope (``controllers.envelope``):
 
-* **A lower lane limit ahead** is met by the time the truck's front reaches it: the speed allowed
+* **A lower lane limit or a curve ahead** is met by the time the truck's front reaches it: the
+  speed allowed
   now is the highest from which the truck slows to the limit ``L`` at ``d_speed_limit`` (1 m/s^2,
   a comfortable deceleration, well below ``d_max``) by :data:`APPROACH_MARGIN_S` at ``L`` before
   it, :func:`approach_speed`, ``v = sqrt(L^2 + 2 b max(g - L T, 0))`` for a gap ``g`` [m] to it.
@@ -57,7 +60,7 @@ __all__ = [
 
 #: The sources of a binding speed limit, as named in ``limit:`` events (``"top-speed"``: the
 #: speed range (8), reported by ``controllers.coordinator`` as before these limits existed).
-SOURCES = ("top-speed", "speed-vtype", "speed-truck", "speed-lane")
+SOURCES = ("top-speed", "speed-vtype", "speed-truck", "speed-lane", "speed-curve")
 #: How long before a lower lane limit the truck is to be at it [s], at that limit's speed: the
 #: two loops follow a falling reference about a second behind (measured on the plant at 1 m/s^2).
 APPROACH_MARGIN_S = 2.0
@@ -84,6 +87,12 @@ class SpeedLimits:
         ``(n,)`` each truck's speed limiter, SUMO's vType ``maxSpeed`` [m/s].
     truck
         The legal limit of trucks [m/s] (``[platoon] truck_speed_limit``), the same for all.
+    curve
+        ``(n,)`` the speed at which the lane's curvature where each truck's front is gives
+        ``a_lat_curve`` [m/s] (``None``: no curve anywhere).
+    curve_gap, curve_limit
+        ``(n, m)`` the same ahead: distances [m] and speeds [m/s], ``inf`` padded (``None``:
+        none).
     """
 
     vehicles: tuple[str, ...]
@@ -92,6 +101,9 @@ class SpeedLimits:
     ahead_limit: FloatArray
     vtype: FloatArray
     truck: float = math.inf
+    curve: FloatArray | None = None
+    curve_gap: FloatArray | None = None
+    curve_limit: FloatArray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.vehicles)
@@ -111,6 +123,17 @@ class SpeedLimits:
             raise ParameterError(
                 "truck", f"expected a positive speed [m/s] or inf, got {self.truck!r}"
             )
+        if self.curve is not None and np.shape(self.curve) != (n,):
+            raise ParameterError("curve", f"expected shape ({n},), got {np.shape(self.curve)}")
+        gap_shape = None if self.curve_gap is None else np.shape(self.curve_gap)
+        lim_shape = None if self.curve_limit is None else np.shape(self.curve_limit)
+        if gap_shape != lim_shape or (
+            gap_shape is not None and (len(gap_shape) != 2 or gap_shape[0] != n)
+        ):
+            raise ParameterError(
+                "curve_gap", f"expected curve_gap and curve_limit of one shape ({n}, m), got "
+                f"{gap_shape} and {lim_shape}",
+            )  # fmt: skip
 
     @classmethod
     def none(cls, vehicles: tuple[str, ...] = ()) -> SpeedLimits:
@@ -166,7 +189,7 @@ def approach_speed(
 def binding_limits(
     limits: SpeedLimits, v_x_max: float, deceleration: float
 ) -> dict[str, TruckLimit]:
-    """The limit that binds each truck: the lowest of its four (module docstring).
+    """The limit that binds each truck: the lowest of its five (module docstring).
 
     Parameters
     ----------
@@ -175,7 +198,8 @@ def binding_limits(
     v_x_max
         The top of the speed range (8) [m/s].
     deceleration
-        The deceleration planned for a lower lane limit ahead [m/s^2] (``d_speed_limit``).
+        The deceleration planned for a lower lane limit or a curve ahead [m/s^2]
+        (``d_speed_limit``).
 
     Returns
     -------
@@ -185,22 +209,42 @@ def binding_limits(
     n = len(limits.vehicles)
     if n == 0:
         return {}
-    approach = approach_speed(limits.ahead_limit, limits.ahead_gap, deceleration)
-    k = np.argmin(approach, axis=1) if approach.shape[1] else np.zeros(n, dtype=int)
+    inf = np.full(n, np.inf)
     rows = np.arange(n)
-    ahead = approach[rows, k] if approach.shape[1] else np.full(n, np.inf)
-    lane_ahead = ahead < limits.lane
-    lane = np.where(lane_ahead, ahead, limits.lane)
-    table = np.stack([np.full(n, v_x_max), limits.vtype, np.full(n, limits.truck), lane], axis=1)
+
+    def lowest(here: FloatArray, gap: FloatArray | None, lim: FloatArray | None) -> tuple[
+        FloatArray, FloatArray, FloatArray, FloatArray
+    ]:  # fmt: skip
+        """The speed allowed by a limit here and lower ones ahead, and which one binds."""
+        if gap is None or lim is None or gap.shape[1] == 0:
+            return here, np.zeros(n, dtype=bool), here, np.zeros(n)
+        approach = approach_speed(lim, gap, deceleration)
+        k = np.argmin(approach, axis=1)
+        ahead = approach[rows, k]
+        is_ahead = ahead < here
+        value = np.where(is_ahead, lim[rows, k], here)
+        return (
+            np.where(is_ahead, ahead, here),
+            is_ahead,
+            value,
+            np.where(is_ahead, gap[rows, k], 0.0),
+        )
+
+    lane = lowest(limits.lane, limits.ahead_gap, limits.ahead_limit)
+    curve_here = inf if limits.curve is None else limits.curve
+    curve = lowest(curve_here, limits.curve_gap, limits.curve_limit)
+    table = np.stack(
+        [np.full(n, v_x_max), limits.vtype, np.full(n, limits.truck), lane[0], curve[0]], axis=1
+    )
     which = np.argmin(table, axis=1)  # the first minimum: SOURCES' order on a tie
     out = {}
     for i, vid in enumerate(limits.vehicles):
         j = int(which[i])
         speed = float(table[i, j])
-        if j == 3 and lane_ahead[i]:
-            kk = int(k[i])
-            out[vid] = TruckLimit(speed, SOURCES[j], float(limits.ahead_limit[i, kk]),
-                                  float(limits.ahead_gap[i, kk]))  # fmt: skip
+        if j >= 3:  # a lane limit or a curve: its value and where it starts
+            _, is_ahead, value, gap = lane if j == 3 else curve
+            out[vid] = TruckLimit(speed, SOURCES[j], float(value[i]),
+                                  float(gap[i]) if is_ahead[i] else 0.0)  # fmt: skip
         else:
             out[vid] = TruckLimit(speed, SOURCES[j], speed)
     return out
@@ -249,7 +293,10 @@ def limit_text(vid: str, lim: TruckLimit, v_x_max: float) -> str:
         "speed-vtype": f"held at its speed limiter (vType maxSpeed) {lim.limit:.1f} m/s",
         "speed-truck": f"held at the trucks' speed limit {lim.limit:.1f} m/s",
         "speed-lane": f"held at the lane's speed limit {lim.limit:.1f} m/s",
+        "speed-curve": f"held at the curve's speed {lim.limit:.1f} m/s",
     }[lim.source]
     if lim.source == "speed-lane" and lim.gap > 0:
         what = f"slowing for the lane's speed limit {lim.limit:.1f} m/s {lim.gap:.0f} m ahead"
+    if lim.source == "speed-curve" and lim.gap > 0:
+        what = f"slowing for a curve {lim.gap:.0f} m ahead, to {lim.limit:.1f} m/s"
     return f"limit: {vid} {what}" + ("" if lim.source == "top-speed" else f" ({lim.source})")

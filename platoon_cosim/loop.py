@@ -431,6 +431,59 @@ def lane_limits(road: Road, road_lane: int) -> tuple[tuple[float, float], ...]:
     return tuple(out)
 
 
+#: Spacing of the samples of a lane's curve speed [m].
+CURVE_SAMPLE_M = 5.0
+
+
+@functools.lru_cache(maxsize=64)
+def curve_speeds(road: Road, road_lane: int, a_lat: float) -> tuple[FloatArray, FloatArray]:
+    """The speed at which road lane ``road_lane``'s curvature asks for ``a_lat``, along the road.
+
+    ``sqrt(a_lat / |kappa_lane|)`` with ``kappa_lane = kappa / (1 - kappa d)`` the curvature of
+    the lane's centreline at offset ``d`` (:meth:`Road.curvature`, the fitted reference line's),
+    every :data:`CURVE_SAMPLE_M` metres; ``inf`` on a straight. Computed once per road, lane and
+    ``a_lat``.
+
+    Returns
+    -------
+    tuple of ndarray
+        ``s`` [m] and the speeds [m/s].
+    """
+    d = road.lane_offsets()[road_lane]
+    s = np.arange(0.0, road.length + CURVE_SAMPLE_M, CURVE_SAMPLE_M)
+    kappa = np.array([road.curvature(float(x)) for x in s])
+    lane = np.abs(kappa / (1.0 - kappa * d))
+    with np.errstate(divide="ignore"):
+        v = np.where(lane > 1e-9, np.sqrt(a_lat / np.maximum(lane, 1e-300)), np.inf)
+    return s, v
+
+
+def _curve_limits(
+    road: Road, fronts: list[tuple[float, int]], a_lat: float, preview: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Each truck's curve speed at its front, and the lower ones ahead (each below the nearer)."""
+    n = len(fronts)
+    here = np.empty(n)
+    rows: list[list[tuple[float, float]]] = []
+    for i, (front, lane) in enumerate(fronts):
+        s, v = curve_speeds(road, lane, a_lat)
+        j = min(max(int(front // CURVE_SAMPLE_M), 0), len(s) - 1)
+        here[i] = low = float(v[j])
+        row = []
+        hi = min(len(s), j + 2 + int(preview // CURVE_SAMPLE_M))
+        window = v[j + 1 : hi]
+        if window.size and float(window.min()) < low:
+            for k in np.flatnonzero(window < np.minimum.accumulate(np.r_[low, window])[:-1]):
+                row.append((float(s[j + 1 + k]) - front, float(window[k])))
+        rows.append(row)
+    m = max((len(r) for r in rows), default=0)
+    gap, lim = np.full((n, m), np.inf), np.full((n, m), np.inf)
+    for i, row in enumerate(rows):
+        for c, (g, speed) in enumerate(row):
+            gap[i, c], lim[i, c] = max(g, 0.0), speed
+    return here, gap, lim
+
+
 def speed_limits(
     road: Road,
     platoon: Platoon,
@@ -468,7 +521,14 @@ def speed_limits(
             gap[i, j], lim[i, j] = g, v
     vtype = np.array([st.max_speeds.get(vid, math.inf) for vid in ids], dtype=float)
     truck = platoon.truck_speed_limit
-    return SpeedLimits(ids, here, gap, lim, vtype, math.inf if truck is None else truck)
+    env = platoon.controller.envelope
+    if env is None:  # the paper's loops: no curve speed either
+        return SpeedLimits(ids, here, gap, lim, vtype, math.inf if truck is None else truck)
+    fronts = [(states[vid].s + cog_to_front(platoon, states[vid].length),
+               nearest_lane(states[vid].d, offsets)) for vid in ids]  # fmt: skip
+    curve, c_gap, c_lim = _curve_limits(road, fronts, env.a_lat_curve, preview)
+    return SpeedLimits(ids, here, gap, lim, vtype, math.inf if truck is None else truck,
+                       curve, c_gap, c_lim)  # fmt: skip
 
 
 def decide(

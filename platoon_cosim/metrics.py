@@ -117,6 +117,7 @@ LIMIT_SOURCES = {
     "speed-lane": "limit_speed_lane",
     "speed-vtype": "limit_speed_vtype",
     "speed-truck": "limit_speed_truck",
+    "speed-curve": "limit_speed_curve",
 }
 
 
@@ -701,8 +702,9 @@ def event_counts(events: pd.DataFrame | None, vehicles: list[str] | None = None)
     dict
         ``overall``: ``{"limit": n, "abort": n, "fault": n, "emergency_braking": n,
         "injected_fault": n, "trigger_not_fired": n, "replan": n, "limit_speed_lane": n,
-        "limit_speed_vtype": n, "limit_speed_truck": n}`` (the last three: the ``limit:``
-        events of each speed limit, :data:`LIMIT_SOURCES`, also counted in ``limit``);
+        "limit_speed_vtype": n, "limit_speed_truck": n, "limit_speed_curve": n}`` (the last four:
+        the ``limit:`` events of each speed limit, :data:`LIMIT_SOURCES`, also counted in
+        ``limit``);
         ``per_truck``: the same by truck id (the given ``vehicles`` and every event's vehicle).
     """
     zero = dict.fromkeys([*EVENT_PREFIXES.values(), *LIMIT_SOURCES.values()], 0)

@@ -80,6 +80,7 @@ class Sim:
     errors: dict[str, tuple[float, float]] = field(init=False)
     speeds: dict[str, float] = field(init=False)
     t: float = 0.0
+    capped: set[str] = field(default_factory=set)  # trucks held at their speed cap
 
     def __post_init__(self) -> None:
         self.state = initial_state(self.members, self.candidates)
@@ -91,7 +92,14 @@ class Sim:
 
     def obs(self, **kw: object) -> Observation:
         vehicles = tuple(
-            VehicleObs(vid, 500.0 - 25.0 * i, self.speeds[vid], self.lanes[vid], *self.errors[vid])
+            VehicleObs(
+                vid,
+                500.0 - 25.0 * i,
+                self.speeds[vid],
+                self.lanes[vid],
+                *self.errors[vid],
+                at_cap=vid in self.capped,
+            )
             for i, vid in enumerate(self.lanes)
         )
         return Observation(
@@ -1624,3 +1632,22 @@ def test_a_fault_drops_the_queue_and_a_crossed_cut_out_completes() -> None:
 def test_a_fault_outside_the_platoon_changes_nothing() -> None:
     sim = Sim()
     assert sim.step(cut_out("V2"), faulted=(("X", "x"),)).phase is LC
+
+
+@pytest.mark.parametrize("who", ["C", "V2"])
+def test_a_truck_held_at_its_cap_behind_its_slot_does_not_hold_up_20(who: str) -> None:
+    """Behind a predecessor at the same speed cap (a leader at the lane's limit) a truck cannot
+    close a gap: its spacing error behind its slot does not hold up (20), and the event says so;
+    ahead of its slot, or not at its cap, it still does."""
+    for errors, capped, switches in (
+        ((0.75, 0.0), {who}, True),  # behind, at its cap
+        ((0.75, 0.0), set(), False),  # behind, below its cap: it can close the gap
+        ((-0.75, 0.0), {who}, False),  # ahead of its slot: it can always drop back
+    ):
+        sim = Sim(candidates=(("C", "V1"),))
+        assert sim.step(cut_in("C", "V1")).phase is GG
+        sim.capped = capped
+        d = sim.step(errors={who: errors})
+        assert (d.phase is LC) is switches, (errors, capped, d.reason)
+        if switches:
+            assert f"{who} 0.75 m behind its spacing, held at its speed cap" in d.events[-1].reason

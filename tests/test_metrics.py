@@ -321,7 +321,8 @@ def test_event_counts():
         (9.6, "V4", "", "", "a truck that says (speed-vtype) without the prefix"),
     )
     c = metrics.event_counts(ev, ["V1", "V2", "V3", "V4"])
-    speeds = {"limit_speed_lane": 0, "limit_speed_vtype": 0, "limit_speed_truck": 0}
+    speeds = {"limit_speed_lane": 0, "limit_speed_vtype": 0, "limit_speed_truck": 0,
+              "limit_speed_curve": 0}  # fmt: skip
     assert c["overall"] == {"limit": 5, "abort": 1, "fault": 1, "emergency_braking": 1,
                             "injected_fault": 0, "trigger_not_fired": 0, "replan": 0, **speeds,
                             "limit_speed_lane": 1, "limit_speed_truck": 1}  # fmt: skip

@@ -30,6 +30,7 @@ from controllers.speed_limits import (
     SpeedLimits,
     approach_speed,
     binding_limits,
+    limit_text,
     speed_cap,
 )
 from platoon_cosim import metrics
@@ -325,3 +326,34 @@ def test_the_keys_and_counts_are_documented():
         assert key in readme, key
     for source in ("speed-lane", "speed-vtype", "speed-truck"):
         assert f"({source})" in readme, source
+
+
+def test_a_curve_binds_as_a_limit_of_its_own():
+    """``speed-curve``: the curve's speed where the truck is, or the approach to one ahead,
+    named as such; the lowest of the five still wins."""
+    inf = np.inf
+    limits = SpeedLimits(
+        vehicles=("V1", "V2", "V3"),
+        lane=np.array([36.1, 36.1, 25.0]),
+        ahead_gap=np.full((3, 0), inf),
+        ahead_limit=np.full((3, 0), inf),
+        vtype=np.array([35.0, 35.0, 35.0]),
+        curve=np.array([31.7, inf, 31.7]),
+        curve_gap=np.array([[inf], [400.0], [inf]]),
+        curve_limit=np.array([[inf], [22.0], [inf]]),
+    )
+    got = binding_limits(limits, 35.0, 1.0)
+    assert (got["V1"].source, got["V1"].speed, got["V1"].gap) == ("speed-curve", 31.7, 0.0)
+    v2 = got["V2"]  # 22 m/s 400 m ahead: sqrt(22^2 + 2 (400 - 22 T)) = 34.2 m/s now
+    assert (v2.source, v2.limit, v2.gap) == ("speed-curve", 22.0, 400.0)
+    assert v2.speed == pytest.approx(math.sqrt(22.0**2 + 2.0 * (400.0 - 22.0 * APPROACH_MARGIN_S)))
+    assert got["V3"].source == "speed-lane"  # 25 m/s below the curve's 31.7
+    assert "slowing for a curve 400 m ahead, to 22.0 m/s (speed-curve)" in limit_text(
+        "V2", v2, 35.0
+    )
+    with pytest.raises(ParameterError, match="curve"):
+        SpeedLimits(("V1",), np.ones(1), np.zeros((1, 0)), np.zeros((1, 0)), np.ones(1),
+                    curve=np.ones(2))  # fmt: skip
+    with pytest.raises(ParameterError, match="curve_gap"):
+        SpeedLimits(("V1",), np.ones(1), np.zeros((1, 0)), np.zeros((1, 0)), np.ones(1),
+                    curve_gap=np.ones((1, 1)))  # fmt: skip
