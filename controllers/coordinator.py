@@ -846,12 +846,15 @@ class PlatoonController:
 
         ``"speed-limit"`` (the truck's cap below ``v_x_max``) is named by its source, ``speed``
         (``controllers.speed_limits.SOURCES``): an episode per source and value (a lane limit
-        ahead that binds after another starts its own, and goes on where the truck reaches it).
+        ahead that binds after another starts its own, and goes on where the truck reaches it);
+        a curve's, whose value varies along it, an episode per curve.
         """
         v_top = self.params.vehicle.v_x_max
         if name == "speed-limit" and speed is not None and speed.source != "top-speed":
-            self._episode(vid, f"{speed.source} {speed.limit:g}", t, phase, events,
-                          lambda: limit_text(vid, speed, v_top))  # fmt: skip
+            # a curve's speed varies along it: one episode per curve, not per value
+            curve = speed.source == "speed-curve"
+            key = speed.source if curve else f"{speed.source} {speed.limit:g}"
+            self._episode(vid, key, t, phase, events, lambda: limit_text(vid, speed, v_top))
             return
         what = {
             "top-speed": f"held at its top speed {v_top:g} m/s",

@@ -204,7 +204,8 @@ def test_an_arc_too_tight_for_the_speed_slows_the_trucks_before_it(runs):
     assert not envelope_problems(summary), envelope_problems(summary)
     reasons = events["reason"].fillna("")
     curve = reasons[reasons.str.endswith("(speed-curve)")]
-    assert len(curve) >= len(variant.members), reasons.tolist()
+    # an episode per truck and curve (a curve's speed varies along it: not one per value)
+    assert len(variant.members) <= len(curve) <= 2 * len(variant.members), reasons.tolist()
     assert summary["envelope"]["events"]["limit_speed_curve"] == len(curve)
     on_arc = ts[ts["kappa"] > 0.9 / (500.0 + build.LANE_WIDTH)]
     assert not on_arc.empty
