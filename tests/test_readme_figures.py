@@ -6,11 +6,16 @@ The six-truck formation (README, "Trucks inside the physical envelope", the list
 ``tests/variants.py``. ``test_variants`` checks it against the envelope and string stability's
 1.1; the README quotes its figures, which are checked here against the README's text as it
 stands (the figures are read from its sentence).
+
+The envelope soak (README, "Batch studies"): too long for the tests, its output is committed
+(``benchmarks/results/envelope_soak.json``, written by ``benchmarks/envelope_soak.py``) and the
+README's table is checked against it.
 """
 
 from __future__ import annotations
 
 import itertools
+import json
 import re
 from pathlib import Path
 
@@ -22,6 +27,7 @@ from test_variants import VARIANTS
 from variants import build_networks, make_scenario
 
 from platoon_cosim.scenario import load_scenario
+from platoon_cosim.study import load_study
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -86,3 +92,128 @@ def test_the_readmes_six_truck_figures(six_members: tuple[Path, Path, dict]) -> 
         assert start >= done - 0.5, spans  # within one outer step
     formed = max(end for _, end in spans.values())
     assert formed == pytest.approx(formed_s, abs=10.0), spans  # [s]
+
+
+# -- the envelope soak ---------------------------------------------------------------------------
+#: ``benchmarks/envelope_soak.py``'s committed output: the figures of the README's table.
+SOAK = ROOT / "benchmarks" / "results" / "envelope_soak.json"
+SOAK_ROWS = [
+    "runs",
+    "collisions involving a platoon truck",
+    "faults, aborts, emergency brakings, solver fallbacks",
+    "a_x",
+    "jerk (1 s), lateral excess in lane changes (0.5 s)",
+    "envelope figures beyond their limits",
+    "manoeuvres not finished at 90 s",
+    "smallest gap, smallest time to collision (runs without a collision)",
+]
+
+
+def soak_table(text: str) -> dict[str, str]:
+    """The README's table of the envelope soak: row label -> cell."""
+    section = text[text.index("**The envelope soak**") :]
+    section = section[: section.index("\n\n", section.index("|---|---|"))]
+    rows = {}
+    for line in section.splitlines():
+        if line.startswith("| ") and not line.startswith("| |"):
+            label, cell = line[2:].removesuffix(" |").split(" | ", 1)
+            rows[label] = cell
+    return rows
+
+
+def _match(pattern: str, cell: str) -> re.Match[str]:
+    m = re.search(pattern, cell)
+    assert m, f"{pattern!r} not in the README's cell {cell!r}"
+    return m
+
+
+def test_the_readmes_envelope_soak_table() -> None:
+    """README, "Batch studies": the envelope soak's table is the committed output of
+    ``benchmarks/envelope_soak.py`` (too long to run in the tests: 7.3 minutes for its first 50
+    variants on two workers here, about 30 for all 200), figure for figure as the table prints
+    it, and that output is of the study file as it stands (its first ``runs`` variants)."""
+    soak = json.loads(SOAK.read_text())
+    study = load_study(ROOT / soak["study"])
+    n = soak["runs"]
+    assert soak["variants"] == [dict(v) for v in study.variants[:n]]
+    assert soak["end_s"] == study.end and soak["seeds"] == list(study.seeds)
+    assert not study.baseline and len(study.seeds) == 1  # one run per variant
+    readme = (ROOT / "README.md").read_text()
+    assert f"`benchmarks/envelope_soak.py --n {n}`" in readme
+    assert f"as run at {soak['commit'][:7]}" in readme
+    rows = soak_table(readme)
+    assert list(rows) == SOAK_ROWS
+    f1, f2 = "{:.1f}".format, "{:.2f}".format
+    cell = rows["runs"]
+    assert cell == f"{n} (the first {n} of the {len(study.variants)}), {soak['failed']} failed"
+
+    # the collisions, in the order of their times
+    runs = sorted(soak["collision_runs"], key=lambda r: r["collisions"][0]["t"])
+    hits = [c for r in runs for c in r["collisions"]]
+    cell = rows["collisions involving a platoon truck"]
+    m = _match(r"^(\d+), in (\d+) runs: a cut-in whose lane change began with the cut-in truck "
+               r"(\d+) m and (\d+) m behind its slot, held at its speed cap", cell)  # fmt: skip
+    assert (int(m[1]), int(m[2])) == (soak["collisions_platoon"], len(runs)) == (len(hits), 2)
+    behind = [re.search(r"V\d+ ([\d.]+) m behind its spacing, held at its speed cap",
+                        r["lane_change_began"][0]) for r in runs]  # fmt: skip
+    assert [int(float(b[1])) for b in behind if b] == [int(m[3]), int(m[4])]
+    said = re.findall(r"(V\d+) into (V\d+) at ([\d.]+) s", cell)
+    assert said == [(c["collider"], c["victim"], f1(c["t"])) for c in hits]
+    m = _match(r"the leader at ([\d.]+) and ([\d.]+) m/s", cell)
+    assert [m[1], m[2]] == [f1(r["variant"]["leader.speed_profile.v"][0]) for r in runs]
+    assert all(r["variant"]["spacing.policy"] == "constant-time-headway" for r in runs)
+    last = f"the collision at {f1(hits[-1]['t'])} s"  # where the extremes are
+    last_run = runs[-1]["run_id"]
+
+    cell = rows["faults, aborts, emergency brakings, solver fallbacks"]
+    counts = [soak[k] for k in ("faults", "aborts", "emergency_brakings", "fallbacks")]
+    assert cell.startswith(", ".join(str(c) for c in counts) + f" (the emergency braking: {last})")
+    cell = rows["a_x"]
+    m = _match(r"^(-[\d.]+) to \+([\d.]+) m/s² per step, the 2 s mean at least (-[\d.]+) m/s² "
+               r"\(both in (.+?);", cell)  # fmt: skip
+    assert [m[1], m[2], m[3], m[4]] == [f2(soak["a_x_min_mps2"]), f2(soak["a_x_max_mps2"]),
+                                        f2(soak["a_x_2s_min_mps2"]), last]  # fmt: skip
+    extremes = soak["extreme_runs"]
+    assert extremes["a_x_min_mps2"] == extremes["a_x_2s_min_mps2"] == last_run
+    cell = rows["jerk (1 s), lateral excess in lane changes (0.5 s)"]
+    m = _match(r"^at most ([\d.]+) m/s³ \((.+?)\), ([\d.]+) m/s²", cell)
+    assert [m[1], m[2], m[3]] == [f2(soak["jerk_1s_max_mps3"]), last,
+                                  f2(soak["lane_change_lateral_excess_05s_max_mps2"])]  # fmt: skip
+    assert extremes["jerk_1s_max_mps3"] == last_run
+
+    cell = rows["envelope figures beyond their limits"]
+    exceeded = soak["exceeded_runs"]
+    assert set(exceeded) == {"string_stability_accel", "string_stability_spacing_error",
+                             "lane_change_unfinished", "deceleration_2s", "jerk_1s"}  # fmt: skip
+    m = _match(r"string stability \((\d+) runs for \\\|a_x\\\|, (\d+) for \\\|e_x\\\|", cell)
+    assert [int(m[1]), int(m[2])] == [exceeded["string_stability_accel"],
+                                      exceeded["string_stability_spacing_error"]]  # fmt: skip
+    m = _match(r"(\d+) lane changes? still under way at the end", cell)
+    assert int(m[1]) == soak["lane_changes_unfinished"] == exceeded["lane_change_unfinished"]
+    m = _match(r"the deceleration and jerk of (\d+) run \((.+?)\)", cell)
+    assert int(m[1]) == exceeded["deceleration_2s"] == exceeded["jerk_1s"] and m[2] == last
+    assert soak["exceeded_run_ids"]["deceleration_2s"] == [last_run]
+
+    cell = rows["manoeuvres not finished at 90 s"]
+    m = _match(r"^(\d+), requested at ([\d.]+) s or later, both still lane-changing at the end; "
+               r"none aborted$", cell)  # fmt: skip
+    assert int(m[1]) == soak["manoeuvres_unfinished"] == 2 and soak["manoeuvres_aborted"] == 0
+    assert m[2] == f1(soak["manoeuvres_unfinished_requested_after_s"])
+    assert soak["manoeuvres_unfinished_phase_at_end"] == {"lane-changing": 2}
+
+    cell = rows["smallest gap, smallest time to collision (runs without a collision)"]
+    m = _match(r"^([\d.]+) m and ([\d.]+) s, both in one run: (V\d+) ([\d.]+) s into a run whose "
+               r"leader, set to ([\d.]+) m/s,", cell)  # fmt: skip
+    gap = soak["min_gap_run"]
+    assert [m[1], m[2]] == [f1(soak["min_gap_m"]), f1(soak["min_ttc_s"])]
+    assert gap["run_id"] == soak["min_ttc_run"]["run_id"]
+    assert [m[3], m[4], m[5]] == [gap["vehicle"], f2(gap["t_s"]),
+                                  f1(gap["variant"]["leader.speed_profile.v"][0])]  # fmt: skip
+
+
+@pytest.mark.xfail(strict=True, reason="7755263: a cut-in truck held at its speed cap behind its "
+                   "slot starts its lane change without (20), beside the truck behind the slot "
+                   "(soak runs 34838db2f7d3d13e, 516fdac391d3da24)")  # fmt: skip
+def test_the_soak_has_no_platoon_collision() -> None:
+    """The committed soak's runs are free of platoon collisions (the README's old figure)."""
+    assert json.loads(SOAK.read_text())["collisions_platoon"] == 0
