@@ -115,8 +115,9 @@ class VehicleObs:
     e_y: float = 0.0  # lateral error to its current desired centreline [m]
     length: float = 12.0  # vehicle length [m]
     # held at its speed cap (its binding limit: top speed, limiter, legal limit, lane, curve): it
-    # cannot close a gap to a predecessor at the same cap, so a spacing error behind its slot
-    # (e_x > e_x^s) does not hold up (20); it closes the gap when the speed ahead falls below
+    # cannot close a gap to a predecessor at the same cap, so a shortfall behind its slot
+    # (e_x^s < e_x <= CAPPED_SHORTFALL_MAX) does not hold up (20); it closes the gap when the
+    # speed ahead falls below its cap
     at_cap: bool = False
 
 
@@ -348,10 +349,9 @@ def step(
             queue.append(req)
     st = replace(state, queue=tuple(queue))
 
-    def in_c(vid: str) -> bool:  # (20), a truck held at its cap behind its slot included
+    def in_c(vid: str) -> bool:  # (20), a truck held at its cap just behind its slot included
         v = obs.vehicle(vid)
-        return (v is not None and abs(v.e_y) <= e_y_s
-                and (abs(v.e_x) <= e_x_s or (v.at_cap and v.e_x > e_x_s)))  # fmt: skip
+        return v is not None and abs(v.e_y) <= e_y_s and (abs(v.e_x) <= e_x_s or _capped(v, e_x_s))
 
     def capped(*vids: str | None) -> str:
         """What (20) let pass for trucks held at their cap: ``""`` if nothing."""
@@ -869,12 +869,24 @@ def _leave(st: FsmState, req: Request, obs: Observation) -> FsmState:
     )
 
 
+#: How far behind its slot a truck held at its speed cap may be for (20) to hold all the same
+#: [m]: a shortfall it cannot close, not a gap still to drive (the soak of README's "Batch
+#: studies" found cut-in trucks 41 and 51 m behind their slots, beside the member behind, that
+#: began their lane change there and collided when this had no bound).
+CAPPED_SHORTFALL_MAX = 2.0
+
+
+def _capped(v: VehicleObs, e_x_s: float) -> bool:
+    """Whether ``v`` is held at its cap behind its slot by more than e_x^s, but little (20)."""
+    return v.at_cap and e_x_s < v.e_x <= CAPPED_SHORTFALL_MAX
+
+
 def _cap_note(obs: Observation, vids: list[str], e_x_s: float) -> str:
     """``"; V3 0.75 m behind its spacing, held at its speed cap"`` for each such truck."""
     out = [
         f"; {v.id} {v.e_x:.2f} m behind its spacing, held at its speed cap"
         for vid in vids
-        if (v := obs.vehicle(vid)) is not None and v.at_cap and v.e_x > e_x_s
+        if (v := obs.vehicle(vid)) is not None and _capped(v, e_x_s)
     ]
     return "".join(out)
 
@@ -891,7 +903,7 @@ def _outside_20(obs: Observation, vids: list[str], e_x_s: float, e_y_s: float) -
             ("e_x", "spacing", v.e_x, e_x_s),
             ("e_y", "lateral", v.e_y, e_y_s),
         ):
-            if e > tol and not (name == "e_x" and v.at_cap):  # behind at its cap: (20) holds
+            if e > tol and not (name == "e_x" and _capped(v, e_x_s)):  # (20) holds all the same
                 out.append(f"{what} error of {vid} {e:.2f} m > {name}^s {tol} m")
             elif e < -tol:
                 out.append(f"{what} error of {vid} {e:.2f} m < -{name}^s -{tol} m")

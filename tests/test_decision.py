@@ -1643,6 +1643,7 @@ def test_a_truck_held_at_its_cap_behind_its_slot_does_not_hold_up_20(who: str) -
         ((0.75, 0.0), {who}, True),  # behind, at its cap
         ((0.75, 0.0), set(), False),  # behind, below its cap: it can close the gap
         ((-0.75, 0.0), {who}, False),  # ahead of its slot: it can always drop back
+        ((2.5, 0.0), {who}, False),  # far behind: a gap still to drive, not a shortfall
     ):
         sim = Sim(candidates=(("C", "V1"),))
         assert sim.step(cut_in("C", "V1")).phase is GG
