@@ -147,59 +147,45 @@ def test_the_readmes_envelope_soak_table() -> None:
     cell = rows["runs"]
     assert cell == f"{n} (the first {n} of the {len(study.variants)}), {soak['failed']} failed"
 
-    # the collisions, in the order of their times
-    runs = sorted(soak["collision_runs"], key=lambda r: r["collisions"][0]["t"])
-    hits = [c for r in runs for c in r["collisions"]]
+    # no collision since 361d322 (a truck held at its cap counts for (20) only up to 2 m behind
+    # its slot); the two of 8165981 named as history
     cell = rows["collisions involving a platoon truck"]
-    m = _match(r"^(\d+), in (\d+) runs: a cut-in whose lane change began with the cut-in truck "
-               r"(\d+) m and (\d+) m behind its slot, held at its speed cap", cell)  # fmt: skip
-    assert (int(m[1]), int(m[2])) == (soak["collisions_platoon"], len(runs)) == (len(hits), 2)
-    behind = [re.search(r"V\d+ ([\d.]+) m behind its spacing, held at its speed cap",
-                        r["lane_change_began"][0]) for r in runs]  # fmt: skip
-    assert [int(float(b[1])) for b in behind if b] == [int(m[3]), int(m[4])]
-    said = re.findall(r"(V\d+) into (V\d+) at ([\d.]+) s", cell)
-    assert said == [(c["collider"], c["victim"], f1(c["t"])) for c in hits]
-    m = _match(r"the leader at ([\d.]+) and ([\d.]+) m/s", cell)
-    assert [m[1], m[2]] == [f1(r["variant"]["leader.speed_profile.v"][0]) for r in runs]
-    assert all(r["variant"]["spacing.policy"] == "constant-time-headway" for r in runs)
-    last = f"the collision at {f1(hits[-1]['t'])} s"  # where the extremes are
-    last_run = runs[-1]["run_id"]
+    m = _match(r"^(\d+) \(at 8165981: 2, in 2 runs", cell)
+    assert int(m[1]) == soak["collisions_platoon"] == len(soak["collision_runs"]) == 0
 
     cell = rows["faults, aborts, emergency brakings, solver fallbacks"]
     counts = [soak[k] for k in ("faults", "aborts", "emergency_brakings", "fallbacks")]
-    assert cell.startswith(", ".join(str(c) for c in counts) + f" (the emergency braking: {last})")
+    assert cell.startswith(", ".join(str(c) for c in counts) + " (the abort: ")
+    assert soak["manoeuvres_aborted"] == soak["aborts"]
     cell = rows["a_x"]
-    m = _match(r"^(-[\d.]+) to \+([\d.]+) m/s² per step, the 2 s mean at least (-[\d.]+) m/s² "
-               r"\(both in (.+?);", cell)  # fmt: skip
-    assert [m[1], m[2], m[3], m[4]] == [f2(soak["a_x_min_mps2"]), f2(soak["a_x_max_mps2"]),
-                                        f2(soak["a_x_2s_min_mps2"]), last]  # fmt: skip
-    extremes = soak["extreme_runs"]
-    assert extremes["a_x_min_mps2"] == extremes["a_x_2s_min_mps2"] == last_run
+    m = _match(r"^(-[\d.]+) to \+([\d.]+) m/s² per step, the 2 s mean at least (-[\d.]+) m/s²",
+               cell)  # fmt: skip
+    assert [m[1], m[2], m[3]] == [f2(soak["a_x_min_mps2"]), f2(soak["a_x_max_mps2"]),
+                                  f2(soak["a_x_2s_min_mps2"])]  # fmt: skip
+    assert soak["a_x_2s_min_mps2"] >= -3.5 and soak["a_x_max_mps2"] <= 2.0  # ISO 15622
     cell = rows["jerk (1 s), lateral excess in lane changes (0.5 s)"]
-    m = _match(r"^at most ([\d.]+) m/s³ \((.+?)\), ([\d.]+) m/s²", cell)
-    assert [m[1], m[2], m[3]] == [f2(soak["jerk_1s_max_mps3"]), last,
-                                  f2(soak["lane_change_lateral_excess_05s_max_mps2"])]  # fmt: skip
-    assert extremes["jerk_1s_max_mps3"] == last_run
+    m = _match(r"^at most ([\d.]+) m/s³, ([\d.]+) m/s²", cell)
+    assert [m[1], m[2]] == [f2(soak["jerk_1s_max_mps3"]),
+                            f2(soak["lane_change_lateral_excess_05s_max_mps2"])]  # fmt: skip
 
     cell = rows["envelope figures beyond their limits"]
     exceeded = soak["exceeded_runs"]
     assert set(exceeded) == {"string_stability_accel", "string_stability_spacing_error",
-                             "lane_change_unfinished", "deceleration_2s", "jerk_1s"}  # fmt: skip
+                             "lane_change_unfinished"}  # fmt: skip
     m = _match(r"string stability \((\d+) runs for \\\|a_x\\\|, (\d+) for \\\|e_x\\\|", cell)
     assert [int(m[1]), int(m[2])] == [exceeded["string_stability_accel"],
                                       exceeded["string_stability_spacing_error"]]  # fmt: skip
     m = _match(r"(\d+) lane changes? still under way at the end", cell)
     assert int(m[1]) == soak["lane_changes_unfinished"] == exceeded["lane_change_unfinished"]
-    m = _match(r"the deceleration and jerk of (\d+) run \((.+?)\)", cell)
-    assert int(m[1]) == exceeded["deceleration_2s"] == exceeded["jerk_1s"] and m[2] == last
-    assert soak["exceeded_run_ids"]["deceleration_2s"] == [last_run]
 
     cell = rows["manoeuvres not finished at 90 s"]
-    m = _match(r"^(\d+), requested at ([\d.]+) s or later, both still lane-changing at the end; "
-               r"none aborted$", cell)  # fmt: skip
-    assert int(m[1]) == soak["manoeuvres_unfinished"] == 2 and soak["manoeuvres_aborted"] == 0
+    m = _match(r"^(\d+), requested at ([\d.]+) s or later: (\d+) in gap-generation .*, (\d+) "
+               r"lane-changing at the end; (\d+) aborted$", cell)  # fmt: skip
+    assert int(m[1]) == soak["manoeuvres_unfinished"]
     assert m[2] == f1(soak["manoeuvres_unfinished_requested_after_s"])
-    assert soak["manoeuvres_unfinished_phase_at_end"] == {"lane-changing": 2}
+    assert soak["manoeuvres_unfinished_phase_at_end"] == {"gap-generation": int(m[3]),
+                                                         "lane-changing": int(m[4])}  # fmt: skip
+    assert int(m[5]) == soak["manoeuvres_aborted"]
 
     cell = rows["smallest gap, smallest time to collision (runs without a collision)"]
     m = _match(r"^([\d.]+) m and ([\d.]+) s, both in one run: (V\d+) ([\d.]+) s into a run whose "
@@ -211,9 +197,6 @@ def test_the_readmes_envelope_soak_table() -> None:
                                   f1(gap["variant"]["leader.speed_profile.v"][0])]  # fmt: skip
 
 
-@pytest.mark.xfail(strict=True, reason="7755263: a cut-in truck held at its speed cap behind its "
-                   "slot starts its lane change without (20), beside the truck behind the slot "
-                   "(soak runs 34838db2f7d3d13e, 516fdac391d3da24)")  # fmt: skip
 def test_the_soak_has_no_platoon_collision() -> None:
-    """The committed soak's runs are free of platoon collisions (the README's old figure)."""
+    """The committed soak's runs are free of platoon collisions."""
     assert json.loads(SOAK.read_text())["collisions_platoon"] == 0
