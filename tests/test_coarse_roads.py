@@ -19,7 +19,6 @@ a 60 deg left arc of radius R drawn every h metres, then a straight. On them:
 from __future__ import annotations
 
 import math
-import subprocess
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -28,7 +27,14 @@ import numpy as np
 import pandas as pd
 import pytest
 from test_cosim import run_cli
-from variants import Network, build, envelope_problems, make_scenario, manoeuvre_outcome
+from variants import (
+    Network,
+    build,
+    envelope_problems,
+    make_scenario,
+    manoeuvre_outcome,
+    netconvert,
+)
 
 from controllers.envelope import EnvelopeParams
 
@@ -80,12 +86,7 @@ def build_road(folder: Path, radius: float, spacing: float) -> Network:
         f'    <edge id="exit" from="arc_end" to="end" {common}/>\n'
         "</edges>\n"
     )
-    subprocess.run(
-        [str(build.netconvert_binary()), "--node-files", f"{stem}.nod.xml",
-         "--edge-files", f"{stem}.edg.xml", *build.NETCONVERT_OPTIONS,
-         "--output-file", f"{stem}.net.xml"],
-        check=True, capture_output=True, text=True,
-    )  # fmt: skip
+    netconvert(stem)
     return Network(stem.name, stem, "approach arc exit", (APPROACH, APPROACH + theta * radius),
                    radius)  # fmt: skip
 

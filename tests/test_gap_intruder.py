@@ -37,13 +37,12 @@ from __future__ import annotations
 
 import re
 from collections.abc import Iterator
-from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import pandas as pd
 import pytest
+import variants
 from test_cosim import run_cli
 from variants import (
     Variant,
@@ -151,21 +150,8 @@ def write_scenario(root: Path) -> Variant:
     return v
 
 
-@dataclass
-class Run:
-    """The finished run: its variant and outputs."""
-
-    variant: Variant
-    out: Path
-    summary: dict[str, Any]
-
-    @cached_property
-    def events(self) -> pd.DataFrame:
-        return pd.read_csv(self.out / "events.csv").fillna("")
-
-    @cached_property
-    def ts(self) -> pd.DataFrame:
-        return pd.read_parquet(self.out / "timeseries.parquet")
+class Run(variants.Run):
+    """The finished run, with its events looked up by pattern."""
 
     def first(self, pattern: str, vehicle: str | None = None) -> pd.Series:
         """The first event whose reason matches ``pattern`` (a regex), of ``vehicle`` if given."""

@@ -35,15 +35,12 @@ import subprocess
 import sys
 import xml.etree.ElementTree as ET
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-import pandas as pd
 import pytest
 import sumolib
+import variants
 from osm import (
     CutInScenario,
     ImportedMotorway,
@@ -146,21 +143,12 @@ def test_netconvert_imports_the_motorway(imported: ImportedMotorway) -> None:
 
 
 # -- the runs ------------------------------------------------------------------------------------
-@dataclass
-class Run:
-    """A finished run: its scenario and its outputs."""
+class Run(variants.Run):
+    """A finished run of a :class:`CutInScenario` (its ``variant``)."""
 
-    scenario: CutInScenario
-    out: Path
-    summary: dict[str, Any]
-
-    @cached_property
-    def events(self) -> pd.DataFrame:
-        return pd.read_csv(self.out / "events.csv")
-
-    @cached_property
-    def ts(self) -> pd.DataFrame:
-        return pd.read_parquet(self.out / "timeseries.parquet")
+    @property
+    def scenario(self) -> CutInScenario:
+        return self.variant
 
 
 def run_cli(scenario: CutInScenario, out: Path) -> Run:

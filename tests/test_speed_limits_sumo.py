@@ -27,7 +27,6 @@ from __future__ import annotations
 import os
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -35,9 +34,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pytest
+import variants
 from test_cosim import run_cli
 from test_speed_limits import SPEED_TOL, a_x, moving_mean
-from variants import Network, Variant, build, envelope_problems, make_scenario
+from variants import Network, Variant, build, envelope_problems, make_scenario, netconvert
 
 from platoon_cosim import metrics
 from platoon_cosim.outputs import read_fcd
@@ -78,19 +78,12 @@ def straight_sources(edges: list[tuple[str, float, float]]) -> tuple[str, str]:
 
 def build_straight(folder: Path, name: str, edges: list[tuple[str, float, float]]) -> Network:
     """Write and netconvert :func:`straight_sources` into ``folder`` (``build.py``'s options)."""
-    import subprocess
-
     folder.mkdir(parents=True, exist_ok=True)
     stem = folder / name
     nod, edg = straight_sources(edges)
     Path(f"{stem}.nod.xml").write_text(nod)
     Path(f"{stem}.edg.xml").write_text(edg)
-    subprocess.run(
-        [str(build.netconvert_binary()), "--node-files", f"{stem}.nod.xml",
-         "--edge-files", f"{stem}.edg.xml", *build.NETCONVERT_OPTIONS,
-         "--output-file", f"{stem}.net.xml"],
-        check=True, capture_output=True, text=True,
-    )  # fmt: skip
+    netconvert(stem)
     return Network(name, stem, " ".join(e[0] for e in edges))
 
 
@@ -120,25 +113,12 @@ CASES: dict[str, dict[str, Any]] = {
 }  # fmt: skip
 
 
-@dataclass
-class Run:
-    """A finished run: its variant and its outputs."""
-
-    variant: Variant
-    out: Path
-    summary: dict[str, Any]
-
-    @cached_property
-    def events(self) -> pd.DataFrame:
-        return pd.read_csv(self.out / "events.csv")
-
-    @cached_property
-    def ts(self) -> pd.DataFrame:
-        return pd.read_parquet(self.out / "timeseries.parquet")
+class Run(variants.Run):
+    """A finished run, with its events' reasons and the lane limit of its time series."""
 
     @cached_property
     def reasons(self) -> list[str]:
-        return [str(r) for r in self.events["reason"].fillna("")]
+        return [str(r) for r in self.events["reason"]]
 
     def lane_limit(self) -> pd.DataFrame:
         """The time series with each row's front ``s`` and the lane's limit there [m, m/s]."""

@@ -28,18 +28,15 @@ import itertools
 import os
 import xml.etree.ElementTree as ET
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pandas as pd
 import pytest
 from test_cosim import run_cli
 from variants import (
     Network,
-    Variant,
+    Run,
     build,
     build_networks,
     bumper_gaps,
@@ -121,23 +118,6 @@ RUN_OF_TEST = {
 
 
 # -- running them ----------------------------------------------------------------------------------
-@dataclass
-class Run:
-    """A finished run: its variant and its outputs."""
-
-    variant: Variant
-    out: Path
-    summary: dict[str, Any]
-
-    @cached_property
-    def events(self) -> pd.DataFrame:
-        return pd.read_csv(self.out / "events.csv")
-
-    @cached_property
-    def ts(self) -> pd.DataFrame:
-        return pd.read_parquet(self.out / "timeseries.parquet")
-
-
 class Runs:
     """Runs the variants on a pool of worker threads (each run is its own process)."""
 

@@ -27,6 +27,7 @@ import re
 import shutil
 import subprocess
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -181,6 +182,16 @@ def curve_sources(
     return "\n".join(nod), "\n".join(edg)
 
 
+def netconvert(stem: Path) -> None:
+    """Build ``STEM.net.xml`` from ``STEM.nod.xml`` and ``STEM.edg.xml`` (``build.py``'s options)."""
+    subprocess.run(
+        [str(build.netconvert_binary()), "--node-files", f"{stem}.nod.xml",
+         "--edge-files", f"{stem}.edg.xml", *build.NETCONVERT_OPTIONS,
+         "--output-file", f"{stem}.net.xml"],
+        check=True, capture_output=True, text=True,
+    )  # fmt: skip
+
+
 def build_curve(folder: Path, radius: float) -> Network:
     """Write and netconvert a curve of ``radius`` [m] into ``folder`` (``build.py``'s options).
 
@@ -201,12 +212,7 @@ def build_curve(folder: Path, radius: float) -> Network:
     nod, edg = curve_sources(radius)
     Path(f"{stem}.nod.xml").write_text(nod)
     Path(f"{stem}.edg.xml").write_text(edg)
-    subprocess.run(
-        [str(build.netconvert_binary()), "--node-files", f"{stem}.nod.xml",
-         "--edge-files", f"{stem}.edg.xml", *build.NETCONVERT_OPTIONS,
-         "--output-file", f"{stem}.net.xml"],
-        check=True, capture_output=True, text=True,
-    )  # fmt: skip
+    netconvert(stem)
     arc = (build.CURVE_APPROACH, build.CURVE_APPROACH + build.CURVE_ARC_LENGTH)
     return Network(f"curve{radius:g}", stem, "approach arc exit", arc, radius)
 
@@ -233,6 +239,27 @@ def build_networks(folder: Path) -> dict[str, Network]:
         "straight": Network("straight", folder / "straight", "highway"),
         "curve600": build_curve(folder, 600.0),
     }
+
+
+# -- a finished run ------------------------------------------------------------------------------
+@dataclass
+class Run:
+    """A finished ``platoon-cosim run``: what was run (a :class:`Variant`, or a test's own
+    scenario), its output folder and its ``summary.json``; the outputs read once, when asked."""
+
+    variant: Any
+    out: Path
+    summary: dict[str, Any]
+
+    @cached_property
+    def events(self) -> pd.DataFrame:
+        """``events.csv``, empty cells as ``""``."""
+        return pd.read_csv(self.out / "events.csv").fillna("")
+
+    @cached_property
+    def ts(self) -> pd.DataFrame:
+        """``timeseries.parquet``."""
+        return pd.read_parquet(self.out / "timeseries.parquet")
 
 
 # -- scenario folders ----------------------------------------------------------------------------
