@@ -309,30 +309,6 @@ LEADER_ATTRS = (
     'speedFactor="{factor:g}" speedDev="0" lcSpeedGain="0" lcKeepRight="0" lcCooperative="0"'
 )
 
-#: The bundled scenarios' ``scenario.sumocfg`` (``generate.SUMOCFG``), with the network's name.
-SUMOCFG = """<?xml version="1.0" encoding="UTF-8"?>
-<!-- {title} (tests/osm.py) -->
-<configuration>
-    <input>
-        <net-file value="{net}"/>
-        <route-files value="routes.rou.xml"/>
-    </input>
-    <time>
-        <begin value="0"/>
-        <end value="{end}"/>
-        <step-length value="0.05"/>
-    </time>
-    <processing>
-        <lateral-resolution value="0.4"/>
-        <collision.action value="warn"/>
-        <time-to-teleport value="-1"/>
-    </processing>
-    <random_number>
-        <seed value="42"/>
-    </random_number>
-</configuration>
-"""
-
 PLATOON_TOML = """# {title} (tests/osm.py)
 
 [platoon]
@@ -444,7 +420,9 @@ def write_scenario(
         *flows, "</routes>", "",
     ]  # fmt: skip
     (folder / "routes.rou.xml").write_text("\n".join(routes))
-    (folder / "scenario.sumocfg").write_text(SUMOCFG.format(title=title, net=net.name, end=end))
+    # the bundled scenarios' configuration (generate.SUMOCFG), with this network's name
+    sumocfg = generate.SUMOCFG.replace('"highway.net.xml"', f'"{net.name}"')
+    (folder / "scenario.sumocfg").write_text(sumocfg.format(title=title, end=end, additional=""))
     (folder / "platoon.toml").write_text(
         PLATOON_TOML.format(title=title, d0=D0, trigger=float(trigger_time))
     )
