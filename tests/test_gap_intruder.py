@@ -62,7 +62,11 @@ LANES = [0.0, 3.75, 7.5]
 
 
 def _measurements(monkeypatch: pytest.MonkeyPatch, ctrl: PlatoonController) -> dict:
-    """``{truck: the TruckMeasurement of its last step}``, filled by a spy on the trucks."""
+    """``{truck: the TruckMeasurement of its last step}``, filled by a spy on the trucks.
+
+    The spy wraps the real ``TruckController.step`` (it records, then calls it) in a test of the
+    coordinator alone, without SUMO; the SUMO test below runs SUMO for real, headless.
+    """
     seen: dict[str, TruckMeasurement] = {}
     real = TruckController.step
     ids = {id(tr): vid for vid, tr in ctrl.trucks.items()}
