@@ -12,7 +12,7 @@ cannot hold), this prints:
 * per solve of the Python iterations: how many linearisations, DAQP solves and evaluations it
   makes, and the time of each DAQP solve;
 * the solve as one C call (``controllers.gauss_newton``) against the Python iterations, the
-  same problems, and whether their results are bit-equal.
+  same problems, and the largest difference of their results (relative).
 
 Usage: ``python benchmarks/bench_nmpc_parts.py [--steps N]``.
 """
@@ -127,7 +127,7 @@ def main() -> None:
           f"({1e6 * daqp_time[0] / counts['daqp']:.1f} us each, Python wrapper included), "
           f"{counts['eval'] / n:.2f} evaluations (line search and result)")  # fmt: skip
 
-    same = True
+    worst = 0.0  # largest difference of the first input between the two paths, relative
     times: dict[str, float] = {}
     for name, nmpc in (("one C call", fast), ("Python iterations", slow)):
         nmpc.reset()
@@ -141,11 +141,14 @@ def main() -> None:
         if name == "one C call":
             first = results
         else:
-            same = all(np.array_equal(a.u, b.u) for a, b in zip(first, results, strict=True))
+            worst = max(
+                float(np.max(np.abs(a.u - b.u) / np.maximum(np.abs(b.u), 1e-12)))
+                for a, b in zip(first, results, strict=True)
+            )
     print(f"\nNmpc.solve, mean over the problems: one C call {1e6 * times['one C call']:.1f} us, "
           f"Python iterations {1e6 * times['Python iterations']:.1f} us "
-          f"({times['Python iterations'] / times['one C call']:.2f}x); results "
-          f"{'bit-equal' if same else 'DIFFER'}")  # fmt: skip
+          f"({times['Python iterations'] / times['one C call']:.2f}x); results differ by "
+          f"{worst:.1e} relative at most")  # fmt: skip
 
 
 if __name__ == "__main__":

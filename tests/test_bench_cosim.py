@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -49,8 +50,9 @@ BENCHMARKS = SCRIPT.parent
 def test_the_nmpc_parts_benchmark_reports_its_comparisons() -> None:
     """With and without cse the C functions make the same operations (compiled without fused
     multiply-adds, ``controllers.codegen.CFLAGS``): bit-equal by construction. The C iterations
-    against the Python ones are not (numpy's dot product sums in another order): the benchmark's
-    verdict on them is only reported; tests/test_nmpc.py holds them to 1e-9."""
+    against the Python ones are not by construction (numpy's dot product may sum in another
+    order): the benchmark prints their largest difference, here 0, held below 1e-9 as
+    tests/test_nmpc.py holds them."""
     proc = subprocess.run(
         [sys.executable, str(BENCHMARKS / "bench_nmpc_parts.py"), "--steps", "20"],
         capture_output=True, text=True, timeout=600,
@@ -60,7 +62,8 @@ def test_the_nmpc_parts_benchmark_reports_its_comparisons() -> None:
     cse = [line for line in lines if line.strip().startswith(("nmpc_lin", "nmpc_evaluate"))]
     assert len(cse) == 2 and all(line.endswith("outputs bit-equal") for line in cse), cse
     (solve,) = [line for line in lines if line.startswith("Nmpc.solve")]
-    assert solve.endswith(("results bit-equal", "results DIFFER")), solve
+    m = re.search(r"results differ by ([\d.e+-]+) relative at most$", solve)
+    assert m and float(m[1]) < 1e-9, solve  # the paths agree in units (tests/test_nmpc.py)
     assert "per solve of the Python iterations (20 problems)" in proc.stdout
 
 
