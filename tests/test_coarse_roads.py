@@ -147,7 +147,7 @@ def test_the_issues_case_keeps_every_truck_in_its_lane(runs):
     outcome, reason = manoeuvre_outcome(events, variant.trigger_time)
     assert outcome == "completed", f"{outcome}: {reason}"
     assert not envelope_problems(summary), envelope_problems(summary)
-    # outside the cut-in truck's lane change, every truck within 0.1 m of its centre (0.07 m
+    # outside the cut-in truck's lane change, every truck within 0.1 m of its centre (0.076 m
     # measured at 35 m/s, the arc's ends included; before the fit: 2.01 m, a fault)
     rest = ts[(ts["t"] >= SETTLED_AFTER_S) & (ts["vehicle"] != variant.vehicle)]
     assert rest["e_y"].abs().max() < 0.1, rest.loc[rest["e_y"].abs().idxmax()].to_dict()
