@@ -503,10 +503,12 @@ def speed_limits(
     preview = preview_distance(platoon)
     here = np.empty(len(ids))
     ahead: list[list[tuple[float, float]]] = []
+    fronts: list[tuple[float, int]] = []  # each truck's front bumper's s [m] and its road lane
     for i, vid in enumerate(ids):
         me = states[vid]
         front = me.s + cog_to_front(platoon, me.length)
         lane = nearest_lane(me.d, offsets)
+        fronts.append((front, lane))
         here[i] = low = road.speed_limit(front, lane)
         row = []
         for s0, v in lane_limits(road, lane):
@@ -524,8 +526,6 @@ def speed_limits(
     env = platoon.controller.envelope
     if env is None:  # the paper's loops: no curve speed either
         return SpeedLimits(ids, here, gap, lim, vtype, math.inf if truck is None else truck)
-    fronts = [(states[vid].s + cog_to_front(platoon, states[vid].length),
-               nearest_lane(states[vid].d, offsets)) for vid in ids]  # fmt: skip
     curve, c_gap, c_lim = _curve_limits(road, fronts, env.a_lat_curve, preview)
     return SpeedLimits(ids, here, gap, lim, vtype, math.inf if truck is None else truck,
                        curve, c_gap, c_lim)  # fmt: skip
