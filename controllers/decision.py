@@ -101,6 +101,8 @@ class Request:
     target_lane: int | None = None
     # why it was requested (the trigger that fired), quoted by the event that starts it
     cause: str = field(default="", compare=False)
+    # when the decision layer accepted it into its queue [s] (set by step; None before)
+    queued_at: float | None = field(default=None, compare=False)
 
 
 @dataclass(frozen=True, slots=True)
@@ -345,8 +347,15 @@ def step(
         why = _refusal(state, queue, req, obs)
         if why:
             rejected.append((req, why))
-        else:
-            queue.append(req)
+            continue
+        queue.append(replace(req, queued_at=obs.t))
+        place = len(queue) - (state.active is None)  # the head of the queue starts now
+        if place > 0:  # Remark 2: it waits for its turn
+            ahead = state.active or queue[0]
+            phase = state.phase.value
+            events.append(Event(obs.t, req.vehicle, phase, phase,
+                                f"queued: {_manoeuvre(req)} waits for {_manoeuvre(ahead)} "
+                                f"(place {place} in the queue)"))  # fmt: skip
     st = replace(state, queue=tuple(queue))
 
     def in_c(vid: str) -> bool:  # (20), a truck held at its cap just behind its slot included
@@ -397,7 +406,7 @@ def step(
                 Phase.GAP_GENERATION,
                 obs.t,
                 req.vehicle,
-                f"cut-in of {req.vehicle} behind {req.behind} requested{_cause(req)}",
+                f"cut-in of {req.vehicle} behind {req.behind} requested{_cause(req, obs.t)}",
                 events,
             )
         else:
@@ -408,7 +417,7 @@ def step(
                     Phase.LANE_CHANGING,
                     obs.t,
                     req.vehicle,
-                    f"cut-out of {req.vehicle} requested{_cause(req)}; target lane safe",
+                    f"cut-out of {req.vehicle} requested{_cause(req, obs.t)}; target lane safe",
                     events,
                 )
             else:
@@ -417,7 +426,7 @@ def step(
                     Phase.GAP_GENERATION,
                     obs.t,
                     req.vehicle,
-                    f"cut-out of {req.vehicle} requested{_cause(req)}; {why}",
+                    f"cut-out of {req.vehicle} requested{_cause(req, obs.t)}; {why}",
                     events,
                 )
                 reason = why
@@ -678,9 +687,17 @@ def _crossed(st: FsmState) -> bool:
     return req.vehicle in st.members if req.kind is Kind.CUT_IN else st.left
 
 
-def _cause(req: Request) -> str:
-    """`` (<cause>)`` of a request that has one, else ``""``."""
-    return f" ({req.cause})" if req.cause else ""
+def _cause(req: Request, t: float | None = None) -> str:
+    """`` (<cause>)`` of a request that has one, else ``""``.
+
+    At its start (``t`` [s]) a request that waited in the queue adds
+    ``after <wait> s in the queue``.
+    """
+    wait = t - req.queued_at if t is not None and req.queued_at is not None else 0.0
+    parts = [req.cause] if req.cause else []
+    if wait > 1e-9:
+        parts.append(f"after {wait:.2f} s in the queue")
+    return f" ({', '.join(parts)})" if parts else ""
 
 
 def _manoeuvre(req: Request) -> str:

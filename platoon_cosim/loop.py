@@ -44,6 +44,7 @@ from numpy.typing import NDArray
 
 from controllers import decision as fsm
 from controllers.coordinator import (
+    CoordinatorParams,
     PlatoonController,
     RoadState,
     StepOutput,
@@ -56,7 +57,7 @@ from controllers.speed_limits import APPROACH_MARGIN_S, SpeedLimits
 from platoon_cosim.errors import SimulationError
 from platoon_cosim.recorder import Recorder
 from platoon_cosim.road import Road
-from platoon_cosim.scenario import Platoon, Scenario
+from platoon_cosim.scenario import Platoon, PlatoonSpec, Scenario
 from platoon_cosim.sumo_adapter import SumoAdapter, sumo_to_cog
 from platoon_cosim.world import Observation, VehicleReading, World, WorldStep
 
@@ -81,13 +82,22 @@ class LoopState:
     plants: dict[str, FloatArray] = field(default_factory=dict)
     lengths: dict[str, float] = field(default_factory=dict)
     widths: dict[str, float] = field(default_factory=dict)
-    controller: PlatoonController | None = None
-    fired: set[int] = field(default_factory=set)  # manoeuvres already triggered
     removed: set[str] = field(default_factory=set)
     driven: set[str] = field(default_factory=set)  # trucks whose poses this loop pushed last step
     s_hints: dict[str, float] = field(default_factory=dict)  # last s of each vehicle [m]
     # each controlled truck's speed limiter, its vType's maxSpeed, read at its take-over [m/s]
     max_speeds: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class LoopPlatoon:
+    """One platoon in the loop: its configuration, controller and fired manoeuvres."""
+
+    spec: PlatoonSpec
+    params: CoordinatorParams
+    controller: PlatoonController | None = None  # created once its leader and members are here
+    fired: set[int] = field(default_factory=set)  # its manoeuvres already triggered
+    held: bool = False  # its leader was told to keep its lane (World.hold_lane)
 
 
 def road_bounds(
@@ -169,7 +179,7 @@ def run_loop(
         scenario.sumocfg, gui=gui, seed=seed, end=stop, output_dir=out_dir,
         study_outputs=study_outputs, fcd=fcd, action_step_length=action_step_length,
         extra_args=SUMO_ARGS,
-        watch=(scenario.leader, *scenario.controlled), detectors=scenario.detectors,
+        watch=(*scenario.leaders, *scenario.controlled), detectors=scenario.detectors,
         look_ahead=LOOK_AHEAD_M,
     ) as sumo:  # fmt: skip
         if abs(sumo.step_length - scenario.step_length) > 1e-9:
@@ -203,16 +213,17 @@ def run_baseline_loop(
     with SumoAdapter(
         scenario.sumocfg, seed=seed, end=stop, output_dir=out_dir, extra_args=SUMO_ARGS,
         study_outputs=study_outputs, fcd=fcd, action_step_length=action_step_length,
-        fcd_vehicles=(scenario.leader, *scenario.controlled),
+        fcd_vehicles=(*scenario.leaders, *scenario.controlled),
     ) as sumo:  # fmt: skip
         rec.seed = sumo.seed_used
         while True:
             step = sumo.step()
             rec.record_world(step.time, step)
-            if scenario.leader in step.vehicles and scenario.leader_profile is not None:
-                sumo.set_speed(
-                    scenario.leader, scenario.leader_profile.speed(step.time + sumo.step_length)
-                )
+            for spec in scenario.platoons:
+                if spec.leader in step.vehicles and spec.leader_profile is not None:
+                    sumo.set_speed(
+                        spec.leader, spec.leader_profile.speed(step.time + sumo.step_length)
+                    )
             if (stop is not None and step.time >= stop - 1e-9) or step.finished:
                 break
     rec.finish(time.perf_counter() - wall0)
@@ -228,7 +239,12 @@ def drive(
     progress: Callable[[float], None] | None = None,
     plant_substeps: int = PLANT_SUBSTEPS,
 ) -> Recorder:
-    """Run ``platoon`` in ``world`` until ``end`` (or the world is done); the one step loop.
+    """Run ``platoon``'s platoons in ``world`` until ``end`` (or the world is done); the one loop.
+
+    Every platoon of the run (:attr:`~platoon_cosim.scenario.Platoon.platoons`) has its own
+    :class:`~controllers.coordinator.PlatoonController`, created once its leader and members
+    are on the road. At each step all of them decide from the same observation of the world
+    (each sees the others' trucks as traffic), then every command is applied.
 
     Parameters
     ----------
@@ -236,9 +252,9 @@ def drive(
         SUMO (:class:`~platoon_cosim.sumo_adapter.SumoAdapter`, started) or the plant alone
         (:class:`~platoon_cosim.plant_world.PlantWorld`).
     platoon
-        The run's platoon, controllers and manoeuvres.
+        The run: its platoons, controllers and manoeuvres.
     road
-        The road the platoon drives (road coordinates).
+        The road the platoons drive (road coordinates).
     end
         End time [s]; None runs until the world is done.
     progress
@@ -246,10 +262,10 @@ def drive(
     plant_substeps
         RK4 sub-steps of each truck's plant per step.
     """
-    params = platoon.coordinator_params()
     rec = Recorder(platoon, end)
     st = LoopState()
-    controlled = set(platoon.controlled)
+    runs = [LoopPlatoon(spec, platoon.coordinator_params(spec)) for spec in platoon.platoons]
+    owner = {vid: r for r in runs for vid in r.spec.controlled}  # truck -> its platoon
     wall0 = time.perf_counter()
     dt = world.step_length
     plant = TruckPlant(platoon.controller.vehicle, dt, plant_substeps)
@@ -263,73 +279,95 @@ def drive(
         step = world.step()
         rec.add_sumo_time(time.perf_counter() - t_world0)
         t = step.time
-        _handle_arrivals(step, st, rec)
+        rec.record_world(t, step)
+        _handle_arrivals(step, st, owner, rec)
         # trucks not driven at the last step: the world moved them in this one, follow it
         for vid in [v for v in st.plants if v not in st.driven]:
             _sync_plant(st, road, plant, platoon, step, vid)
-        for vid in sorted(controlled - st.plants.keys() - st.removed):
+        for vid in sorted(owner.keys() - st.plants.keys() - st.removed):
             v = step.vehicles.get(vid)
             if v is not None and v.edge_id in road_edges and v.lane_position >= v.length:
-                world.take_over(vid)  # on the platoon's road: from now on the plant drives it
+                world.take_over(vid)  # on the platoons' road: from now on the plant drives it
                 st.lengths[vid], st.widths[vid] = v.length, v.width
                 st.max_speeds[vid] = world.max_speed(vid)
                 _sync_plant(st, road, plant, platoon, step, vid)
-                if st.controller is not None and vid not in st.controller.trucks:
-                    st.controller.add_truck(vid)
-        here = platoon.leader in step.vehicles
-        if here and platoon.leader_profile is not None:
-            world.set_speed(platoon.leader, platoon.leader_profile.speed(t + dt))
-        ready = here and all(m in st.plants or m in st.removed for m in platoon.members)
-        if st.controller is None and ready:
-            members = [m for m in platoon.members if m in st.plants]
-            st.controller = PlatoonController(
-                params, platoon.leader, members, list(platoon.candidates)
-            )
-            for vid in [v for v in st.controller.trucks if v not in st.plants]:
-                st.controller.trucks.pop(vid)  # a candidate not on the road yet: added then
-        if st.controller is not None and here:
-            t_ctrl0 = time.perf_counter()
-            obs = observe(step, st, platoon, road, k, dt)
+                ctrl = owner[vid].controller
+                if ctrl is not None and vid not in ctrl.trucks:
+                    ctrl.add_truck(vid)
+        t_ctrl0 = time.perf_counter()
+        outs: list[tuple[LoopPlatoon, StepOutput, Observation]] = []
+        truck_states: dict[str, RoadState] = {}  # every driven truck's, this step (observe)
+        seen: set[str] = set()  # every vehicle some platoon observed at this step
+        for r in runs:
+            spec = r.spec
+            here = spec.leader in step.vehicles
+            if here and not r.held:  # a leader that overtakes leaves its platoon behind
+                world.hold_lane(spec.leader)
+                r.held = True
+            if here and spec.leader_profile is not None:
+                world.set_speed(spec.leader, spec.leader_profile.speed(t + dt))
+            ready = here and all(m in st.plants or m in st.removed for m in spec.members)
+            if r.controller is None and ready:
+                members = [m for m in spec.members if m in st.plants]
+                r.controller = PlatoonController(
+                    r.params, spec.leader, members, list(spec.candidates)
+                )
+                for vid in [v for v in r.controller.trucks if v not in st.plants]:
+                    r.controller.trucks.pop(vid)  # a candidate not on the road yet: added then
+            if r.controller is None or not here:
+                continue
+            obs = observe(step, st, platoon, r, road, k, dt, truck_states)
+            seen.update(obs.states, obs.others)
             requests = []
-            for i, m in enumerate(platoon.manoeuvres):
-                if i not in st.fired and (req := m.trigger.fires(obs, m.request)) is not None:
-                    st.fired.add(i)
+            for i, m in enumerate(spec.manoeuvres):
+                if i not in r.fired and (req := m.trigger.fires(obs, m.request)) is not None:
+                    r.fired.add(i)
                     requests.append(req)
-            out = decide(st.controller, obs, road, platoon.lane, requests)
-            rec.record(t, out, obs.states, st.plants, step)  # the plant states at t
+            out = decide(r.controller, obs, road, spec.lane, requests)
+            rec.record(t, out, obs.states, st.plants, step, platoon=spec.name)  # the states at t
+            outs.append((r, out, obs))
+        if outs:  # forget the road position of the vehicles no platoon sees any more
+            for vid in [v for v in st.s_hints if v not in seen]:
+                del st.s_hints[vid]
+        for r, out, obs in outs:  # hand-backs: the supervisor's, and trucks whose route goes on
+            ctrl, name = r.controller, r.spec.name
+            assert ctrl is not None
             phase = out.decision.phase.value
             for vid in out.released:  # the supervisor gives it up: the world's driver drives it
                 world.release(vid)
                 st.plants.pop(vid, None)
                 st.removed.add(vid)
-            for vid, ramp in _leaving(st.controller, obs, road, road_edges):  # its route goes on
-                active = st.controller.state.active
+            for vid, ramp in _leaving(ctrl, obs, road, road_edges):  # its route goes on
+                active = ctrl.state.active
                 done = active is not None and active.vehicle == vid  # its cut-out ends here
                 out.commands.pop(vid, None)
-                st.controller.remove_truck(vid)
+                ctrl.remove_truck(vid)
                 world.release(vid)
                 st.plants.pop(vid, None)
                 st.removed.add(vid)
                 to = fsm.Phase.VEHICLE_FOLLOWING.value if done else phase
                 why = "cut-out complete: " if done else ""
                 rec.event(fsm.Event(t, vid, phase, to, f"{why}{vid} in its lane for its route's "
-                                    f"{ramp}: the world's driver takes it there"))  # fmt: skip
+                                    f"{ramp}: the world's driver takes it there"),
+                          platoon=name)  # fmt: skip
+        driven: set[str] = set()
+        for r, out, _ in outs:
+            phase = out.decision.phase.value
             for vid, cmd in out.commands.items():
                 x0, u, new = faults.apply(vid, t, st.plants[vid], (cmd.F_x, cmd.delta_f))
                 for f in new:
-                    rec.event(fsm.Event(t, vid, phase, phase,
-                                        f"injected: {vid} {f.describe()}"))  # fmt: skip
+                    rec.event(fsm.Event(t, vid, phase, phase, f"injected: {vid} {f.describe()}"),
+                              platoon=r.spec.name)  # fmt: skip
                 st.plants[vid] = nx = plant.step(x0, u)
                 if not np.all(np.isfinite(nx)):  # the supervisor hands it back next step
                     continue
                 world.push_pose(
                     vid, nx[0], nx[1], nx[2], nx[3], cog_to_front(platoon, st.lengths[vid])
                 )
+                driven.add(vid)
+        if outs:
             rec.add_control_time(time.perf_counter() - t_ctrl0)
-            st.driven = {v for v in out.commands if v in st.plants}
-        else:
-            rec.record_world(t, step)
-            st.driven = set()
+        st.driven = driven
         if progress is not None:
             progress(t)
         k += 1
@@ -337,60 +375,75 @@ def drive(
             break
         if step.finished:
             break
-    for i, m in enumerate(platoon.manoeuvres):  # never silent: a request that never came
-        if i not in st.fired:
-            req = m.request
-            why = (f"trigger: manoeuvre[{i}] ({req.kind.value} of {req.vehicle}) "
-                   f"{m.trigger.describe()} never fired; the run ended at {t:g} s")  # fmt: skip
-            rec.event(fsm.Event(t, req.vehicle, "", "", why))
+    for r in runs:  # never silent: a request that never came
+        for i, m in enumerate(r.spec.manoeuvres):
+            if i not in r.fired:
+                req = m.request
+                why = (f"trigger: manoeuvre[{i}] ({req.kind.value} of {req.vehicle}) "
+                       f"{m.trigger.describe()} never fired; the run ended at {t:g} s")  # fmt: skip
+                rec.event(fsm.Event(t, req.vehicle, "", "", why), platoon=r.spec.name)
     rec.finish(time.perf_counter() - wall0)
     return rec
 
 
 def observe(
-    step: WorldStep, st: LoopState, platoon: Platoon, road: Road, k: int, dt: float
+    step: WorldStep,
+    st: LoopState,
+    platoon: Platoon,
+    run: LoopPlatoon,
+    road: Road,
+    k: int,
+    dt: float,
+    truck_states: dict[str, RoadState],
 ) -> Observation:
-    """The step's observation in road coordinates (step 4 of the loop).
+    """The step's observation of platoon ``run`` in road coordinates (step 4 of the loop).
 
-    ``states`` has the leader (from the world's reading) and every truck the controller drives
-    (from its plant); ``others`` every other vehicle within :data:`LOOK_AHEAD_M` of the platoon's
-    ends, in any lane; ``speed_limits`` the driven trucks' (:func:`speed_limits`).
+    ``states`` has the platoon's leader (from the world's reading) and every truck its
+    controller drives (from its plant); ``others`` every other vehicle within
+    :data:`LOOK_AHEAD_M` of the platoon's ends, in any lane, the other platoons' trucks among
+    them (from their plants); ``speed_limits`` the driven trucks' (:func:`speed_limits`).
+    ``truck_states`` holds the road states of the trucks' plants computed at this step: each
+    is computed once, whichever platoon asks first.
     """
-    ctrl = st.controller
+    ctrl = run.controller
     assert ctrl is not None
+    spec = run.spec
     hints = st.s_hints
-    head = step.vehicles[platoon.leader]
-    states: dict[str, RoadState] = {platoon.leader: _reading_state(road, head, hints)}
-    for vid, p in st.plants.items():
-        if vid in ctrl.trucks:
+
+    def truck_state(vid: str) -> RoadState:
+        state = truck_states.get(vid)
+        if state is None:
+            p = st.plants[vid]
             pose = road.to_road(p[0], p[1], p[2], s_hint=hints.get(vid))
             hints[vid] = pose.s
-            states[vid] = RoadState(
+            state = truck_states[vid] = RoadState(
                 s=pose.s, d=pose.d, psi=pose.psi_rel, v_x=p[3], v_y=p[4], gamma=p[5],
                 curvature=pose.curvature, length=st.lengths[vid], width=st.widths[vid],
                 actuators=(float(p[6]), float(p[7])),
             )  # fmt: skip
+        return state
+
+    head = step.vehicles[spec.leader]
+    states: dict[str, RoadState] = {spec.leader: _reading_state(road, head, hints)}
+    for vid in st.plants:
+        if vid in ctrl.trucks:
+            states[vid] = truck_state(vid)
     # the platoon's extent as a circle around the leader: the vehicles outside are far
     reach = (
         LOOK_AHEAD_M
-        + sum(st.lengths.values())
-        + len(st.plants) * 2.0 * platoon.spacing.desired_distance(40.0)
+        + sum(st.lengths[v] for v in ctrl.trucks if v in st.lengths)
+        + len(ctrl.trucks) * 2.0 * spec.spacing.desired_distance(40.0)
     )
     hx, hy = head.x, head.y
     others = {
-        vid: _reading_state(road, v, hints)
+        vid: truck_state(vid) if vid in st.plants else _reading_state(road, v, hints)
         for vid, v in step.vehicles.items()
-        if vid not in states
-        and vid not in st.plants
-        and v.on_road
-        and math.hypot(v.x - hx, v.y - hy) < reach
+        if vid not in states and v.on_road and math.hypot(v.x - hx, v.y - hy) < reach
     }
-    for vid in [v for v in hints if v not in states and v not in others]:
-        del hints[vid]
-    platoon_ids = (platoon.leader, *ctrl.trucks)
-    limits = speed_limits(road, platoon, states, ctrl.trucks, st)
+    platoon_ids = (spec.leader, *ctrl.trucks)
+    limits = speed_limits(road, platoon, states, ctrl.trucks, st, spec.truck_speed_limit)
     return Observation(
-        t=step.time, k=k, dt=dt, leader=platoon.leader, members=ctrl.state.members,
+        t=step.time, k=k, dt=dt, leader=spec.leader, members=ctrl.state.members,
         states=states, others=others,
         leaders={vid: step.leaders.get(vid) for vid in ctrl.trucks if vid in states},
         detections=step.detections,
@@ -490,13 +543,14 @@ def speed_limits(
     states: Mapping[str, RoadState],
     trucks: Iterable[str],
     st: LoopState,
+    truck_limit: float | None = None,
 ) -> SpeedLimits:
     """The speed limits of the controlled trucks in ``states`` at this step (arrays over them).
 
     Per truck: the lane's limit at its front bumper (its nearest road lane's,
     :meth:`Road.speed_limit`), the lower limits of that lane ahead within
     :func:`preview_distance` (each closer than any lower one), its vType's ``maxSpeed``
-    (:attr:`LoopState.max_speeds`), and ``[platoon] truck_speed_limit``.
+    (:attr:`LoopState.max_speeds`), and ``truck_limit``, its platoon's ``truck_speed_limit``.
     """
     ids = tuple(vid for vid in trucks if vid in states)
     offsets = road.lane_offsets()
@@ -522,7 +576,7 @@ def speed_limits(
         for j, (g, v) in enumerate(row):
             gap[i, j], lim[i, j] = g, v
     vtype = np.array([st.max_speeds.get(vid, math.inf) for vid in ids], dtype=float)
-    truck = platoon.truck_speed_limit
+    truck = truck_limit
     env = platoon.controller.envelope
     if env is None:  # the paper's loops: no curve speed either
         return SpeedLimits(ids, here, gap, lim, vtype, math.inf if truck is None else truck)
@@ -619,14 +673,18 @@ def _sync_plant(
     st.plants[vid] = plant.initial_state(x, y, psi, speed)
 
 
-def _handle_arrivals(step: WorldStep, st: LoopState, rec: Recorder) -> None:
-    """Trucks that the world removed (arrived, teleported): the platoon re-forms, reported."""
+def _handle_arrivals(
+    step: WorldStep, st: LoopState, owner: Mapping[str, LoopPlatoon], rec: Recorder
+) -> None:
+    """Trucks that the world removed (arrived, teleported): their platoon re-forms, reported."""
     gone = set(step.arrived) | set(step.teleport_starting)
     for vid in sorted(gone):
         if vid in st.plants:
             st.plants.pop(vid)
             st.removed.add(vid)
-            if st.controller is not None:
-                st.controller.remove_truck(vid)
+            run = owner.get(vid)
+            if run is not None and run.controller is not None:
+                run.controller.remove_truck(vid)
             why = "teleported by SUMO" if vid in step.teleport_starting else "left the simulation"
-            rec.event(fsm.Event(step.time, vid, "", "", f"{vid} {why}; the platoon re-forms"))
+            rec.event(fsm.Event(step.time, vid, "", "", f"{vid} {why}; the platoon re-forms"),
+                      platoon=run.spec.name if run is not None else "")  # fmt: skip

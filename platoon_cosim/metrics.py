@@ -110,6 +110,7 @@ EVENT_PREFIXES = {
     "injected:": "injected_fault",
     "trigger:": "trigger_not_fired",
     "replan:": "replan",
+    "queued:": "queued",
 }
 #: Speed limits that name themselves at the end of a ``limit:`` event's reason, ``(speed-lane)``
 #: (``controllers.speed_limits.SOURCES``) -> their key in the counts (besides ``limit``).
@@ -701,8 +702,9 @@ def event_counts(events: pd.DataFrame | None, vehicles: list[str] | None = None)
     -------
     dict
         ``overall``: ``{"limit": n, "abort": n, "fault": n, "emergency_braking": n,
-        "injected_fault": n, "trigger_not_fired": n, "replan": n, "limit_speed_lane": n,
-        "limit_speed_vtype": n, "limit_speed_truck": n, "limit_speed_curve": n}`` (the last four:
+        "injected_fault": n, "trigger_not_fired": n, "replan": n, "queued": n,
+        "limit_speed_lane": n, "limit_speed_vtype": n, "limit_speed_truck": n,
+        "limit_speed_curve": n}`` (the last four:
         the ``limit:`` events of each speed limit, :data:`LIMIT_SOURCES`, also counted in
         ``limit``);
         ``per_truck``: the same by truck id (the given ``vehicles`` and every event's vehicle).

@@ -262,6 +262,9 @@ class PlantWorld:
         """No speed limiter: the plant's own top speed (``[vehicle] v_x_max``) applies [m/s]."""
         return math.inf
 
+    def hold_lane(self, vid: str) -> None:
+        """Nothing to do: the leader keeps its lane."""
+
     def set_speed(self, vid: str, speed: float) -> None:
         """The leader drives at ``speed`` [m/s] from the next step on (exactly)."""
         if vid != "V0":
@@ -377,7 +380,7 @@ def simulate_platoon(config: PlatoonConfig, duration: float) -> PlatoonRun:
         error={vid: d[["e_x", "e_y", "e_psi"]].to_numpy(float) for vid, d in by.items()},
         predecessor={vid: d["predecessor"].tolist() for vid, d in by.items()},
         lane_target={vid: d["lane_target"].to_numpy(float) for vid, d in by.items()},
-        phase=list(rec.phases),
+        phase=list(rec.phases.get("P0", [])),
         events=list(rec.events),
         rejected=list(rec.rejected),
         outer_u=outer_u,

@@ -166,15 +166,8 @@ def _acceleration_panel(ax: Any, ts: pd.DataFrame, colours: dict[str, str]) -> N
         ax.set_ylabel("$a_x$, $a_y$ [m/s$^2$]")
 
 
-def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
-    """Figs. 9-14 in the paper's style.
-
-    ``run.png``: speeds, positions, lateral positions, spacing errors and the accelerations
-    (:func:`metrics.accelerations`, the envelope's limits dashed) with the phases shaded;
-    ``timing.png``: the computation time per step.
-    """
-    plt = _pyplot()
-    paths = []
+def _run_figure(plt: Any, ts: pd.DataFrame, path: Path, title: str) -> None:
+    """One platoon's ``run.png`` (:func:`run_figures`)."""
     fig, axes = plt.subplots(5, 1, figsize=(11, 15), sharex=True)
     spans = _phase_spans(ts) if not ts.empty else []
     for ax in axes:
@@ -202,9 +195,27 @@ def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
                bbox_to_anchor=(0.99, 0.995))  # fmt: skip
     fig.suptitle(title, x=0.02, ha="left")
     fig.tight_layout(rect=(0.0, 0.0, 1.0, 0.965))
-    paths.append(folder / "run.png")
-    fig.savefig(paths[-1], dpi=100)
+    fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
+    """Figs. 9-14 in the paper's style.
+
+    ``run.png``: speeds, positions, lateral positions, spacing errors and the accelerations
+    (:func:`metrics.accelerations`, the envelope's limits dashed) with the phases shaded, of the
+    first platoon; each further platoon of the run has its own, ``run-P1.png``, ...;
+    ``timing.png``: the computation time per step, of every truck.
+    """
+    plt = _pyplot()
+    paths = []
+    names = list(dict.fromkeys(ts["platoon"])) if "platoon" in ts and not ts.empty else []
+    for i, name in enumerate(names or [""]):
+        mine = ts[ts["platoon"] == name] if name else ts
+        path = folder / ("run.png" if i == 0 else f"run-{name}.png")
+        label = f"{title}, platoon {name}" if len(names) > 1 else title
+        _run_figure(plt, mine, path, label)
+        paths.append(path)
     fig, ax = plt.subplots(figsize=(11, 4))
     outer = ts.dropna(subset=["outer_solve_s"])
     ax.plot(ts["t"], ts["inner_solve_s"] * 1e3, "k.", ms=2, label=r"inner loop ($\tau_2$)")

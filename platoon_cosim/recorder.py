@@ -31,10 +31,12 @@ TIMESERIES_COLUMNS = [
     "t", "vehicle", "phase", "predecessor", "lane_target", "x", "y", "psi", "v_x", "v_y",
     "gamma", "F_x", "delta_f", "e_x", "e_y", "e_psi", "v_x_ref", "v_y_ref", "gamma_ref", "gap",
     "outer_solve_s", "inner_solve_s", "fallback", "F_x_applied", "delta_f_applied", "kappa",
-    "manoeuvring", "lane_gap", "outer_status", "inner_status",
+    "manoeuvring", "lane_gap", "outer_status", "inner_status", "platoon",
 ]  # fmt: skip
-#: Columns of ``events.csv``.
-EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason"]
+#: Columns of ``events.csv`` (``platoon``: the platoon the event belongs to, "" for none).
+EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason", "platoon"]
+#: The wait a manoeuvre's start event gives (controllers.decision: "after 3.25 s in the queue").
+_QUEUE_WAIT = r"after (\d+(?:\.\d+)?) s in the queue"
 #: How long after the last phase switch the errors count as settled [s].
 SETTLE_S = 10.0
 
@@ -49,18 +51,19 @@ class Recorder:
         # per row: the command was collision-avoidance braking (TruckCommand.emergency)
         self.emergency: list[bool] = []
         self.events: list[fsm.Event] = []
+        self.event_platoons: list[str] = []  # the platoon of each event ("" for none)
         self.rejected: list[tuple[float, fsm.Request, str]] = []  # (t, request, why)
         self.collisions: list[Any] = []
         # per background vehicle: [sum of its speeds [m/s], number of steps seen]
         self.background: dict[str, list[float]] = {}
-        self._platoon = frozenset([*scenario.controlled, scenario.leader])
+        self._platoon = frozenset([*scenario.controlled, *scenario.leaders])
         self.sumo_s = 0.0
         self.control_s = 0.0
         self.wall_s = 0.0
         self.sim_time = 0.0
         self.outer_u: dict[str, list[tuple[float, np.ndarray]]] = {}
         self.softened = 0
-        self.phases: list[str] = []
+        self.phases: dict[str, list[str]] = {}  # each platoon's phase at each of its steps
         self.seed: int | None = None  # the seed SUMO ran with (None: drawn by SUMO)
 
     # -- collecting ---------------------------------------------------------------------------
@@ -72,9 +75,10 @@ class Recorder:
         """Account wall time spent in the controllers."""
         self.control_s += s
 
-    def event(self, e: fsm.Event) -> None:
-        """Record an event."""
+    def event(self, e: fsm.Event, *, platoon: str = "") -> None:
+        """Record an event (of ``platoon``, if it belongs to one)."""
         self.events.append(e)
+        self.event_platoons.append(platoon)
 
     def record_world(self, t: float, step: WorldStep) -> None:
         """Record what the world reports at ``t`` (collisions, background traffic)."""
@@ -97,16 +101,23 @@ class Recorder:
         states: Mapping[str, RoadState],
         plants: dict[str, np.ndarray],
         step: WorldStep,
+        *,
+        platoon: str = "P0",
     ) -> None:
-        """One row per controlled truck at ``t`` (plant state at ``t``, before integrating)."""
-        self.record_world(t, step)
+        """One row per controlled truck of ``platoon`` at ``t`` (plant state at ``t``).
+
+        The plant states are those before integrating; the world's figures are
+        :meth:`record_world`'s, once per step.
+        """
         d = out.decision
-        self.phases.append(d.phase.value)
-        self.events.extend(d.events)
+        self.phases.setdefault(platoon, []).append(d.phase.value)
+        for ev in d.events:
+            self.event(ev, platoon=platoon)
         for req, why in d.rejected:
             self.rejected.append((t, req, why))
-            self.events.append(fsm.Event(t, req.vehicle, d.phase.value, d.phase.value,
-                                         f"request {req.kind.value} rejected: {why}"))  # fmt: skip
+            self.event(fsm.Event(t, req.vehicle, d.phase.value, d.phase.value,
+                                 f"request {req.kind.value} rejected: {why}"),
+                       platoon=platoon)  # fmt: skip
         for vid, cmd in out.commands.items():
             a = d.assignments[vid]
             p = plants[vid]
@@ -129,7 +140,7 @@ class Recorder:
                 outer.solve_time_s if outer is not None else math.nan,
                 cmd.inner.solve_time_s, fallback, p[6], p[7], me.curvature,  # p[6:8]: the actuators
                 vid in out.manoeuvring, lane_gap,
-                outer.status.value if outer is not None else "", cmd.inner.status.value,
+                outer.status.value if outer is not None else "", cmd.inner.status.value, platoon,
             ))  # fmt: skip
             self.emergency.append(cmd.emergency)
 
@@ -144,10 +155,9 @@ class Recorder:
 
     def events_frame(self) -> pd.DataFrame:
         """The events (columns :data:`EVENT_COLUMNS`)."""
-        return pd.DataFrame(
-            [(e.t, e.vehicle, e.from_phase, e.to_phase, e.reason) for e in self.events],
-            columns=EVENT_COLUMNS,
-        )
+        pairs = zip(self.events, self.event_platoons, strict=True)
+        rows = [(e.t, e.vehicle, e.from_phase, e.to_phase, e.reason, p) for e, p in pairs]
+        return pd.DataFrame(rows, columns=EVENT_COLUMNS)
 
     def _collision(self, c: Any) -> dict[str, Any]:
         """One collision involving a platoon vehicle, for ``summary.json``."""
@@ -193,10 +203,7 @@ class Recorder:
 
         bg_speeds = [total / n for total, n in self.background.values()]
         outer_t, inner_t = pct("outer_solve_s"), pct("inner_solve_s")
-        phases: list[str] = []
-        for ph in self.phases:
-            if not phases or phases[-1] != ph:
-                phases.append(ph)
+        phases = {name: _runs(seq) for name, seq in self.phases.items()}
         return {
             "scenario": self.scenario.name,
             "sumocfg": None if (cfg := self.scenario.config_file) is None else str(cfg),
@@ -212,7 +219,9 @@ class Recorder:
             # to the vehicle ahead in the same lane (a candidate beside its slot is no gap)
             "min_gap_m": _finite_min(ts["lane_gap"]) if not ts.empty else None,
             "min_ttc_s": min_time_to_collision(ts, self.scenario.step_length),
-            "phases": phases,
+            # the first platoon's phases (the only one's, in a run of one platoon)
+            "phases": next(iter(phases.values()), []),
+            "platoons": self._platoons(ts, phases),
             "settled_from_s": settled_from,
             "spacing_error_settled": stats("e_x"),
             "lateral_error_settled": stats("e_y"),
@@ -236,6 +245,32 @@ class Recorder:
                 emergency=self.emergency,
             ),
         }
+
+    def _platoons(self, ts: pd.DataFrame, phases: Mapping[str, list[str]]) -> dict[str, Any]:
+        """Per platoon of the run: its leader, trucks, phases, events and errors."""
+        events = self.events_frame()
+        out: dict[str, Any] = {}
+        for spec in self.scenario.platoons:
+            rows = ts[ts["platoon"] == spec.name] if not ts.empty else ts
+            mine = events[events["platoon"] == spec.name]
+            plain = rows[~rows["manoeuvring"].astype(bool)] if not rows.empty else rows
+            switches = (mine["from_phase"] != mine["to_phase"]) & (mine["to_phase"] != "")
+            reasons = mine["reason"].astype(str)
+            waits = [float(w) for w in reasons.str.extract(_QUEUE_WAIT)[0].dropna()]
+            out[spec.name] = {
+                "leader": spec.leader,
+                "trucks": sorted(set(rows["vehicle"])) if not rows.empty else [],
+                "phases": phases.get(spec.name, []),
+                "phase_switches": int(switches.sum()),
+                "events": len(mine),
+                "min_gap_m": _finite_min(rows["lane_gap"]) if not rows.empty else None,
+                "max_abs_e_x_following_m": _abs_max(plain["e_x"]),
+                "max_abs_e_y_following_m": _abs_max(plain["e_y"]),
+                # Remark 2: requests that waited for the manoeuvre before them, and how long
+                "requests_queued": int(reasons.str.startswith("queued:").sum()),
+                "queue_waits_s": waits,
+            }
+        return out
 
     def write(self, folder: Path, *, csv: bool = False) -> dict[str, Any]:
         """Write ``timeseries.parquet`` (and ``.csv``), ``events.csv``, ``summary.json``."""
@@ -275,6 +310,22 @@ def min_time_to_collision(ts: pd.DataFrame, dt: float) -> float | None:
             ttc = float(np.min(gap[1:][ok] / closing[ok]))
             best = ttc if best is None else min(best, ttc)
     return best
+
+
+def _runs(seq: list[str]) -> list[str]:
+    """``seq`` with repeats in a row collapsed (a platoon's phases, in order)."""
+    out: list[str] = []
+    for x in seq:
+        if not out or out[-1] != x:
+            out.append(x)
+    return out
+
+
+def _abs_max(values: pd.Series) -> float | None:
+    """The largest finite magnitude, or ``None`` when there is none."""
+    v = np.abs(values.to_numpy(dtype=float))
+    v = v[np.isfinite(v)]
+    return float(v.max()) if v.size else None
 
 
 def _finite_min(values: pd.Series) -> float | None:

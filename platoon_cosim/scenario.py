@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Generic, TypeVar
@@ -91,9 +92,12 @@ TOPOLOGIES = tuple(t.value for t in Topology)
 #: The keys of ``platoon.toml``'s own tables (the parameter tables :data:`TABLES` take their
 #: dataclasses' fields), and of each ``[[manoeuvre]]`` and ``[[fault]]`` entry.
 PLATOON_KEYS = frozenset({"leader", "members", "topology", "lane", "F", "truck_speed_limit"})
+#: A ``[[platoon]]`` entry's keys: those of ``[platoon]``, its own ``spacing`` table (else
+#: ``[spacing]``'s) and its leader's ``speed_profile`` (instead of ``[leader]``).
+PLATOON_ENTRY_KEYS = PLATOON_KEYS | {"spacing", "speed_profile"}
 SPACING_KEYS = frozenset({"policy", "d0", "time_headway"})
 LEADER_KEYS = frozenset({"speed_profile"})
-MANOEUVRE_KEYS = frozenset({"kind", "vehicle", "behind", "target_lane", "trigger"})
+MANOEUVRE_KEYS = frozenset({"kind", "vehicle", "behind", "target_lane", "trigger", "platoon"})
 FAULT_KEYS = frozenset({"vehicle", "t", "kind", "yaw_rate", "actuator", "mode"})
 PLATOON_TOML = "platoon.toml"
 
@@ -157,8 +161,50 @@ class TruckGeometry:
 
 
 @dataclass(frozen=True, kw_only=True)
+class PlatoonSpec:
+    """One platoon of a run: its leader, members, topology, lane, spacing and manoeuvres.
+
+    A run holds any number of them (:attr:`Platoon.platoons`), each with its own decision
+    layer and controllers (:class:`~controllers.coordinator.PlatoonController`).
+    """
+
+    name: str  # "P0", "P1", ... in the order of platoon.toml
+    leader: str
+    members: tuple[str, ...]
+    topology: TopologyParams = field(default_factory=TopologyParams)
+    lane: int = 0  # the platoon's lane (a road lane, 0 = rightmost)
+    spacing: Spacing = field(default_factory=Spacing)
+    leader_profile: SpeedProfile | None = None
+    manoeuvres: tuple[Manoeuvre, ...] = ()
+    # the trucks' legal speed limit [m/s] below the lanes' (truck_speed_limit); None: the
+    # lanes' limits, the vTypes' maxSpeed and v_x_max alone (controllers.speed_limits)
+    truck_speed_limit: float | None = None
+
+    @property
+    def controlled(self) -> tuple[str, ...]:
+        """The platoon's controlled trucks: members and cut-in candidates."""
+        cands = [m.request.vehicle for m in self.manoeuvres if m.request.kind is fsm.Kind.CUT_IN]
+        return tuple(dict.fromkeys([*self.members, *cands]))
+
+    @property
+    def candidates(self) -> tuple[tuple[str, str], ...]:
+        """``(truck, behind)`` of the cut-in candidates."""
+        slots = {
+            m.request.vehicle: m.request.behind or self.leader
+            for m in reversed(self.manoeuvres)
+            if m.request.kind is fsm.Kind.CUT_IN
+        }  # the first cut-in of each candidate gives its initial slot
+        return tuple(slots.items())
+
+
+@dataclass(frozen=True, kw_only=True)
 class Platoon:
-    """A platoon's run in any world (SUMO or the plant alone): what the step loop needs."""
+    """A run in any world (SUMO or the plant alone): what the step loop needs.
+
+    Its own platoon fields (``leader`` to ``truck_speed_limit``) are the first platoon's, "P0";
+    ``more_platoons`` are the others of a ``platoon.toml`` with ``[[platoon]]`` entries.
+    :attr:`platoons` gives them all alike.
+    """
 
     step_length: float  # the world's step length [s] (== tau2)
     end: float | None  # end time [s], if set
@@ -177,6 +223,7 @@ class Platoon:
     # the trucks' legal speed limit [m/s] below the lanes' ([platoon] truck_speed_limit); None:
     # the lanes' limits, the vTypes' maxSpeed and v_x_max alone (controllers.speed_limits)
     truck_speed_limit: float | None = None
+    more_platoons: tuple[PlatoonSpec, ...] = ()  # the platoons after the first
 
     @property
     def name(self) -> str:
@@ -189,27 +236,41 @@ class Platoon:
         return None
 
     @property
+    def first(self) -> PlatoonSpec:
+        """The first platoon, "P0" (this run's own platoon fields)."""
+        return PlatoonSpec(
+            name="P0", leader=self.leader, members=self.members, topology=self.topology,
+            lane=self.lane, spacing=self.spacing, leader_profile=self.leader_profile,
+            manoeuvres=self.manoeuvres, truck_speed_limit=self.truck_speed_limit,
+        )  # fmt: skip
+
+    @property
+    def platoons(self) -> tuple[PlatoonSpec, ...]:
+        """Every platoon of the run, the first first."""
+        return (self.first, *self.more_platoons)
+
+    @property
+    def leaders(self) -> tuple[str, ...]:
+        """The platoons' leaders."""
+        return tuple(p.leader for p in self.platoons)
+
+    @property
     def controlled(self) -> tuple[str, ...]:
-        """Every controlled truck: members and cut-in candidates."""
-        cands = [m.request.vehicle for m in self.manoeuvres if m.request.kind is fsm.Kind.CUT_IN]
-        return tuple(dict.fromkeys([*self.members, *cands]))
+        """Every controlled truck of every platoon: members and cut-in candidates."""
+        return tuple(dict.fromkeys(v for p in self.platoons for v in p.controlled))
 
     @property
     def candidates(self) -> tuple[tuple[str, str], ...]:
-        """``(truck, behind)`` of the cut-in candidates."""
-        slots = {
-            m.request.vehicle: m.request.behind or self.leader
-            for m in reversed(self.manoeuvres)
-            if m.request.kind is fsm.Kind.CUT_IN
-        }  # the first cut-in of each candidate gives its initial slot
-        return tuple(slots.items())
+        """``(truck, behind)`` of the first platoon's cut-in candidates."""
+        return self.first.candidates
 
-    def coordinator_params(self) -> CoordinatorParams:
-        """The parameters of the platoon's :class:`~controllers.coordinator.PlatoonController`."""
+    def coordinator_params(self, platoon: PlatoonSpec | None = None) -> CoordinatorParams:
+        """The parameters of ``platoon``'s controller (None: the first platoon's)."""
         c = self.controller
+        p = self.first if platoon is None else platoon
         return CoordinatorParams(
-            vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, spacing=self.spacing,
-            safety=self.safety, topology=self.topology, envelope=c.envelope,
+            vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, spacing=p.spacing,
+            safety=self.safety, topology=p.topology, envelope=c.envelope,
             supervisor=c.supervisor, backend=self.backend,
         )  # fmt: skip
 
@@ -382,103 +443,97 @@ def load_scenario(sumocfg: Path) -> Scenario:
             f"tau1 = {tau1} s must be a whole multiple of SUMO's step length {step_length} s",
         )  # fmt: skip
 
-    platoon = _table(data, "platoon", toml_path, required=True)
-    check_keys(platoon, PLATOON_KEYS, toml_path, "platoon")
-    leader = _string(platoon, "leader", toml_path, "platoon", required=True)
-    members = platoon.get("members")
-    if not isinstance(members, list) or not members or not all(isinstance(m, str) for m in members):
+    entries = _platoon_entries(data, toml_path)
+    first_leader = _string(entries[0][1], "leader", toml_path, entries[0][0], required=True)
+    _check_defined(toml_path, f"{entries[0][0]}.leader", first_leader, ids, route_files)
+    if not routes[first_leader]:
         raise ScenarioError(
-            toml_path,
-            "platoon.members",
-            f"expected a non-empty list of vehicle ids, got {members!r}",
-        )
-    if len(set(members)) != len(members) or leader in members:
-        raise ScenarioError(toml_path, "platoon.members", "each vehicle once, and not the leader")
-    topology = platoon.get("topology", TOPOLOGIES[0])
-    if topology not in TOPOLOGIES:
+            toml_path, f"{entries[0][0]}.leader",
+            f"vehicle {first_leader!r} has no route (the road follows it)",
+        )  # fmt: skip
+    spine = entries[0][1].get("lane", 0)
+    if isinstance(spine, bool) or not isinstance(spine, int) or spine < 0:
         raise ScenarioError(
-            toml_path,
-            "platoon.topology",
-            f"expected one of {', '.join(TOPOLOGIES)}, got {topology!r}",
+            toml_path, f"{entries[0][0]}.lane", f"expected a lane index >= 0, got {spine!r}"
         )
-    topo_table: dict[str, Any] = {"topology": Topology(topology)}
-    if "F" in platoon:
-        topo_table["F"] = platoon["F"]
-    topo = from_table(TopologyParams, topo_table, toml_path, "platoon")
-    try:
-        topo.check(controller.outer_loop.Q)
-    except ParameterError as e:
-        raise ScenarioError(toml_path, "platoon.F", e.message) from e
-    lane = platoon.get("lane", 0)
-    if isinstance(lane, bool) or not isinstance(lane, int) or lane < 0:
-        raise ScenarioError(toml_path, "platoon.lane", f"expected a lane index >= 0, got {lane!r}")
-    truck_limit = _truck_speed_limit(platoon, toml_path, speeds)
-    for key, vid in [
-        ("platoon.leader", leader),
-        *((f"platoon.members[{i}]", m) for i, m in enumerate(members)),
-    ]:
-        if vid not in ids:
-            raise ScenarioError(
-                toml_path,
-                key,
-                f"vehicle {vid!r} is not defined in the routes "
-                f"({', '.join(str(r.name) for r in route_files)})",
-            )
-    if not routes[leader]:
-        raise ScenarioError(
-            toml_path, "platoon.leader", f"vehicle {leader!r} has no route (the road follows it)"
-        )
-
-    try:  # the road follows the leader's route, its reference line along the platoon's lane
-        road = Road.from_net(net_file, routes[leader], spine_lane=lane)
+    try:  # the road follows the first leader's route, its reference line along its lane
+        road = Road.from_net(net_file, routes[first_leader], spine_lane=spine)
     except ScenarioError as e:
         if e.key != "spine_lane":
             raise
-        raise ScenarioError(toml_path, "platoon.lane", f"{e.path.name}: {e.message}") from e
-    first = routes[leader][0]
-    lane = road.road_lane(first, lane)  # from here on: road lanes (by their place on the road)
+        where = f"{entries[0][0]}.lane"
+        raise ScenarioError(toml_path, where, f"{e.path.name}: {e.message}") from e
 
     spacing_t = _table(data, "spacing", toml_path)
     check_keys(spacing_t, SPACING_KEYS, toml_path, "spacing")
-    policy = spacing_t.get("policy", SpacingPolicy.CONSTANT_SPACING.value)
-    try:
-        pol = SpacingPolicy(policy)
-    except ValueError as e:
-        raise ScenarioError(
-            toml_path,
-            "spacing.policy",
-            f"expected one of {[p.value for p in SpacingPolicy]}, got {policy!r}",
-        ) from e
-    spacing = from_table(Spacing, {**spacing_t, "policy": pol}, toml_path, "spacing")
-
+    default_spacing = _spacing(spacing_t, toml_path, "spacing")
     leader_t = _table(data, "leader", toml_path)
     check_keys(leader_t, LEADER_KEYS, toml_path, "leader")
-    profile = None
-    if "speed_profile" in leader_t:
-        prof = leader_t["speed_profile"]
-        if not isinstance(prof, Mapping):
-            raise ScenarioError(toml_path, "leader.speed_profile", "expected a table with t and v")
-        _check_profile_speeds(prof, toml_path, speeds)
-        profile = from_table(SpeedProfile, prof, toml_path, "leader.speed_profile")
+    if leader_t and isinstance(data["platoon"], list):
+        raise ScenarioError(
+            toml_path, "leader",
+            "with [[platoon]] entries each platoon gives its leader's speed_profile in its own "
+            "entry (speed_profile = { t = [...], v = [...] }): expected no [leader] table",
+        )  # fmt: skip
+    specs = [
+        _platoon_spec(
+            entry,
+            where,
+            i,
+            toml_path,
+            ids,
+            route_files,
+            routes,
+            road,
+            controller,
+            speeds,
+            default_spacing,
+            leader_t,
+        )
+        for i, (where, entry) in enumerate(entries)
+    ]
+    _check_disjoint(specs, entries, toml_path)
 
     net = _Lazy(lambda: _read_net(net_file))  # read only if a trigger asks
     network = _Lazy(lambda: _edge_lengths(net()))
     detectors = _Lazy(lambda: read_detectors(additional_files))
     safety = from_table(fsm.SafetyParams, _table(data, "safety", toml_path), toml_path, "safety")
-    ctx = LoadContext(toml_path, "", fsm.Request(fsm.Kind.CUT_IN, ""), leader, routes, network,
-                      detectors, road, _Connections(net),
+    ctx = LoadContext(toml_path, "", fsm.Request(fsm.Kind.CUT_IN, ""), first_leader, routes,
+                      network, detectors, road, _Connections(net),
                       safety.lane_change_timeout)  # fmt: skip
-    manoeuvres = tuple(
-        _manoeuvre(m, i, toml_path, ids, leader, members, ctx, road)
-        for i, m in enumerate(_array_of_tables(data, "manoeuvre", toml_path))
-    )
+    owned: dict[int, list[Manoeuvre]] = {i: [] for i in range(len(specs))}
+    candidates: dict[str, str] = {}  # cut-in candidate -> the platoon it joins
+    for i, m in enumerate(_array_of_tables(data, "manoeuvre", toml_path)):
+        j = _manoeuvre_platoon(m, i, toml_path, specs)
+        spec = specs[j]
+        man = _manoeuvre(m, i, toml_path, ids, spec.leader, list(spec.members),
+                         replace(ctx, leader=spec.leader), road)  # fmt: skip
+        if man.request.kind is fsm.Kind.CUT_IN:
+            vid = man.request.vehicle
+            other = next((p for p in specs if vid == p.leader or vid in p.members), None)
+            if other is not None:
+                raise ScenarioError(
+                    toml_path, f"manoeuvre[{i}].vehicle",
+                    f"{vid!r} is already in platoon {other.name} (led by {other.leader}); a cut-in "
+                    "vehicle comes from outside every platoon",
+                )  # fmt: skip
+            if candidates.setdefault(vid, spec.name) != spec.name:
+                raise ScenarioError(
+                    toml_path, f"manoeuvre[{i}].vehicle",
+                    f"{vid!r} already cuts into platoon {candidates[vid]}: a truck is a "
+                    "candidate of one platoon",
+                )  # fmt: skip
+        owned[j].append(man)
+    specs = [replace(p, manoeuvres=tuple(owned[j])) for j, p in enumerate(specs)]
+    first = specs[0]
     truck = from_table(TruckGeometry, _table(data, "truck", toml_path), toml_path, "truck")
     scenario = Scenario(
         sumocfg=sumocfg, net_file=net_file, route_files=route_files, step_length=step_length,
-        end=end, leader=leader, members=tuple(members), topology=topo, lane=lane,
-        spacing=spacing, leader_profile=profile, manoeuvres=manoeuvres, controller=controller,
-        safety=safety, truck=truck, routes=routes, additional_files=additional_files, road=road,
-        truck_speed_limit=truck_limit,
+        end=end, leader=first.leader, members=first.members, topology=first.topology,
+        lane=first.lane, spacing=first.spacing, leader_profile=first.leader_profile,
+        manoeuvres=first.manoeuvres, controller=controller, safety=safety, truck=truck,
+        routes=routes, additional_files=additional_files, road=road,
+        truck_speed_limit=first.truck_speed_limit, more_platoons=tuple(specs[1:]),
     )  # fmt: skip
     faults = tuple(
         _fault(f, i, toml_path, scenario.controlled)
@@ -486,8 +541,183 @@ def load_scenario(sumocfg: Path) -> Scenario:
     )
     scenario = replace(scenario, faults=faults)
     _check_depart_speeds(scenario.controlled, parsed, speeds)
-    _check_standstill_spacing(spacing, toml_path, leader, scenario.controlled, parsed)
+    for (where, entry), spec in zip(entries, scenario.platoons, strict=True):
+        key = f"{where}.spacing.d0" if "spacing" in entry else "spacing.d0"
+        _check_standstill_spacing(spec.spacing, toml_path, spec.leader, spec.controlled, parsed,
+                                  key=key)  # fmt: skip
     return scenario
+
+
+def _platoon_entries(data: Mapping[str, Any], path: Path) -> list[tuple[str, Mapping[str, Any]]]:
+    """``[platoon]`` (one platoon) or ``[[platoon]]`` entries (several): ``(key, table)`` each."""
+    raw = data.get("platoon")
+    if raw is None:
+        raise ScenarioError(path, "platoon", "missing table [platoon] (or [[platoon]] entries)")
+    if isinstance(raw, Mapping):
+        check_keys(raw, PLATOON_KEYS, path, "platoon")
+        return [("platoon", raw)]
+    if not isinstance(raw, list) or not raw:
+        raise ScenarioError(
+            path, "platoon", f"expected a table [platoon] or [[platoon]] entries, got {raw!r}"
+        )
+    out: list[tuple[str, Mapping[str, Any]]] = []
+    for i, entry in enumerate(raw):
+        where = f"platoon[{i}]"
+        if not isinstance(entry, Mapping):
+            raise ScenarioError(path, where, f"expected a table, got {entry!r}")
+        check_keys(entry, PLATOON_ENTRY_KEYS, path, where)
+        out.append((where, entry))
+    return out
+
+
+def _check_defined(
+    path: Path, key: str, vid: str, ids: AbstractSet[str], route_files: Sequence[Path]
+) -> None:
+    """``vid`` is a vehicle of the routes files, else an error naming ``key``."""
+    if vid not in ids:
+        raise ScenarioError(
+            path, key,
+            f"vehicle {vid!r} is not defined in the routes "
+            f"({', '.join(str(r.name) for r in route_files)})",
+        )  # fmt: skip
+
+
+def _spacing(table: Mapping[str, Any], path: Path, where: str) -> Spacing:
+    """A ``[spacing]`` table (or a ``[[platoon]]`` entry's ``spacing``)."""
+    policy = table.get("policy", SpacingPolicy.CONSTANT_SPACING.value)
+    try:
+        pol = SpacingPolicy(policy)
+    except ValueError as e:
+        raise ScenarioError(
+            path, f"{where}.policy",
+            f"expected one of {[p.value for p in SpacingPolicy]}, got {policy!r}",
+        ) from e  # fmt: skip
+    return from_table(Spacing, {**table, "policy": pol}, path, where)
+
+
+def _platoon_spec(
+    entry: Mapping[str, Any],
+    where: str,
+    index: int,
+    path: Path,
+    ids: AbstractSet[str],
+    route_files: Sequence[Path],
+    routes: Mapping[str, tuple[str, ...]],
+    road: Road,
+    controller: ControllerConfig,
+    speeds: _SpeedRange,
+    default_spacing: Spacing,
+    leader_t: Mapping[str, Any],
+) -> PlatoonSpec:
+    """One platoon from its ``[platoon]`` table or ``[[platoon]]`` entry (manoeuvres later)."""
+    leader = _string(entry, "leader", path, where, required=True)
+    _check_defined(path, f"{where}.leader", leader, ids, route_files)
+    members = entry.get("members")
+    if not isinstance(members, list) or not members or not all(isinstance(m, str) for m in members):
+        raise ScenarioError(
+            path, f"{where}.members", f"expected a non-empty list of vehicle ids, got {members!r}"
+        )
+    if len(set(members)) != len(members) or leader in members:
+        raise ScenarioError(path, f"{where}.members", "each vehicle once, and not the leader")
+    for i, m in enumerate(members):
+        _check_defined(path, f"{where}.members[{i}]", m, ids, route_files)
+    topology = entry.get("topology", TOPOLOGIES[0])
+    if topology not in TOPOLOGIES:
+        raise ScenarioError(
+            path, f"{where}.topology", f"expected one of {', '.join(TOPOLOGIES)}, got {topology!r}"
+        )
+    topo_table: dict[str, Any] = {"topology": Topology(topology)}
+    if "F" in entry:
+        topo_table["F"] = entry["F"]
+    topo = from_table(TopologyParams, topo_table, path, where)
+    try:
+        topo.check(controller.outer_loop.Q)
+    except ParameterError as e:
+        raise ScenarioError(path, f"{where}.F", e.message) from e
+    lane = entry.get("lane", 0)
+    if isinstance(lane, bool) or not isinstance(lane, int) or lane < 0:
+        raise ScenarioError(path, f"{where}.lane", f"expected a lane index >= 0, got {lane!r}")
+    route = routes[leader]
+    if not route or route[0] not in road.edges:
+        raise ScenarioError(
+            path, f"{where}.leader",
+            f"{leader!r} must start on the road of the first platoon's leader (its route "
+            f"{', '.join(road.edges[:3])}, ...): it starts on "
+            f"{route[0] if route else 'no edge'!r}",
+        )  # fmt: skip
+    n = road.sumo_lane_count(route[0])
+    if lane >= n:
+        raise ScenarioError(
+            path, f"{where}.lane",
+            f"expected a lane of {leader}'s first edge {route[0]!r} (0..{n - 1}), got {lane}",
+        )  # fmt: skip
+    spacing = default_spacing
+    if "spacing" in entry:
+        sp = entry["spacing"]
+        if not isinstance(sp, Mapping):
+            raise ScenarioError(path, f"{where}.spacing", f"expected a table, got {sp!r}")
+        check_keys(sp, SPACING_KEYS, path, f"{where}.spacing")
+        spacing = _spacing(sp, path, f"{where}.spacing")
+    profile = None
+    prof, key = (entry["speed_profile"], f"{where}.speed_profile") if "speed_profile" in entry \
+        else (leader_t.get("speed_profile"), "leader.speed_profile")  # fmt: skip
+    if prof is not None:
+        if not isinstance(prof, Mapping):
+            raise ScenarioError(path, key, "expected a table with t and v")
+        _check_profile_speeds(prof, path, speeds, key)
+        profile = from_table(SpeedProfile, prof, path, key)
+    return PlatoonSpec(
+        name=f"P{index}", leader=leader, members=tuple(members), topology=topo,
+        lane=road.road_lane(route[0], lane), spacing=spacing, leader_profile=profile,
+        truck_speed_limit=_truck_speed_limit(entry, path, speeds, where),
+    )  # fmt: skip
+
+
+def _check_disjoint(
+    specs: Sequence[PlatoonSpec], entries: Sequence[tuple[str, Mapping[str, Any]]], path: Path
+) -> None:
+    """No vehicle leads or is a member of two platoons."""
+    seen: dict[str, str] = {}
+    for spec, (where, _) in zip(specs, entries, strict=True):
+        keyed = [(f"{where}.members[{i}]", m) for i, m in enumerate(spec.members)]
+        for key, vid in [(f"{where}.leader", spec.leader), *keyed]:
+            if vid in seen:
+                raise ScenarioError(
+                    path, key, f"{vid!r} is already in {seen[vid]}: a vehicle is in one platoon"
+                )
+            seen[vid] = where
+
+
+def _manoeuvre_platoon(m: Any, i: int, path: Path, specs: Sequence[PlatoonSpec]) -> int:
+    """Index of the platoon ``[[manoeuvre]]`` entry ``i`` belongs to.
+
+    Its ``platoon`` (the leader of the platoon) if given; else the platoon of its ``behind``
+    (cut-in) or ``vehicle`` (cut-out); else, with a single platoon, that one.
+    """
+    where = f"manoeuvre[{i}]"
+    if not isinstance(m, Mapping):
+        raise ScenarioError(path, where, "expected a table")
+    leaders = [p.leader for p in specs]
+    if "platoon" in m:
+        if m["platoon"] not in leaders:
+            raise ScenarioError(
+                path, f"{where}.platoon",
+                f"expected the leader of a platoon ({', '.join(leaders)}), got {m['platoon']!r}",
+            )  # fmt: skip
+        return leaders.index(m["platoon"])
+    if len(specs) == 1:
+        return 0
+    key = "behind" if m.get("kind") == fsm.Kind.CUT_IN.value else "vehicle"
+    vid = m.get(key)
+    for j, p in enumerate(specs):
+        if vid in p.members or (key == "behind" and vid == p.leader):
+            return j
+    raise ScenarioError(
+        path, f"{where}.platoon",
+        f"with several platoons a manoeuvre names its platoon: by {key} (a "
+        f"{'member or leader' if key == 'behind' else 'member'} of one), or by platoon = its "
+        f"leader ({', '.join(leaders)}); got {key} = {vid!r}",
+    )  # fmt: skip
 
 
 class _Lazy(Generic[_T]):
@@ -569,7 +799,9 @@ class _SpeedRange:
         return f"v_x_min = {self.lo} m/s, v_x_max = {self.hi} m/s of {self.origin}"
 
 
-def _truck_speed_limit(platoon: Mapping[str, Any], path: Path, speeds: _SpeedRange) -> float | None:
+def _truck_speed_limit(
+    platoon: Mapping[str, Any], path: Path, speeds: _SpeedRange, where: str = "platoon"
+) -> float | None:
     """``[platoon] truck_speed_limit``: a speed [m/s] above ``v_x_min``, or None if not given.
 
     The trucks' legal limit below the lanes' (the EU's 80 km/h = 22.2 m/s): the trucks keep it
@@ -587,18 +819,20 @@ def _truck_speed_limit(platoon: Mapping[str, Any], path: Path, speeds: _SpeedRan
     lo = max(speeds.lo, 0.0)
     if not _is_number(v):
         raise ScenarioError(
-            path, "platoon.truck_speed_limit",
+            path, f"{where}.truck_speed_limit",
             f"expected a speed [m/s] (e.g. 22.2 for 80 km/h), got {v!r}",
         )  # fmt: skip
     if v <= lo:
         raise ScenarioError(
-            path, "platoon.truck_speed_limit",
+            path, f"{where}.truck_speed_limit",
             f"expected a speed above v_x_min = {lo} m/s ({speeds.bounds()}), got {v!r} m/s",
         )  # fmt: skip
     return float(v)
 
 
-def _check_profile_speeds(prof: Mapping[str, Any], path: Path, speeds: _SpeedRange) -> None:
+def _check_profile_speeds(
+    prof: Mapping[str, Any], path: Path, speeds: _SpeedRange, key: str = "leader.speed_profile"
+) -> None:
     """``[leader.speed_profile] v`` inside the trucks' speed range.
 
     The followers track the leader's speed, so it must lie in ``[v_x_min, v_x_max]`` (8): with
@@ -624,7 +858,7 @@ def _check_profile_speeds(prof: Mapping[str, Any], path: Path, speeds: _SpeedRan
         at = f" at t = {tj} s (t[{j}])" if tj is not None else ""
         lower = f"{max(speeds.lo, 0.0)} <= v"
         raise ScenarioError(
-            path, f"leader.speed_profile.v[{j}]",
+            path, f"{key}.v[{j}]",
             f"leader speed {vj} m/s{at} is outside the trucks' speed range: expected "
             f"{lower} <= {speeds.hi} m/s ({speeds.bounds()}; the followers track the leader)",
         )  # fmt: skip
@@ -700,7 +934,13 @@ def _length(vid: str, routes: _Routes) -> tuple[float, str]:
 
 
 def _check_standstill_spacing(
-    spacing: Spacing, path: Path, leader: str, controlled: Sequence[str], routes: _Routes
+    spacing: Spacing,
+    path: Path,
+    leader: str,
+    controlled: Sequence[str],
+    routes: _Routes,
+    *,
+    key: str = "spacing.d0",
 ) -> None:
     """``[spacing] d0`` leaves the standstill gap between any two adjacent platoon vehicles.
 
@@ -732,7 +972,7 @@ def _check_standstill_spacing(
         else f"{la} m, {src_a}; {lb} m, {src_b}"
     )  # fmt: skip
     raise ScenarioError(
-        path, "spacing.d0",
+        path, key,
         f"d0 = {spacing.d0} m is too short: it is the centre-to-centre distance at standstill "
         f"(d = d0 + T_h v_x, or d0 under constant spacing), and {a} and {b} ({trucks}) need "
         f"half of each length plus the standstill gap of {STANDSTILL_GAP} m "

@@ -87,6 +87,7 @@ from platoon_cosim.world import Collision, VehicleReading, WorldStep
 __all__ = [
     "FCD_CHOICES",
     "FCD_FILE",
+    "LEADER_LANE_CHANGE_MODE",
     "STUDY_OUTPUTS",
     "SumoAdapter",
     "check_action_step_length",
@@ -96,6 +97,12 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
+
+#: SUMO lane-change mode of a platoon's leader (:meth:`SumoAdapter.hold_lane`), by bit pairs
+#: from bit 0 (TraCI docs, "lane change mode 0xb6"): strategic changes if not overriding TraCI
+#: (01), no cooperative (00), speed-gain (00) or keep-right (00) changes, others' speeds and
+#: brake gaps respected (10), sublane alignment as SUMO's default (01). SUMO's default is 1621.
+LEADER_LANE_CHANGE_MODE = 0b01_10_00_00_00_01
 
 # TraCI variable ids (traci/constants.py). Spelled out here so that importing this module loads
 # neither libsumo nor traci; tests/test_sumo_adapter.py checks them against traci.constants.
@@ -903,6 +910,19 @@ class SumoAdapter:
             raise SimulationError(f"cannot move {vid!r}: there is no such vehicle in SUMO")
         xf, yf, angle = cog_to_sumo(x, y, psi, cog_to_front)
         self._moves[vid] = (xf, yf, angle, max(0.0, float(speed)))
+
+    def hold_lane(self, vid: str) -> None:
+        """Keep SUMO-driven vehicle ``vid`` in its lane but for its route (a platoon's leader).
+
+        Lane-change mode :data:`LEADER_LANE_CHANGE_MODE`: strategic changes only (its route's),
+        no cooperative, speed-gain or keep-right changes. A leader that overtakes leaves its
+        followers behind (Plexe's whole-platoon lane changes collided, plexe#32).
+        """
+        api = self._require()
+        try:
+            api.vehicle.setLaneChangeMode(vid, LEADER_LANE_CHANGE_MODE)
+        except Exception as e:
+            raise SimulationError(f"cannot hold vehicle {vid!r} in its lane: {e}") from e
 
     def set_speed(self, vid: str, speed: float) -> None:
         """Ask SUMO to drive vehicle ``vid`` at ``speed`` [m/s] (its own models still drive it).

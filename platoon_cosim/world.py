@@ -130,6 +130,14 @@ class World(Protocol):
         """Ask the world's driver of ``vid`` to drive at ``speed`` [m/s]."""
         ...
 
+    def hold_lane(self, vid: str) -> None:
+        """Have the world's driver of ``vid`` (a platoon's leader) keep its lane.
+
+        It changes lanes only where its route needs another lane; never to overtake, to keep
+        right or to make room. Called once, when the leader is first seen.
+        """
+        ...
+
     def max_speed(self, vid: str) -> float:
         """Vehicle ``vid``'s speed limiter [m/s] (SUMO: its vType's ``maxSpeed``); inf if none.
 

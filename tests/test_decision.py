@@ -38,6 +38,7 @@ from controllers.decision import (
     Request,
     SafetyParams,
     VehicleObs,
+    _manoeuvre,
     assignments,
     initial_state,
     step,
@@ -879,6 +880,29 @@ def test_requests_queue_and_run_one_at_a_time() -> None:
     d = sim.step()
     assert phase_events(d) == [("V1", "vehicle-following", "lane-changing")]
     assert sim.state.queue == ()
+
+
+def test_a_queued_request_is_an_event_and_its_start_says_how_long_it_waited() -> None:
+    """Remark 2's queue is never silent: ``queued:`` when a request must wait, and the event
+    that starts it gives the wait (issue #20: the waits are measured)."""
+    sim = Sim(candidates=(("C", "V1"),))
+    t_queued = sim.t
+    d = sim.step(cut_in("C", "V1"), cut_out("V3"))  # the first starts, the second waits
+    queued = [(e.vehicle, e.reason) for e in d.events if e.reason.startswith("queued:")]
+    assert queued == [("V3", f"queued: {_manoeuvre(cut_out('V3'))} waits for cut-in of C "
+                             "behind V1 (place 1 in the queue)")]  # fmt: skip
+    start = next(e for e in d.events if e.vehicle == "C")
+    assert "in the queue" not in start.reason  # it did not wait
+    events = [*sim.step(cut_out("V1")).events]  # during the manoeuvre: behind V3
+    assert [e.reason for e in events if e.reason.startswith("queued:")] == [
+        f"queued: {_manoeuvre(cut_out('V1'))} waits for cut-in of C behind V1 (place 2 in the "
+        "queue)"]  # fmt: skip
+    events += sim.step(lanes={"C": PL}).events
+    events += sim.step().events  # the cut-out of V3 starts
+    (begin,) = [e for e in events if e.vehicle == "V3" and e.to_phase == "lane-changing"]
+    wait = begin.t - t_queued
+    assert wait > 0.1
+    assert begin.reason.startswith(f"cut-out of V3 requested (after {wait:.2f} s in the queue)")
 
 
 def test_a_queued_cut_in_starts_with_gap_generation() -> None:

@@ -31,7 +31,8 @@ def frame(t, vehicle="V1", **cols) -> pd.DataFrame:
 
 
 def events(*rows) -> pd.DataFrame:
-    return pd.DataFrame(list(rows), columns=EVENT_COLUMNS)
+    """``events.csv`` rows ``(t, vehicle, from_phase, to_phase, reason)`` of platoon P0."""
+    return pd.DataFrame([(*r, "P0") for r in rows], columns=EVENT_COLUMNS)
 
 
 def grid(t0: float, t1: float) -> np.ndarray:
@@ -319,16 +320,18 @@ def test_event_counts():
         (9.0, "V2", "", "", "limit: V2 held at the lane's speed limit 25.0 m/s (speed-lane)"),
         (9.5, "V4", "", "", "limit: V4 held at the trucks' speed limit 22.2 m/s (speed-truck)"),
         (9.6, "V4", "", "", "a truck that says (speed-vtype) without the prefix"),
+        (9.7, "V4", "", "", "queued: cut-out of V4 to lane 1 waits for cut-in of V2 behind V1"),
     )
     c = metrics.event_counts(ev, ["V1", "V2", "V3", "V4"])
     speeds = {"limit_speed_lane": 0, "limit_speed_vtype": 0, "limit_speed_truck": 0,
               "limit_speed_curve": 0}  # fmt: skip
     assert c["overall"] == {"limit": 5, "abort": 1, "fault": 1, "emergency_braking": 1,
-                            "injected_fault": 0, "trigger_not_fired": 0, "replan": 0, **speeds,
-                            "limit_speed_lane": 1, "limit_speed_truck": 1}  # fmt: skip
+                            "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
+                            "queued": 1, **speeds, "limit_speed_lane": 1,
+                            "limit_speed_truck": 1}  # fmt: skip
     assert c["per_truck"]["V1"] == {"limit": 2, "abort": 0, "fault": 0, "emergency_braking": 0,
                                     "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
-                                    **speeds}  # fmt: skip
+                                    "queued": 0, **speeds}  # fmt: skip
     assert c["per_truck"]["V2"]["limit_speed_lane"] == 1 and c["per_truck"]["V2"]["limit"] == 1
     assert c["per_truck"]["V4"]["limit_speed_truck"] == 1 and c["per_truck"]["V4"]["limit"] == 1
     assert c["per_truck"]["V2"]["abort"] == 1 and c["per_truck"]["V3"]["fault"] == 1
@@ -407,8 +410,9 @@ def test_envelope_is_json_without_nan():
 
 
 def test_recorder_columns_are_appended():
-    assert TIMESERIES_COLUMNS[-7:] == ["F_x_applied", "delta_f_applied", "kappa", "manoeuvring",
-                                      "lane_gap", "outer_status", "inner_status"]  # fmt: skip
+    assert TIMESERIES_COLUMNS[-8:] == ["F_x_applied", "delta_f_applied", "kappa", "manoeuvring",
+                                      "lane_gap", "outer_status", "inner_status", "platoon"]  # fmt: skip
+    assert EVENT_COLUMNS == ["t", "vehicle", "from_phase", "to_phase", "reason", "platoon"]
     assert TIMESERIES_COLUMNS.index("fallback") == 22  # the existing columns keep their place
 
 

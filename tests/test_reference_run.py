@@ -99,7 +99,7 @@ TOLERANCES: dict[str, float | None] = {
     "inner_solve_s": None,
 }
 #: Columns that hold a value for a stretch of steps: compared as per-truck sequences of values.
-SEGMENTS = ("phase", "predecessor", "lane_target", "manoeuvring")
+SEGMENTS = ("phase", "predecessor", "lane_target", "manoeuvring", "platoon")
 #: Per-step statuses: compared as per-truck counts of each value.
 STATUSES = ("outer_status", "inner_status", "fallback")
 #: How far a phase switch or an event may move [s].

@@ -284,3 +284,142 @@ def test_a_platoon_lane_that_ends_is_an_error_naming_the_lane(tmp_path):
         load_scenario(folder)
     assert e.value.path == folder / "platoon.toml" and e.value.key == "platoon.lane"
     assert "merge_0" in e.value.message and "through lane" in e.value.message
+
+
+# -- several platoons ([[platoon]] entries) ---------------------------------------------------------
+#: A second platoon behind the bundled one: its leader W0 and members W1, W2 in lane 0, and a
+#: truck W3 beside them in lane 1.
+SECOND_PLATOON = "\n".join(
+    f'    <vehicle id="{vid}" type="{vtype}" route="main" depart="0" departPos="{pos}" '
+    f'departLane="{lane}" departSpeed="20.0" insertionChecks="none"/>'
+    for vid, vtype, pos, lane in [("W0", "leader_truck", 150.0, 0), ("W1", "platoon_truck", 130.0, 0),
+                                  ("W2", "platoon_truck", 110.0, 0), ("W3", "platoon_truck", 104.0, 1)]
+)  # fmt: skip
+
+TWO_PLATOONS = """\
+[[platoon]]
+leader = "V0"
+members = ["V1", "V3"]
+speed_profile = { t = [0.0], v = [20.0] }
+
+[[platoon]]
+leader = "W0"
+members = ["W1", "W2"]
+topology = "predecessor-leader-following"
+spacing = { policy = "constant-time-headway", d0 = 15.0, time_headway = 0.8 }
+
+[spacing]
+policy = "constant-spacing"
+d0 = 20.0
+
+[[manoeuvre]]
+kind = "cut-in"
+vehicle = "V2"
+behind = "V1"
+trigger = { time = 40.0 }
+
+[[manoeuvre]]
+kind = "cut-in"
+vehicle = "W3"
+behind = "W1"
+trigger = { time = 40.0 }
+
+[[manoeuvre]]
+kind = "cut-out"
+vehicle = "W2"
+target_lane = 1
+trigger = { time = 60.0 }
+"""
+
+
+@pytest.fixture
+def two_platoons(scenario_dir):
+    routes = scenario_dir / "routes.rou.xml"
+    text = routes.read_text()
+    anchor = text.index('    <vehicle id="V3"')
+    anchor = text.index("\n", anchor) + 1
+    routes.write_text(text[:anchor] + SECOND_PLATOON + "\n" + text[anchor:])
+    (scenario_dir / "platoon.toml").write_text(TWO_PLATOONS)
+    return scenario_dir
+
+
+def test_a_one_platoon_toml_is_one_platoon_p0(scenario_dir):
+    s = load_scenario(scenario_dir / "scenario.sumocfg")
+    (p,) = s.platoons
+    assert (p.name, p.leader, p.members) == ("P0", "V0", ("V1", "V3"))
+    assert p.candidates == (("V2", "V1"),)
+    assert p.manoeuvres == s.manoeuvres and p.spacing == s.spacing and s.more_platoons == ()
+    assert s.coordinator_params() == s.coordinator_params(p)
+
+
+def test_several_platoons_each_with_its_own_settings_and_manoeuvres(two_platoons):
+    s = load_scenario(two_platoons / "scenario.sumocfg")
+    p0, p1 = s.platoons
+    assert (p0.name, p0.leader, p0.members) == ("P0", "V0", ("V1", "V3"))
+    assert (p1.name, p1.leader, p1.members) == ("P1", "W0", ("W1", "W2"))
+    # P0 takes [spacing]; P1 its own spacing, topology and no leader profile
+    assert p0.spacing.d0 == 20.0 and p1.spacing.d0 == 15.0 and p1.spacing.time_headway == 0.8
+    assert p0.topology.topology.value == "predecessor-following"
+    assert p1.topology.topology.value == "predecessor-leader-following"
+    assert p0.leader_profile is not None and p1.leader_profile is None
+    # each manoeuvre goes to the platoon of its slot (cut-in) or of its truck (cut-out)
+    assert [m.request.vehicle for m in p0.manoeuvres] == ["V2"]
+    assert [(m.request.kind, m.request.vehicle) for m in p1.manoeuvres] == [
+        (fsm.Kind.CUT_IN, "W3"), (fsm.Kind.CUT_OUT, "W2")]  # fmt: skip
+    assert p1.candidates == (("W3", "W1"),)
+    assert s.leaders == ("V0", "W0")
+    assert set(s.controlled) == {"V1", "V2", "V3", "W1", "W2", "W3"}
+    assert s.coordinator_params(p1).spacing == p1.spacing
+    assert s.coordinator_params(p1).topology == p1.topology
+
+
+MANY_CASES = [
+    ('members = ["W1", "W2"]', 'members = ["W1", "V3"]', r"platoon\[1\].members\[1\]: 'V3' is already in platoon\[0\]: a vehicle is in one platoon"),
+    ('leader = "W0"', 'leader = "V1"', r"platoon\[1\].leader: 'V1' is already in platoon\[0\]"),
+    ('vehicle = "W3"\nbehind = "W1"', 'vehicle = "W3"\nbehind = "W9"', r"manoeuvre\[1\].platoon: with several platoons a manoeuvre names its platoon: by behind .* got behind = 'W9'"),
+    ('vehicle = "W3"\nbehind = "W1"', 'vehicle = "W3"\nbehind = "W1"\nplatoon = "V9"', r"manoeuvre\[1\].platoon: expected the leader of a platoon \(V0, W0\), got 'V9'"),
+    ('vehicle = "W3"\nbehind = "W1"', 'vehicle = "V1"\nbehind = "W1"', r"manoeuvre\[1\].vehicle: 'V1' is already in platoon P0 \(led by V0\); a cut-in vehicle comes from outside every platoon"),
+    ('vehicle = "W3"\nbehind = "W1"', 'vehicle = "V2"\nbehind = "W1"', r"manoeuvre\[1\].vehicle: 'V2' already cuts into platoon P0: a truck is a candidate of one platoon"),
+    ('topology = "predecessor-leader-following"', 'topology = "predecessor-leader-following"\ncolour = "red"', r"platoon\[1\].colour: unknown key"),
+    ('topology = "predecessor-leader-following"', 'lane = 7', r"platoon\[1\].lane: expected a lane of W0's first edge 'highway' \(0..2\), got 7"),
+    ("d0 = 15.0, time", "d0 = 10.0, time", r"platoon\[1\].spacing.d0: d0 = 10.0 m is too short"),
+    ("d0 = 15.0, time", "d0 = 15.0, gap = 1.0, time", r"platoon\[1\].spacing.gap: unknown key"),
+    ("v = [20.0] }", "v = [50.0] }", r"platoon\[0\].speed_profile.v\[0\]: leader speed 50.0 m/s .* outside the trucks' speed range"),
+    ("[spacing]", "[leader.speed_profile]\nt = [0.0]\nv = [20.0]\n\n[spacing]", r"leader: with \[\[platoon\]\] entries each platoon gives its leader's speed_profile in its own entry"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("old", "new", "match"), MANY_CASES, ids=[c[2][:40] for c in MANY_CASES])
+def test_mistakes_in_several_platoons_are_named(two_platoons, old, new, match):
+    edit(two_platoons / "platoon.toml", old, new)
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(two_platoons / "scenario.sumocfg")
+    assert e.value.path.name == "platoon.toml"
+    assert re.search(match, str(e.value)), str(e.value)
+
+
+def test_no_platoon_at_all_is_named(two_platoons):
+    text = (two_platoons / "platoon.toml").read_text()
+    (two_platoons / "platoon.toml").write_text(text.replace("[[platoon]]", "[[convoy]]"))
+    with pytest.raises(ScenarioError, match=r"convoy: unknown table"):
+        load_scenario(two_platoons / "scenario.sumocfg")
+    (two_platoons / "platoon.toml").write_text("platoon = []\n")
+    with pytest.raises(
+        ScenarioError,
+        match=r"platoon: expected a table \[platoon\] or \[\[platoon\]\] entries, got \[\]",
+    ):
+        load_scenario(two_platoons / "scenario.sumocfg")
+
+
+def test_the_readmes_example_of_several_platoons_loads(two_platoons):
+    readme = (ROOT.parent / "README.md").read_text()
+    section = readme[readme.index("#### Several platoons") :]
+    example = section[section.index("```toml\n") + 8 : section.index("```\n", 10)]
+    (two_platoons / "platoon.toml").write_text(example)
+    s = load_scenario(two_platoons / "scenario.sumocfg")
+    p0, p1 = s.platoons
+    assert (p0.members, p1.members) == (("V1", "V3"), ("W1", "W2", "W3"))
+    assert p1.topology.topology.value == "predecessor-leader-following"
+    assert p0.spacing.d0 == 20.0 and p1.spacing.d0 == 15.0
+    assert [m.request.vehicle for m in p0.manoeuvres] == ["V2"]
+    assert [m.request.vehicle for m in p1.manoeuvres] == ["W2"]

@@ -462,6 +462,98 @@ def make_scenario(
     )  # fmt: skip
 
 
+@dataclass(frozen=True)
+class PlatoonLayout:
+    """One platoon of :func:`make_platoons`: ids, where it starts, how it is spaced, its manoeuvre.
+
+    The trucks start one desired spacing apart behind the leader's front bumper at ``head`` [m]
+    in ``lane``; a cut-in candidate starts in ``lane + 1`` beside its slot behind ``behind``.
+    """
+
+    leader: str
+    members: tuple[str, ...]
+    head: float  # the leader's front bumper at departure [m along the route]
+    lane: int = 0
+    policy: str = "constant-spacing"
+    manoeuvre: str | None = None  # "cut-in" | "cut-out" | None
+    vehicle: str | None = None  # the truck that cuts in (a candidate) or out (a member)
+    behind: str | None = None  # cut-in: its slot behind this vehicle
+    trigger_time: float = 15.0
+    # a member that asks to cut out at trigger_time too: it waits for the first (Remark 2)
+    queued_cut_out: str | None = None
+
+    def trucks(self) -> tuple[str, ...]:
+        """The platoon's trucks, a cut-in candidate included."""
+        extra = (self.vehicle,) if self.manoeuvre == "cut-in" and self.vehicle else ()
+        return (*self.members, *extra)
+
+
+def make_platoons(
+    dst: Path,
+    network: Network,
+    platoons: list[PlatoonLayout],
+    *,
+    speed: float,
+    end: float,
+    flow_per_lane: float = FLOW_PER_LANE,
+    safety: dict[str, float] | None = None,
+) -> Path:
+    """Write a scenario folder with several platoons (``[[platoon]]`` entries) on ``network``.
+
+    Every vehicle departs at ``speed`` [m/s]; each leader holds it (a constant speed profile).
+    Background demand as :func:`make_scenario`'s. Returns the folder.
+    """
+    rows, toml = [], [f"# {len(platoons)} platoons at {speed:g} m/s on {network.name}.", ""]
+    for layout in platoons:
+        gap = desired_spacing(layout.policy, speed)
+        rows.append(generate.vehicle(layout.leader, "leader_truck", layout.head, layout.lane,
+                                     speed))  # fmt: skip
+        pos = {layout.leader: layout.head}
+        for i, vid in enumerate(layout.members):
+            pos[vid] = layout.head - gap * (i + 1)
+            rows.append(generate.vehicle(vid, "platoon_truck", pos[vid], layout.lane, speed))
+        if layout.manoeuvre == "cut-in":
+            assert layout.vehicle and layout.behind in pos, layout
+            rows.append(generate.vehicle(layout.vehicle, "platoon_truck",
+                                         pos[layout.behind] - gap, layout.lane + 1, speed))  # fmt: skip
+        members = ", ".join(f'"{m}"' for m in layout.members)
+        toml += ["[[platoon]]", f'leader = "{layout.leader}"', f"members = [{members}]",
+                 f"lane = {layout.lane}", f"speed_profile = {{ t = [0.0], v = [{speed}] }}",
+                 f'spacing = {{ policy = "{layout.policy}", d0 = {D0[layout.policy]}, '
+                 f"time_headway = {TIME_HEADWAY} }}", ""]  # fmt: skip
+    for layout in platoons:
+        if layout.manoeuvre is None:
+            continue
+        toml += ["[[manoeuvre]]", f'kind = "{layout.manoeuvre}"', f'vehicle = "{layout.vehicle}"']
+        if layout.manoeuvre == "cut-in":
+            toml.append(f'behind = "{layout.behind}"')
+        else:
+            toml.append(f"target_lane = {layout.lane + 1}")
+        toml += [f"trigger = {{ time = {float(layout.trigger_time)} }}", ""]
+        if layout.queued_cut_out:
+            toml += ["[[manoeuvre]]", 'kind = "cut-out"', f'vehicle = "{layout.queued_cut_out}"',
+                     f"target_lane = {layout.lane + 1}",
+                     f"trigger = {{ time = {float(layout.trigger_time)} }}", ""]  # fmt: skip
+    if safety:
+        toml += ["[safety]", *(f"{k} = {v}" for k, v in safety.items()), ""]
+    title = f"{len(platoons)} platoons at {speed:g} m/s on {network.name}"
+    dst.mkdir(parents=True, exist_ok=True)
+    for suffix in ("net.xml", "nod.xml", "edg.xml"):
+        shutil.copyfile(f"{network.files}.{suffix}", dst / f"highway.{suffix}")
+    (dst / "scenario.sumocfg").write_text(
+        generate.SUMOCFG.format(title=title, end=end, additional="")
+    )
+    (dst / "routes.rou.xml").write_text(
+        generate.ROUTES.format(
+            title=title, vtypes=_vtypes(TRUCK_TOP_SPEED, build.SPEED, None),
+            edges=network.edges, routes="", platoon="\n".join(rows),
+            flows=_flows(end, flow_per_lane),
+        )
+    )  # fmt: skip
+    (dst / "platoon.toml").write_text("\n".join(toml))
+    return dst
+
+
 # -- checks --------------------------------------------------------------------------------------
 def envelope_problems(summary: dict[str, Any], *, emergency_braking: bool = False) -> list[str]:
     """The figures of ``tests/test_cosim.py::test_envelope_holds`` a run is beyond, with values.
