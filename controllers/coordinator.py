@@ -72,6 +72,9 @@ class CoordinatorParams:
     envelope: EnvelopeParams | None = None
     # fault detection and the minimal-risk manoeuvre (controllers.supervisor); None = none
     supervisor: FaultParams | None = None
+    # peak relative speed of a member forming its gap after its take-over (a rear join's
+    # catch-up, [formation] catch_up_margin) [m/s]
+    formation_speed: float = 2.0  # FORMATION_SPEED
 
     def __post_init__(self) -> None:
         self.topology.check(self.outer.Q)  # Remark 6: Q_i >= sum of F_i
@@ -227,6 +230,23 @@ class PlatoonController:
             self.state = replace(self.state, phase=fsm.Phase.VEHICLE_FOLLOWING, active=None,
                                  left=False, started=None, lc_started=None, origin=None,
                                  slot=None)  # fmt: skip
+
+    def join_rear(self, vid: str) -> None:
+        """Truck ``vid``, just taken over behind the last member, becomes the platoon's last.
+
+        A rear join of the formation layer (``controllers.formation``). Its first drive starts
+        its formation (:meth:`_start_formations`): it closes its gap along a smooth ramp, at
+        most ``formation_speed`` faster than its predecessor.
+        """
+        if vid not in self.trucks:
+            self.add_truck(vid)
+        st = self.state
+        if vid not in st.members:
+            self.state = replace(st, members=(*st.members, vid))
+
+    def forming(self, vid: str) -> bool:
+        """Whether member ``vid`` is still forming its gap after its take-over."""
+        return vid in self._forming or vid not in self._formed
 
     def _move_slots(self, vid: str) -> None:
         """A candidate whose slot is behind member ``vid`` takes the vehicle ahead of ``vid``."""
@@ -603,7 +623,7 @@ class PlatoonController:
 
         Trucks taken over at other than their desired spacing form the platoon one gap at a time,
         from the back: each ramps its spacing error to zero along a smooth profile at a relative
-        speed of at most :data:`FORMATION_SPEED` (:meth:`_formation_offset`) once the member
+        speed of at most ``formation_speed`` (:meth:`_formation_offset`) once the member
         behind it has formed. Opened (or closed) at once, the gaps would add up down the platoon:
         the last truck would brake (or accelerate) for all of them. One at a time, the trucks
         behind a forming one follow its speed change, which string stability then bounds.
@@ -615,7 +635,7 @@ class PlatoonController:
             e = float(errors[vid][0])
             if a.member and a.positions_apart == 1 and abs(e) > self._outer.e_x_s:
                 self._forming[vid] = _Formation(
-                    a.predecessor, e, math.pi * abs(e) / (2.0 * FORMATION_SPEED)
+                    a.predecessor, e, math.pi * abs(e) / (2.0 * self.params.formation_speed)
                 )
 
     def _formation_offset(self, vid: str, a: fsm.Assignment, t: float) -> tuple[float, bool]:
@@ -623,7 +643,8 @@ class PlatoonController:
 
         The offset is the error at take-over while the member behind it forms, then
         ``e_0 (1 + cos(pi tau / T)) / 2`` over ``T = pi |e_0| / (2 v_f)`` (peak rate ``v_f``,
-        :data:`FORMATION_SPEED`), then 0. A new predecessor ends the formation.
+        ``formation_speed``, default :data:`FORMATION_SPEED`), then 0. A new predecessor ends the
+        formation.
         """
         f = self._forming.get(vid)
         if f is None:
@@ -639,8 +660,9 @@ class PlatoonController:
                 return f.offset, False
             f.start = t
         tau = t - f.start
-        if tau >= f.duration:
+        if tau >= f.duration:  # the ramp is over: a source until its error has settled
             del self._forming[vid]
+            self._settling[vid] = None
             return 0.0, False
         return f.offset * 0.5 * (1.0 + math.cos(math.pi * tau / f.duration)), True
 

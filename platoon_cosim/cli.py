@@ -353,9 +353,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--force", action="store_true", help="replace an existing output folder")
     run.add_argument("--no-figures", action="store_true",
                      help="skip run.png and timing.png (about a second)")  # fmt: skip
-    run.add_argument("--fcd", choices=FCD_CHOICES, default="platoon",
-                     help="SUMO's fcd.parquet: the platoon's vehicles (default), all vehicles, "
-                          "or none")  # fmt: skip
+    run.add_argument("--fcd", choices=FCD_CHOICES, default=None,
+                     help="SUMO's fcd.parquet: the platoon's vehicles (default; all vehicles "
+                          "with [formation]), all vehicles, or none")  # fmt: skip
     run.add_argument("--action-step-length", type=float, metavar="S",
                      help="background drivers' action-step length [s], a whole multiple of the "
                           "scenario's step length (default: SUMO's, the step length)")  # fmt: skip

@@ -52,12 +52,13 @@ from controllers.coordinator import (
     lane_neighbours,
     nearest_lane,
 )
+from controllers.formation import Head, Lone, Merge, Tail, capable, plan_joins, plan_merges
 from controllers.plant import FaultInjector, TruckPlant
 from controllers.speed_limits import APPROACH_MARGIN_S, SpeedLimits
 from platoon_cosim.errors import SimulationError
 from platoon_cosim.recorder import Recorder
 from platoon_cosim.road import Road
-from platoon_cosim.scenario import Platoon, PlatoonSpec, Scenario
+from platoon_cosim.scenario import Formation, Platoon, PlatoonSpec, Scenario
 from platoon_cosim.sumo_adapter import SumoAdapter, sumo_to_cog
 from platoon_cosim.world import Observation, VehicleReading, World, WorldStep
 
@@ -69,6 +70,14 @@ PLANT_SUBSTEPS = 4
 #: speeds, "emergency braking" of a plant that brakes harder than a vType's decel) say nothing
 #: SUMO could act on, so they are silenced.
 SUMO_ARGS = ("--no-warnings", "true")
+#: The share of a truck's power-limited acceleration that a formed platoon's SUMO-driven leader
+#: may use (``_Former._lead``); the members keep the rest for their spacing errors.
+LEADER_ACCEL_SHARE = 0.8
+#: The least acceleration ability a formed platoon's leader keeps [m/s^2] (at the top speed,
+#: and while a member catches up).
+LEADER_ACCEL_MIN = 0.05
+#: What a platoon whose member is still catching up is busy with (``_Former``).
+JOINING = "join in progress"
 #: How far ahead of a truck the world looks for the vehicle ahead of it in its lane, and how far
 #: beyond the platoon's ends background vehicles are observed [m].
 LOOK_AHEAD_M = 150.0
@@ -98,6 +107,7 @@ class LoopPlatoon:
     controller: PlatoonController | None = None  # created once its leader and members are here
     fired: set[int] = field(default_factory=set)  # its manoeuvres already triggered
     held: bool = False  # its leader was told to keep its lane (World.hold_lane)
+    merged_into: str = ""  # the platoon it merged into (its controller is gone), if any
 
 
 def road_bounds(
@@ -175,12 +185,16 @@ def run_loop(
     """
     road = scenario.road or Road.from_net(scenario.net_file, scenario.routes[scenario.leader])
     stop = end if end is not None else scenario.end
+    look_ahead = LOOK_AHEAD_M
+    if scenario.formation is not None:  # platoons from traffic: every vehicle may join one
+        look_ahead = max(look_ahead, scenario.formation.rules.look_ahead)
+        fcd = fcd or "all"
     with SumoAdapter(
         scenario.sumocfg, gui=gui, seed=seed, end=stop, output_dir=out_dir,
         study_outputs=study_outputs, fcd=fcd, action_step_length=action_step_length,
         extra_args=SUMO_ARGS,
         watch=(*scenario.leaders, *scenario.controlled), detectors=scenario.detectors,
-        look_ahead=LOOK_AHEAD_M,
+        look_ahead=look_ahead,
     ) as sumo:  # fmt: skip
         if abs(sumo.step_length - scenario.step_length) > 1e-9:
             raise SimulationError(
@@ -272,6 +286,9 @@ def drive(
     faults = FaultInjector(platoon.faults)
     rec.seed = world.seed_used
     road_edges = set(road.edges)
+    former = None
+    if platoon.formation is not None:
+        former = _Former(platoon, platoon.formation, road, world.seed_used or 0)
     k = 0
     t = 0.0
     while True:
@@ -294,12 +311,16 @@ def drive(
                 ctrl = owner[vid].controller
                 if ctrl is not None and vid not in ctrl.trucks:
                     ctrl.add_truck(vid)
+        if former is not None:  # platoons from traffic: joins at the outer instants
+            former.step(step, k, world, st, runs, owner, rec, plant)
         t_ctrl0 = time.perf_counter()
         outs: list[tuple[LoopPlatoon, StepOutput, Observation]] = []
         truck_states: dict[str, RoadState] = {}  # every driven truck's, this step (observe)
         seen: set[str] = set()  # every vehicle some platoon observed at this step
         for r in runs:
             spec = r.spec
+            if r.merged_into:
+                continue
             here = spec.leader in step.vehicles
             if here and not r.held:  # a leader that overtakes leaves its platoon behind
                 world.hold_lane(spec.leader)
@@ -325,6 +346,8 @@ def drive(
                     requests.append(req)
             out = decide(r.controller, obs, road, spec.lane, requests)
             rec.record(t, out, obs.states, st.plants, step, platoon=spec.name)  # the states at t
+            if former is not None:
+                former.completed(t, r, out, rec)
             outs.append((r, out, obs))
         if outs:  # forget the road position of the vehicles no platoon sees any more
             for vid in [v for v in st.s_hints if v not in seen]:
@@ -384,6 +407,282 @@ def drive(
                 rec.event(fsm.Event(t, req.vehicle, "", "", why), platoon=r.spec.name)
     rec.finish(time.perf_counter() - wall0)
     return rec
+
+
+class _Former:
+    """The formation layer in the loop: platoon-capable trucks joining platoons from traffic.
+
+    Each departing vehicle is drawn platoon-capable or not once (``[formation]``: its vType,
+    ``penetration`` with the run's seed, :func:`controllers.formation.capable`); a capable one
+    is watched (its leader and route reported). At each outer instant the capable trucks that
+    SUMO still drives on the road and the platoons' rear ends go to
+    :func:`controllers.formation.plan_joins`; a truck that joins is taken over and handed to
+    its platoon's controller (:meth:`~controllers.coordinator.PlatoonController.join_rear`),
+    and two lone trucks form a new platoon, the front one its SUMO-driven leader. Events:
+    ``formed:``, ``joined:``, ``join complete:`` (its gap closed to e_x^s) and ``refused:`` (once
+    per truck, platoon and reason).
+    """
+
+    def __init__(self, run: Platoon, formation: Formation, road: Road, seed: int) -> None:
+        self.run, self.formation, self.road, self.seed = run, formation, road, seed
+        self.capable: dict[str, bool] = {}  # every vehicle seen -> platoon-capable
+        self.lone: set[str] = set()  # capable trucks SUMO's drivers drive
+        self.route_end: dict[str, float] = {}  # where each capable truck's route leaves the road
+        self.joining: dict[str, tuple[str, float]] = {}  # truck -> (platoon, join time [s])
+        self.refused: set[tuple[str, str, str]] = set()  # (truck, target, reason) reported
+        self.formed: set[str] = set()  # names of the platoons formed from traffic
+        self.ratio = round(run.controller.outer_loop.tau1 / run.step_length)
+        self.edges = frozenset(road.edges)
+
+    def step(
+        self,
+        step: WorldStep,
+        k: int,
+        world: World,
+        st: LoopState,
+        runs: list[LoopPlatoon],
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+        plant: TruckPlant,
+    ) -> None:
+        """Draw the new vehicles, finish joins, and plan new ones at the outer instants."""
+        f = self.formation
+        for vid in step.departed:
+            v = step.vehicles.get(vid)
+            if v is None or vid in self.capable:
+                continue
+            ok = capable(vid, v.type_id, f.types, f.penetration, self.seed)
+            self.capable[vid] = ok
+            if ok and vid not in owner and vid not in {r.spec.leader for r in runs}:
+                self.lone.add(vid)
+                world.watch_vehicle(vid)
+        for vid in [v for v in self.lone if v not in step.vehicles]:
+            self.lone.discard(vid)  # arrived or teleported
+        if k % self.ratio != 0:
+            return
+        self._lead(step, world, runs)
+        tails = [t for r in runs if (t := self._tail(r, step)) is not None]
+        heads = [h for r in runs if (h := self._head(r, step)) is not None]
+        merges, refusals = plan_merges(heads, tails, f.rules)
+        for m in merges:
+            self._merge(m, step, world, st, runs, owner, rec, plant)
+        if merges:
+            tails = [t for r in runs if (t := self._tail(r, step)) is not None]
+        lone = [x for vid in sorted(self.lone) if (x := self._lone(vid, step)) is not None]
+        joins, more = plan_joins(lone, tails, f.rules)
+        for r in [*refusals, *more]:
+            key = (r.truck, r.target, r.reason.split(" (")[0])
+            if key not in self.refused:
+                self.refused.add(key)
+                why = f"refused: {r.truck} does not join {r.target}: {r.reason}"
+                rec.event(fsm.Event(step.time, r.truck, "", "", why))
+        by_leader = {r.spec.leader: r for r in runs}
+        for j in joins:
+            v = step.vehicles.get(j.truck)
+            if v is None:
+                continue
+            run = by_leader.get(j.leader)
+            if run is None:  # two lone trucks: a new platoon, the front one its leader
+                run = self._new_platoon(j.leader, step, world, runs, rec)
+                by_leader[j.leader] = run
+            ctrl = run.controller
+            assert ctrl is not None
+            behind = ctrl.state.members[-1] if ctrl.state.members else run.spec.leader
+            self._take(j.truck, run, step, world, st, owner, rec, plant)
+            self.lone.discard(j.truck)
+            why = (f"joined: {j.truck} joins {run.spec.name} at its rear behind {behind} "
+                   f"({j.gap:.1f} m ahead)")  # fmt: skip
+            rec.event(fsm.Event(step.time, j.truck, "", "", why), platoon=run.spec.name)
+
+    def _take(
+        self,
+        vid: str,
+        run: LoopPlatoon,
+        step: WorldStep,
+        world: World,
+        st: LoopState,
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+        plant: TruckPlant,
+    ) -> None:
+        """Take SUMO-driven truck ``vid`` over into the rear of ``run``."""
+        v = step.vehicles[vid]
+        ctrl = run.controller
+        assert ctrl is not None
+        world.take_over(vid)
+        st.lengths[vid], st.widths[vid] = v.length, v.width
+        st.max_speeds[vid] = world.max_speed(vid)
+        _sync_plant(st, self.road, plant, self.run, step, vid)
+        ctrl.join_rear(vid)
+        owner[vid] = run
+        self.joining[vid] = (run.spec.name, step.time)
+        rec.add_platoon_vehicle(vid)
+
+    def _merge(
+        self,
+        m: Merge,
+        step: WorldStep,
+        world: World,
+        st: LoopState,
+        runs: list[LoopPlatoon],
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+        plant: TruckPlant,
+    ) -> None:
+        """Platoon ``m.platoon`` joins the rear of ``m.into``: its leader is taken over."""
+        by_name = {r.spec.name: r for r in runs}
+        back, front = by_name[m.platoon], by_name[m.into]
+        assert back.controller is not None and front.controller is not None
+        members = back.controller.state.members
+        ahead = front.controller.state.members
+        behind = ahead[-1] if ahead else front.spec.leader
+        leader = back.spec.leader
+        self._take(leader, front, step, world, st, owner, rec, plant)
+        for vid in members:  # they keep their plants and follow the same vehicle as before
+            front.controller.join_rear(vid)
+            owner[vid] = front
+            if vid in self.joining:
+                self.joining[vid] = (front.spec.name, self.joining[vid][1])
+        back.controller, back.merged_into = None, front.spec.name
+        size = 1 + len(front.controller.state.members)
+        why = (f"merged: {back.spec.name} ({', '.join([leader, *members])}) joins "
+               f"{front.spec.name} at its rear behind {behind} ({m.gap:.1f} m ahead); "
+               f"{front.spec.name} has {size} vehicles")  # fmt: skip
+        rec.event(fsm.Event(step.time, leader, "", "", why), platoon=front.spec.name)
+
+    def _head(self, run: LoopPlatoon, step: WorldStep) -> Head | None:
+        """A platoon's front; None before its controller runs or without its leader."""
+        ctrl = run.controller
+        leader = run.spec.leader
+        v = step.vehicles.get(leader)
+        if ctrl is None or v is None or leader not in step.leaders:
+            return None
+        busy = self._busy(run)
+        if not busy and len(run.fired) < len(run.spec.manoeuvres):
+            busy = "manoeuvres still to come"
+        me = _reading_state(self.road, v, {})
+        lane = nearest_lane(me.d, self.road.lane_offsets())
+        return Head(run.spec.name, leader, lane, 1 + len(ctrl.state.members), busy,
+                    step.leaders.get(leader), self._route_left(leader, me.s, step))  # fmt: skip
+
+    def _busy(self, run: LoopPlatoon) -> str:
+        """The platoon's manoeuvre in progress or queued, or a join in progress ("" if none)."""
+        ctrl = run.controller
+        assert ctrl is not None
+        st = ctrl.state
+        busy = [*([st.active] if st.active else []), *st.queue]
+        if busy:
+            return f"{busy[0].kind.value} of {busy[0].vehicle}"
+        if any(self.joining.get(m, ("",))[0] == run.spec.name for m in st.members):
+            return JOINING
+        return ""
+
+    def _new_platoon(
+        self, leader: str, step: WorldStep, world: World, runs: list[LoopPlatoon], rec: Recorder
+    ) -> LoopPlatoon:
+        """A platoon led by lone truck ``leader`` (its members join it next)."""
+        first = self.run.first
+        me = _reading_state(self.road, step.vehicles[leader], {})
+        lane = nearest_lane(me.d, self.road.lane_offsets())
+        spec = PlatoonSpec(name=f"P{len(runs)}", leader=leader, members=(),
+                           topology=first.topology, lane=lane, spacing=first.spacing,
+                           truck_speed_limit=first.truck_speed_limit)  # fmt: skip
+        params = self.run.coordinator_params(spec)
+        run = LoopPlatoon(spec, params, PlatoonController(params, leader, []), held=True)
+        self.formed.add(spec.name)
+        world.hold_lane(leader)
+        runs.append(run)
+        self.lone.discard(leader)
+        rec.add_platoon(spec)
+        rec.event(fsm.Event(step.time, leader, "", "",
+                            f"formed: {spec.name} led by {leader} in lane {lane}"),
+                  platoon=spec.name)  # fmt: skip
+        return run
+
+    def _lone(self, vid: str, step: WorldStep) -> Lone | None:
+        """A lone capable truck as the formation layer sees it; None while off the road."""
+        v = step.vehicles.get(vid)
+        if v is None or v.edge_id not in self.edges or v.lane_position < v.length:
+            return None
+        me = _reading_state(self.road, v, {})
+        lane = nearest_lane(me.d, self.road.lane_offsets())
+        return Lone(vid, lane, v.speed, step.leaders.get(vid), self._route_left(vid, me.s, step))
+
+    def _tail(self, run: LoopPlatoon, step: WorldStep) -> Tail | None:
+        """A platoon's rear end; None before its controller runs or without its leader."""
+        ctrl = run.controller
+        leader = run.spec.leader
+        if ctrl is None or leader not in step.vehicles:
+            return None
+        st = ctrl.state
+        last = st.members[-1] if st.members else leader
+        what = self._busy(run)
+        v = step.vehicles.get(last)
+        s_last = _reading_state(self.road, v, {}).s if v is not None else math.nan
+        left = self._route_left(leader, s_last, step)
+        return Tail(run.spec.name, leader, last, run.spec.lane, 1 + len(st.members), what, left)
+
+    def _route_left(self, vid: str, s: float, step: WorldStep) -> float:
+        """Road ``vid``'s route has ahead of ``s`` before it leaves the road [m]."""
+        end = self.route_end.get(vid)
+        if end is None:
+            route = step.routes.get(vid)
+            v = step.vehicles.get(vid)
+            if not route or v is None or v.edge_id not in route:
+                return math.inf if not route else 0.0
+            i = route.index(v.edge_id)
+            last = v.edge_id
+            for e in route[i + 1 :]:
+                if e not in self.edges:
+                    break
+                last = e
+            end = self.route_end[vid] = self.road.edge_span(last)[1]
+        return end - s
+
+    def completed(self, t: float, run: LoopPlatoon, out: StepOutput, rec: Recorder) -> None:
+        """``join complete:`` for each of ``run``'s joining trucks whose gap has closed.
+
+        Its formation ramp ended and its spacing error is within e_x^s (Table III).
+        """
+        ctrl = run.controller
+        assert ctrl is not None
+        e_x_s = ctrl.params.outer.e_x_s
+        for vid, (name, t0) in list(self.joining.items()):
+            if name != run.spec.name:
+                continue
+            if vid not in ctrl.trucks:
+                del self.joining[vid]  # gone before it completed (its own event says why)
+                continue
+            e = out.errors.get(vid)
+            if e is not None and not ctrl.forming(vid) and abs(float(e[0])) <= e_x_s:
+                del self.joining[vid]
+                rec.event(fsm.Event(t, vid, "", "", f"join complete: {vid} in {name} after "
+                                    f"{t - t0:.1f} s"), platoon=name)  # fmt: skip
+
+    def _lead(self, step: WorldStep, world: World, runs: list[LoopPlatoon]) -> None:
+        """Hold each formed platoon's leader to an acceleration its members can follow.
+
+        SUMO's driver of a lone truck accelerates at its vType's ``accel`` at any speed; the
+        trucks' engines (``[vehicle] engine_power``) deliver less at speed (0.36 m/s^2 at
+        25 m/s for the default truck). As its platoon's leader, its acceleration is held to
+        :data:`LEADER_ACCEL_SHARE` of what a truck delivers at its speed, so that the members
+        keep the rest to close their spacing errors (simpla likewise gives a leader its own
+        vType); while a member joins, to :data:`LEADER_ACCEL_MIN`, so that the member can catch
+        up at ``catch_up_margin``.
+        """
+        veh = self.run.controller.vehicle
+        for run in runs:
+            if run.spec.name not in self.formed or run.controller is None:
+                continue
+            v = step.vehicles.get(run.spec.leader)
+            if v is None:
+                continue
+            a = LEADER_ACCEL_SHARE * max(
+                (veh.drive_force_limit(v.speed) - veh.resistance(v.speed)) / veh.m, 0.0
+            )
+            if self._busy(run) == JOINING:  # a member catches up: the leader holds its speed
+                a = 0.0
+            world.set_accel(run.spec.leader, max(a, LEADER_ACCEL_MIN))
 
 
 def observe(

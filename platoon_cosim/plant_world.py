@@ -265,6 +265,12 @@ class PlantWorld:
     def hold_lane(self, vid: str) -> None:
         """Nothing to do: the leader keeps its lane."""
 
+    def set_accel(self, vid: str, accel: float) -> None:
+        """Nothing to do: the leader follows its speed profile."""
+
+    def watch_vehicle(self, vid: str) -> None:
+        """Nothing to do: the plant world reports every vehicle's leader it has."""
+
     def set_speed(self, vid: str, speed: float) -> None:
         """The leader drives at ``speed`` [m/s] from the next step on (exactly)."""
         if vid != "V0":

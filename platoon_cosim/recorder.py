@@ -23,7 +23,7 @@ from platoon_cosim.outputs import atomic_write_text
 
 if TYPE_CHECKING:
     from controllers.coordinator import RoadState, StepOutput
-    from platoon_cosim.scenario import Platoon
+    from platoon_cosim.scenario import Platoon, PlatoonSpec
     from platoon_cosim.world import WorldStep
 
 #: Columns of ``timeseries.parquet``, one row per controlled vehicle per inner step.
@@ -57,6 +57,7 @@ class Recorder:
         # per background vehicle: [sum of its speeds [m/s], number of steps seen]
         self.background: dict[str, list[float]] = {}
         self._platoon = frozenset([*scenario.controlled, *scenario.leaders])
+        self.formed: list[PlatoonSpec] = []  # the platoons formed during the run
         self.sumo_s = 0.0
         self.control_s = 0.0
         self.wall_s = 0.0
@@ -67,6 +68,16 @@ class Recorder:
         self.seed: int | None = None  # the seed SUMO ran with (None: drawn by SUMO)
 
     # -- collecting ---------------------------------------------------------------------------
+    def add_platoon(self, spec: PlatoonSpec) -> None:
+        """A platoon formed during the run (``[formation]``): its figures in ``summary.json``."""
+        self.formed.append(spec)
+        self.add_platoon_vehicle(spec.leader)
+
+    def add_platoon_vehicle(self, vid: str) -> None:
+        """Vehicle ``vid`` is a platoon vehicle from now on (a truck that joined, a new leader)."""
+        self._platoon = self._platoon | {vid}
+        self.background.pop(vid, None)
+
     def add_sumo_time(self, s: float) -> None:
         """Account wall time spent in SUMO."""
         self.sumo_s += s
@@ -250,7 +261,7 @@ class Recorder:
         """Per platoon of the run: its leader, trucks, phases, events and errors."""
         events = self.events_frame()
         out: dict[str, Any] = {}
-        for spec in self.scenario.platoons:
+        for spec in [*self.scenario.platoons, *self.formed]:
             rows = ts[ts["platoon"] == spec.name] if not ts.empty else ts
             mine = events[events["platoon"] == spec.name]
             plain = rows[~rows["manoeuvring"].astype(bool)] if not rows.empty else rows

@@ -51,6 +51,7 @@ SUMO).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
 from collections.abc import Set as AbstractSet
@@ -64,6 +65,7 @@ from controllers import _checks
 from controllers import decision as fsm
 from controllers.coordinator import STANDSTILL_GAP, CoordinatorParams, RoadState
 from controllers.errors import ParameterError
+from controllers.formation import FormationParams
 from controllers.kinematics import Spacing, SpacingPolicy
 from controllers.plant import PlantFault
 from controllers.qp import DEFAULT_BACKEND
@@ -99,6 +101,10 @@ SPACING_KEYS = frozenset({"policy", "d0", "time_headway"})
 LEADER_KEYS = frozenset({"speed_profile"})
 MANOEUVRE_KEYS = frozenset({"kind", "vehicle", "behind", "target_lane", "trigger", "platoon"})
 FAULT_KEYS = frozenset({"vehicle", "t", "kind", "yaw_rate", "actuator", "mode"})
+#: ``[formation]``'s own keys (the rest are :class:`~controllers.formation.FormationParams`').
+FORMATION_KEYS = frozenset({"vtypes", "vtype_param", "penetration"})
+#: The values of a vType's ``<param key="..." value="..."/>`` that mark it platoon-capable.
+CAPABLE_VALUES = frozenset({"true", "1", "yes"})
 PLATOON_TOML = "platoon.toml"
 
 
@@ -158,6 +164,15 @@ class TruckGeometry:
                 raise ParameterError(
                     "cog_to_front", f"expected a positive number, got {self.cog_to_front!r}"
                 )
+
+
+@dataclass(frozen=True, slots=True)
+class Formation:
+    """``[formation]``: which vehicles are platoon-capable, and the rules of joining."""
+
+    types: frozenset[str]  # vType ids whose vehicles may be platoon-capable
+    penetration: float = 1.0  # the share of those vehicles that are, drawn with the run's seed
+    rules: FormationParams = field(default_factory=FormationParams)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -224,6 +239,8 @@ class Platoon:
     # the lanes' limits, the vTypes' maxSpeed and v_x_max alone (controllers.speed_limits)
     truck_speed_limit: float | None = None
     more_platoons: tuple[PlatoonSpec, ...] = ()  # the platoons after the first
+    # platoons formed from traffic ([formation]); None: only the platoons of platoon.toml
+    formation: Formation | None = None
 
     @property
     def name(self) -> str:
@@ -268,10 +285,13 @@ class Platoon:
         """The parameters of ``platoon``'s controller (None: the first platoon's)."""
         c = self.controller
         p = self.first if platoon is None else platoon
+        extra = {}
+        if self.formation is not None:  # a rear join's catch-up
+            extra["formation_speed"] = self.formation.rules.catch_up_margin
         return CoordinatorParams(
             vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, spacing=p.spacing,
             safety=self.safety, topology=p.topology, envelope=c.envelope,
-            supervisor=c.supervisor, backend=self.backend,
+            supervisor=c.supervisor, backend=self.backend, **extra,
         )  # fmt: skip
 
 
@@ -339,6 +359,7 @@ class _Routes:
 
     vehicles: dict[str, _RouteVehicle] = field(default_factory=dict)
     vtypes: dict[str, tuple[Path, str | None]] = field(default_factory=dict)  # id -> file, length
+    vtype_params: dict[str, dict[str, str]] = field(default_factory=dict)  # id -> <param>s
     distributions: dict[str, tuple[str, ...]] = field(default_factory=dict)  # id -> vType ids
 
 
@@ -354,6 +375,10 @@ def _routes(path: Path, into: _Routes) -> None:
     for vt in root.iter("vType"):
         if "id" in vt.attrib:
             into.vtypes[vt.attrib["id"]] = (path, vt.attrib.get("length"))
+            into.vtype_params[vt.attrib["id"]] = {
+                q.attrib["key"]: q.attrib.get("value", "") for q in vt.iter("param")
+                if "key" in q.attrib
+            }  # fmt: skip
     for dist in root.iter("vTypeDistribution"):
         if "id" in dist.attrib:
             members = [vt.attrib["id"] for vt in dist.iter("vType") if "id" in vt.attrib]
@@ -419,7 +444,8 @@ def load_scenario(sumocfg: Path) -> Scenario:
 
     toml_path = folder / PLATOON_TOML
     data = read_toml(toml_path)
-    known = {"platoon", "spacing", "leader", "manoeuvre", "fault", "safety", "truck", *TABLES}
+    known = {"platoon", "spacing", "leader", "manoeuvre", "fault", "safety", "truck", "formation",
+             *TABLES}  # fmt: skip
     unknown = sorted(set(data) - known)
     if unknown:
         raise ScenarioError(
@@ -534,6 +560,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
         manoeuvres=first.manoeuvres, controller=controller, safety=safety, truck=truck,
         routes=routes, additional_files=additional_files, road=road,
         truck_speed_limit=first.truck_speed_limit, more_platoons=tuple(specs[1:]),
+        formation=_formation(data, toml_path, parsed, route_files),
     )  # fmt: skip
     faults = tuple(
         _fault(f, i, toml_path, scenario.controlled)
@@ -546,6 +573,70 @@ def load_scenario(sumocfg: Path) -> Scenario:
         _check_standstill_spacing(spec.spacing, toml_path, spec.leader, spec.controlled, parsed,
                                   key=key)  # fmt: skip
     return scenario
+
+
+def _formation(
+    data: Mapping[str, Any], path: Path, routes: _Routes, route_files: Sequence[Path]
+) -> Formation | None:
+    """``[formation]``, validated against the routes' vTypes (None without the table).
+
+    ``vtypes`` lists vType ids (a vTypeDistribution stands for its vTypes) and ``vtype_param``
+    names a vType ``<param>`` whose value ``true``, ``1`` or ``yes`` marks the vType; at least
+    one of them. ``penetration`` in [0, 1] is the share of those vTypes' vehicles that are
+    platoon-capable. The rest are :class:`~controllers.formation.FormationParams`.
+    """
+    if "formation" not in data:
+        return None
+    table = _table(data, "formation", path)
+    rule_keys = {f.name for f in dataclasses.fields(FormationParams)}
+    check_keys(table, FORMATION_KEYS | rule_keys, path, "formation")
+    files = ", ".join(str(r.name) for r in route_files)
+    types: set[str] = set()
+    listed = table.get("vtypes", [])
+    if not isinstance(listed, list) or not all(isinstance(v, str) for v in listed):
+        raise ScenarioError(
+            path, "formation.vtypes", f"expected a list of vType ids, got {listed!r}"
+        )
+    for i, vt in enumerate(listed):
+        if vt in routes.distributions:
+            types.update(routes.distributions[vt])
+        elif vt in routes.vtypes:
+            types.add(vt)
+        else:
+            raise ScenarioError(
+                path, f"formation.vtypes[{i}]",
+                f"vType {vt!r} is not defined in the routes ({files}): expected one of "
+                f"{', '.join(sorted(routes.vtypes)) or 'none'}",
+            )  # fmt: skip
+    key = table.get("vtype_param")
+    if key is not None:
+        if not isinstance(key, str) or not key:
+            raise ScenarioError(
+                path, "formation.vtype_param", f"expected a vType <param> key, got {key!r}"
+            )
+        marked = {vt for vt, ps in routes.vtype_params.items()
+                  if ps.get(key, "").strip().lower() in CAPABLE_VALUES}  # fmt: skip
+        if not marked:
+            raise ScenarioError(
+                path, "formation.vtype_param",
+                f"no vType of the routes ({files}) has <param key={key!r} value=\"true\"/>",
+            )  # fmt: skip
+        types |= marked
+    if not types:
+        raise ScenarioError(
+            path, "formation",
+            "expected vtypes (a list of vType ids) or vtype_param (a vType <param> key) to say "
+            "which vehicles are platoon-capable",
+        )  # fmt: skip
+    share = table.get("penetration", 1.0)
+    if not _is_number(share) or not 0.0 <= share <= 1.0:
+        raise ScenarioError(
+            path, "formation.penetration",
+            f"expected a share of the vTypes' vehicles in [0, 1], got {share!r}",
+        )  # fmt: skip
+    rules = from_table(FormationParams, {k: v for k, v in table.items() if k in rule_keys}, path,
+                       "formation")  # fmt: skip
+    return Formation(frozenset(types), float(share), rules)
 
 
 def _platoon_entries(data: Mapping[str, Any], path: Path) -> list[tuple[str, Mapping[str, Any]]]:

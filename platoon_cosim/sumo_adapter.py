@@ -425,7 +425,7 @@ class SumoAdapter:
         self.emission_classes = MappingProxyType(dict(emission_classes or {}))
         self.extra_args = tuple(str(a) for a in extra_args)
         self.sync_shadow_lanes = sync_shadow_lanes
-        self.watch = frozenset(watch)
+        self.watch = set(watch)  # watch_vehicle adds to it
         self.fcd_vehicles = tuple(
             dict.fromkeys(sorted(self.watch) if fcd_vehicles is None else fcd_vehicles)
         )
@@ -442,7 +442,7 @@ class SumoAdapter:
         self.step_length = math.nan
         self._api: Any = None
         self._label = f"platoon-cosim-{os.getpid()}-{id(self)}"
-        self._own_step = frozenset(self.fcd_vehicles) | self.watch
+        self._own_step = set(self.fcd_vehicles) | self.watch
         self._reset()
 
     def _reset(self) -> None:
@@ -910,6 +910,35 @@ class SumoAdapter:
             raise SimulationError(f"cannot move {vid!r}: there is no such vehicle in SUMO")
         xf, yf, angle = cog_to_sumo(x, y, psi, cog_to_front)
         self._moves[vid] = (xf, yf, angle, max(0.0, float(speed)))
+
+    def watch_vehicle(self, vid: str) -> None:
+        """Watch running vehicle ``vid`` from the next step on, as those of ``watch`` are.
+
+        Its leader and route are in every :class:`~platoon_cosim.world.WorldStep` from then on,
+        and with an action-step length it decides every step (a platoon-capable truck the
+        formation layer may take into a platoon).
+        """
+        if vid in self.watch:
+            return
+        api = self._require()
+        self.watch.add(vid)
+        self._own_step.add(vid)
+        if vid not in self._static:  # not running (yet): subscribed at its departure
+            return
+        try:
+            self._routes[vid] = tuple(api.vehicle.getRoute(vid))
+            if self.action_step_length is not None:
+                api.vehicle.setActionStepLength(vid, self.step_length, True)
+        except Exception as e:
+            raise SimulationError(f"cannot watch vehicle {vid!r}: {e}") from e
+
+    def set_accel(self, vid: str, accel: float) -> None:
+        """Set the acceleration ability of SUMO-driven vehicle ``vid`` [m/s^2] (``setAccel``)."""
+        api = self._require()
+        try:
+            api.vehicle.setAccel(vid, float(accel))
+        except Exception as e:
+            raise SimulationError(f"cannot set the acceleration of {vid!r}: {e}") from e
 
     def hold_lane(self, vid: str) -> None:
         """Keep SUMO-driven vehicle ``vid`` in its lane but for its route (a platoon's leader).

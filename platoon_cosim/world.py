@@ -130,6 +130,14 @@ class World(Protocol):
         """Ask the world's driver of ``vid`` to drive at ``speed`` [m/s]."""
         ...
 
+    def watch_vehicle(self, vid: str) -> None:
+        """Report ``vid``'s leader and route in every step from the next on."""
+        ...
+
+    def set_accel(self, vid: str, accel: float) -> None:
+        """Bound the acceleration of the world's driver of ``vid`` [m/s^2] (a platoon leader)."""
+        ...
+
     def hold_lane(self, vid: str) -> None:
         """Have the world's driver of ``vid`` (a platoon's leader) keep its lane.
 

@@ -1,0 +1,271 @@
+"""The formation layer: which platoon-capable truck joins which platoon, from the observation alone.
+
+Above the platoons (DESIGN.md §9). At each of its instants the loop gives it the platoon-capable
+trucks that SUMO's drivers still drive (:class:`Lone`) and the platoons' rear ends
+(:class:`Tail`); it answers with the joins to start (:class:`Join`) and, once per truck and
+reason, why a truck that could join does not (:class:`Refusal`). Taking the truck over and
+handing it to its platoon's controllers is the loop's.
+
+The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
+
+* **Rear join.** A lone truck whose vehicle directly ahead in its lane is the last vehicle of a
+  platoon, at most ``look_ahead`` away (rear bumper to front bumper), joins that platoon's rear
+  if the two share at least ``shared_route`` of road ahead, the platoon has fewer than
+  ``max_size`` vehicles (its leader included) and no manoeuvre in progress or queued (Remark 2:
+  one manoeuvre at a time; the join waits).
+* **A new platoon.** A lone truck whose vehicle directly ahead is another lone capable truck,
+  under the same conditions, forms a platoon with it: the truck ahead leads (SUMO's driver keeps
+  driving it), the truck behind is its first member.
+* **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
+  platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
+  neither busy), joins that platoon's rear: its leader is taken over and its members follow it
+  into the platoon ahead (:class:`Head`, :class:`Merge`).
+
+Trucks are taken front to back, so that a truck that joins in this instant is the rear of its
+platoon for the truck behind it. The catch-up itself is the member's formation ramp
+(:meth:`controllers.coordinator.PlatoonController.join_rear`), at most ``catch_up_margin``
+faster than its predecessor, within the envelope and the road's speed limit.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+
+from controllers import _checks
+from controllers.errors import ParameterError
+
+
+@dataclass(frozen=True, slots=True)
+class FormationParams:
+    """The rules of platoon formation (``[formation]``; the README gives each default's source)."""
+
+    # how far ahead of its front bumper a lone truck looks for a platoon's rear [m] (Plexe's
+    # platoon-formation example advertises platoons within 50-200 m)
+    look_ahead: float = 200.0
+    # the road ahead a truck must share with the platoon it joins [m]
+    shared_route: float = 2000.0
+    # vehicles of a platoon at most, its leader included (simpla's maxVehicles, default 10)
+    max_size: int = 10
+    # how much faster than its new predecessor a joining truck catches up, at most [m/s]
+    catch_up_margin: float = 2.0
+
+    def __post_init__(self) -> None:
+        _checks.positive("look_ahead", self.look_ahead)
+        _checks.nonnegative("shared_route", self.shared_route)
+        _checks.positive("catch_up_margin", self.catch_up_margin)
+        if isinstance(self.max_size, bool) or not isinstance(self.max_size, int):
+            raise ParameterError("max_size", f"expected a whole number >= 2, got {self.max_size!r}")
+        if self.max_size < 2:
+            raise ParameterError(
+                "max_size",
+                f"expected a whole number >= 2 (a leader and one member), got {self.max_size}",
+            )
+
+
+@dataclass(frozen=True, slots=True)
+class Lone:
+    """A platoon-capable truck that SUMO's driver drives, on the road."""
+
+    id: str
+    lane: int  # road lane
+    v: float  # speed [m/s]
+    # the vehicle directly ahead in its lane within the look-ahead: (id, bumper gap [m]), or None
+    ahead: tuple[str, float] | None
+    route_left: float  # road its route still has ahead of it [m] (inf: to the road's end)
+
+
+@dataclass(frozen=True, slots=True)
+class Tail:
+    """A platoon's rear end."""
+
+    platoon: str  # its name ("" for a platoon formed at this instant)
+    leader: str  # its leader
+    last: str  # its last vehicle (the leader of a platoon without members)
+    lane: int  # its lane (road lane)
+    size: int  # vehicles, its leader included
+    busy: str  # its manoeuvre in progress or queued ("" if none): a join waits for it
+    route_left: float  # road its leader's route still has ahead of the last vehicle [m]
+
+
+@dataclass(frozen=True, slots=True)
+class Head:
+    """A platoon's front: its leader and the vehicle directly ahead of it."""
+
+    platoon: str
+    leader: str
+    lane: int
+    size: int  # vehicles, its leader included
+    busy: str  # its manoeuvre in progress or queued, or one still to come ("" if none)
+    ahead: tuple[str, float] | None  # (id, bumper gap [m]) in its lane within the look-ahead
+    route_left: float  # road its leader's route still has ahead of it [m]
+
+
+@dataclass(frozen=True, slots=True)
+class Merge:
+    """Platoon ``platoon`` joins the rear of platoon ``into``: its leader is taken over."""
+
+    platoon: str
+    into: str
+    gap: float  # from its leader to the last vehicle of ``into``, bumper to bumper [m]
+
+
+@dataclass(frozen=True, slots=True)
+class Join:
+    """A truck to take over into the rear of the platoon led by ``leader``.
+
+    ``platoon`` is that platoon's name; None for a platoon formed at this instant (``leader`` is
+    then the lone truck ahead that leads it).
+    """
+
+    truck: str
+    leader: str
+    gap: float  # to its new predecessor, bumper to bumper [m]
+    platoon: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Refusal:
+    """Why a truck behind a platoon (or a lone truck) does not join it now."""
+
+    truck: str
+    target: str  # the platoon's name, or the truck ahead
+    reason: str
+
+
+def plan_merges(
+    heads: Sequence[Head], tails: Iterable[Tail], params: FormationParams
+) -> tuple[list[Merge], list[Refusal]]:
+    """The merges of platoons to start at this instant, and the refusals.
+
+    A platoon merges into the one whose last vehicle is directly ahead of its leader (rules in
+    the module docstring); one that another merges into at this instant does not merge itself.
+
+    Returns
+    -------
+    tuple of list
+        The merges and the refusals (``truck`` is the merging platoon's leader).
+    """
+    by_last: dict[str, Tail] = {t.last: t for t in tails}
+    merges: list[Merge] = []
+    refusals: list[Refusal] = []
+    taken: set[str] = set()  # platoons that merge, or are merged into, at this instant
+    for h in heads:
+        if h.ahead is None or h.platoon in taken:
+            continue
+        ahead, gap = h.ahead
+        tail = by_last.get(ahead)
+        if tail is None or gap > params.look_ahead or tail.platoon in taken:
+            continue
+        shared = min(h.route_left, tail.route_left)
+        busy = tail.busy or h.busy
+        why = _refuse(h.lane, tail.lane, shared, tail.size + h.size - 1, busy, params)
+        if why:
+            refusals.append(Refusal(h.leader, tail.platoon, why))
+            continue
+        merges.append(Merge(h.platoon, tail.platoon, gap))
+        taken.update((h.platoon, tail.platoon))
+    return merges, refusals
+
+
+def plan_joins(
+    lone: Sequence[Lone], tails: Iterable[Tail], params: FormationParams
+) -> tuple[list[Join], list[Refusal]]:
+    """The joins to start at this instant, and the refusals (rules in the module docstring).
+
+    Parameters
+    ----------
+    lone
+        The lone capable trucks, any order.
+    tails
+        Every platoon's rear end.
+    params
+        The rules.
+
+    Returns
+    -------
+    tuple of list
+        The joins, front to back, and the refusals.
+    """
+    by_last: dict[str, Tail] = {t.last: t for t in tails}
+    loners: Mapping[str, Lone] = {x.id: x for x in lone}
+    joins: list[Join] = []
+    refusals: list[Refusal] = []
+    # front to back along each chain of lone trucks
+    order = sorted(lone, key=lambda x: _place(x, loners))
+    taken: set[str] = set()
+    for x in order:
+        if x.ahead is None or x.id in taken:
+            continue
+        ahead, gap = x.ahead
+        if gap > params.look_ahead:
+            continue
+        tail = by_last.get(ahead)
+        if tail is not None:  # the rear of a platoon
+            shared = min(x.route_left, tail.route_left)
+            why = _refuse(x.lane, tail.lane, shared, tail.size, tail.busy, params)
+            if why:
+                refusals.append(Refusal(x.id, tail.platoon, why))
+                continue
+            joins.append(Join(x.id, tail.leader, gap, platoon=tail.platoon or None))
+            taken.add(x.id)
+            by_last[x.id] = Tail(tail.platoon, tail.leader, x.id, tail.lane, tail.size + 1,
+                                 tail.busy, min(tail.route_left, x.route_left))  # fmt: skip
+            del by_last[ahead]
+            continue
+        front = loners.get(ahead)
+        if front is None or ahead in taken:
+            continue
+        shared = min(x.route_left, front.route_left)
+        why = _refuse(x.lane, front.lane, shared, 1, "", params)
+        if why:
+            refusals.append(Refusal(x.id, front.id, why))
+            continue
+        joins.append(Join(x.id, front.id, gap))
+        taken.update((x.id, front.id))
+        by_last[x.id] = Tail("", front.id, x.id, front.lane, 2, "", shared)
+    return joins, refusals
+
+
+def _place(x: Lone, loners: Mapping[str, Lone]) -> float:
+    """How many lone trucks are ahead of ``x`` in its chain of vehicles ahead (a sort key)."""
+    n, seen, cur = 0.0, {x.id}, x
+    while cur.ahead is not None and cur.ahead[0] in loners and cur.ahead[0] not in seen:
+        cur = loners[cur.ahead[0]]
+        seen.add(cur.id)
+        n += 1.0
+    return n
+
+
+def _refuse(
+    lane: int, target_lane: int, shared: float, size: int, busy: str, params: FormationParams
+) -> str:
+    """Why a truck in ``lane`` may not join the rear ahead of it now ("" if it may)."""
+    if lane != target_lane:
+        return f"in lane {lane}, the platoon in lane {target_lane}"
+    if shared < params.shared_route:
+        left = "the road's end" if math.isinf(shared) else f"{shared:.0f} m"
+        return f"shares {left} of road with it, less than shared_route {params.shared_route:g} m"
+    if size >= params.max_size:
+        return f"the platoon would have {size + 1} vehicles, above max_size {params.max_size}"
+    if busy:
+        return f"waits for the platoon's {busy} (one manoeuvre at a time)"
+    return ""
+
+
+def capable(vid: str, type_id: str, types: frozenset[str], penetration: float, seed: int) -> bool:
+    """Whether vehicle ``vid`` of vType ``type_id`` is platoon-capable.
+
+    Of the vehicles of ``types``, a share ``penetration`` is, each drawn from the run's
+    ``seed`` and its own id (the same vehicle is drawn alike in every run with that seed,
+    whatever the order in which vehicles appear).
+    """
+    if type_id not in types:
+        return False
+    if penetration >= 1.0:
+        return True
+    if penetration <= 0.0:
+        return False
+    return random.Random(f"{seed}:{vid}").random() < penetration

@@ -1,0 +1,145 @@
+"""The formation layer's rules (``controllers.formation``), without a simulator."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from controllers.errors import ParameterError
+from controllers.formation import (
+    FormationParams,
+    Head,
+    Join,
+    Lone,
+    Merge,
+    Tail,
+    capable,
+    plan_joins,
+    plan_merges,
+)
+
+RULES = FormationParams()
+FAR = math.inf  # a route to the road's end
+
+
+def tail(name="P0", last="V3", lane=0, size=3, busy="", route_left=FAR, leader="V0"):
+    return Tail(name, leader, last, lane, size, busy, route_left)
+
+
+def lone(vid, ahead=None, lane=0, route_left=FAR):
+    return Lone(vid, lane, 22.0, ahead, route_left)
+
+
+def test_a_truck_right_behind_a_platoon_joins_its_rear():
+    joins, refusals = plan_joins([lone("T1", ("V3", 80.0))], [tail()], RULES)
+    assert joins == [Join("T1", "V0", 80.0, platoon="P0")] and refusals == []
+
+
+def test_beyond_the_look_ahead_nothing_happens():
+    joins, refusals = plan_joins([lone("T1", ("V3", 200.5))], [tail()], RULES)
+    assert joins == [] and refusals == []
+
+
+@pytest.mark.parametrize(
+    ("kw", "truck_kw", "reason"),
+    [
+        ({"size": 10}, {}, "the platoon would have 11 vehicles, above max_size 10"),
+        ({"busy": "cut-in of V2 behind V1"}, {},
+         "waits for the platoon's cut-in of V2 behind V1 (one manoeuvre at a time)"),
+        ({"route_left": 1500.0}, {}, "shares 1500 m of road with it, less than shared_route 2000 m"),
+        ({}, {"route_left": 900.0}, "shares 900 m of road with it, less than shared_route 2000 m"),
+    ],
+)  # fmt: skip
+def test_a_join_is_refused_with_its_reason(kw, truck_kw, reason):
+    joins, refusals = plan_joins([lone("T1", ("V3", 50.0), **truck_kw)], [tail(**kw)], RULES)
+    assert joins == []
+    assert [(r.truck, r.target, r.reason) for r in refusals] == [("T1", "P0", reason)]
+
+
+def test_a_chain_of_lone_trucks_joins_front_to_back():
+    # T2 behind T1 behind the platoon: both join, T2 behind T1, in one instant
+    trucks = [lone("T2", ("T1", 60.0)), lone("T1", ("V3", 90.0))]
+    joins, _ = plan_joins(trucks, [tail(size=9)], RULES)
+    assert joins == [Join("T1", "V0", 90.0, platoon="P0")]  # T2 would make 11
+    joins, _ = plan_joins(trucks, [tail()], RULES)
+    assert joins == [Join("T1", "V0", 90.0, platoon="P0"), Join("T2", "V0", 60.0, platoon="P0")]
+
+
+def test_two_lone_trucks_form_a_platoon_and_a_third_joins_it():
+    trucks = [lone("T3", ("T2", 40.0)), lone("T1"), lone("T2", ("T1", 70.0))]
+    joins, refusals = plan_joins(trucks, [], RULES)
+    assert joins == [Join("T2", "T1", 70.0), Join("T3", "T1", 40.0)] and refusals == []
+
+
+def test_a_platoon_in_another_lane_is_no_rear_join():
+    joins, refusals = plan_joins([lone("T1", ("V3", 50.0), lane=1)], [tail()], RULES)
+    assert joins == [] and refusals[0].reason == "in lane 1, the platoon in lane 0"
+
+
+def test_a_vehicle_between_is_no_join():
+    # the vehicle directly ahead is a car: the platoon beyond it is not the truck's to join
+    joins, refusals = plan_joins([lone("T1", ("car7", 30.0))], [tail()], RULES)
+    assert joins == [] and refusals == []
+
+
+@pytest.mark.parametrize(
+    ("kw", "field", "match"),
+    [
+        ({"look_ahead": 0.0}, "look_ahead", "expected a positive number"),
+        ({"max_size": 1}, "max_size", "expected a whole number >= 2"),
+        ({"max_size": 2.5}, "max_size", "expected a whole number >= 2"),
+        ({"catch_up_margin": -1.0}, "catch_up_margin", "expected a positive number"),
+        ({"shared_route": -5.0}, "shared_route", "expected"),
+    ],
+)
+def test_bad_rules_are_named(kw, field, match):
+    with pytest.raises(ParameterError) as e:
+        FormationParams(**kw)
+    assert e.value.field == field and match in e.value.message
+
+
+def test_penetration_draws_a_share_alike_in_every_run_with_the_seed():
+    types = frozenset({"truck"})
+    ids = [f"flow.{i}" for i in range(4000)]
+    a = [capable(v, "truck", types, 0.25, seed=7) for v in ids]
+    assert a == [capable(v, "truck", types, 0.25, seed=7) for v in reversed(ids)][::-1]
+    assert abs(sum(a) / len(a) - 0.25) < 0.02  # 3 sigma of a binomial share is 0.021
+    b = [capable(v, "truck", types, 0.25, seed=8) for v in ids]
+    assert a != b
+    assert not capable("car.1", "car", types, 1.0, seed=7)
+    assert all(capable(v, "truck", types, 1.0, seed=7) for v in ids[:50])
+    assert not any(capable(v, "truck", types, 0.0, seed=7) for v in ids[:50])
+
+
+def head(name="P1", leader="W0", ahead=("V3", 60.0), size=3, busy="", lane=0, route_left=FAR):
+    return Head(name, leader, lane, size, busy, ahead, route_left)
+
+
+def test_a_platoon_right_behind_another_merges_into_its_rear():
+    merges, refusals = plan_merges([head()], [tail(), tail("P1", "W2", leader="W0")], RULES)
+    assert merges == [Merge("P1", "P0", 60.0)] and refusals == []
+
+
+@pytest.mark.parametrize(
+    ("head_kw", "tail_kw", "reason"),
+    [
+        ({"size": 5}, {"size": 6}, "the platoon would have 11 vehicles, above max_size 10"),
+        ({"busy": "cut-out of W2"}, {}, "waits for the platoon's cut-out of W2"),
+        ({}, {"busy": "cut-in of V2"}, "waits for the platoon's cut-in of V2"),
+        ({"lane": 1}, {}, "in lane 1, the platoon in lane 0"),
+    ],
+)
+def test_a_merge_is_refused_with_its_reason(head_kw, tail_kw, reason):
+    merges, refusals = plan_merges([head(**head_kw)], [tail(**tail_kw)], RULES)
+    assert merges == [] and len(refusals) == 1
+    assert refusals[0].target == "P0" and refusals[0].reason.startswith(reason)
+
+
+def test_a_platoon_merged_into_does_not_merge_itself_in_the_same_instant():
+    # P2 behind P1 behind P0: P1 merges into P0; P2 waits for the next instant (P1's rear
+    # is P0's then)
+    heads = [head("P1", "W0", ("V3", 50.0)), head("P2", "X0", ("W2", 40.0))]
+    tails = [tail(), tail("P1", "W2", leader="W0"), tail("P2", "X2", leader="X0")]
+    merges, _ = plan_merges(heads, tails, RULES)
+    assert merges == [Merge("P1", "P0", 50.0)]
