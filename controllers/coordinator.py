@@ -112,6 +112,7 @@ class _Formation:
     offset: float  # its spacing error at take-over [m]
     duration: float  # of its ramp [s]
     start: float | None = None  # when its ramp began [s]; None while the member behind forms
+    rate: float = 0.0  # d e_x / dt at take-over [m/s]: the ramp starts with it
 
 
 @dataclass(frozen=True, slots=True)
@@ -231,15 +232,18 @@ class PlatoonController:
                                  left=False, started=None, lc_started=None, origin=None,
                                  slot=None)  # fmt: skip
 
-    def join_rear(self, vid: str) -> None:
+    def join_rear(self, vid: str, *, formed: bool = False) -> None:
         """Truck ``vid``, just taken over behind the last member, becomes the platoon's last.
 
         A rear join of the formation layer (``controllers.formation``). Its first drive starts
         its formation (:meth:`_start_formations`): it closes its gap along a smooth ramp, at
-        most ``formation_speed`` faster than its predecessor.
+        most ``formation_speed`` faster than its predecessor. ``formed``: it is in its place
+        already (a member of a platoon that merges, behind its own predecessor), no formation.
         """
         if vid not in self.trucks:
             self.add_truck(vid)
+        if formed:
+            self._formed.add(vid)
         st = self.state
         if vid not in st.members:
             self.state = replace(st, members=(*st.members, vid))
@@ -497,7 +501,7 @@ class PlatoonController:
                 errors[vid] = seen[1]
             else:
                 errors[vid] = self.error_state(vid, a, all_states, lane_offsets)
-        self._start_formations(drivable, errors)
+        self._start_formations(drivable, errors, all_states)
         active = self.state.active.vehicle if self.state.active is not None else None
         manoeuvring: set[str] = set()
         for vid, a in drivable.items():
@@ -508,7 +512,7 @@ class PlatoonController:
                 heading = self._steady_heading(me, kappa)
                 steady_rate = self._steady_heading_rate(vid, t, a.lane, heading)
             x = errors[vid]
-            offset, forming = self._formation_offset(vid, a, t)
+            offset, ramp_rate, forming = self._formation_offset(vid, a, t)
             if offset:  # the outer loop sees the error against the formation's ramp
                 x = x.copy()
                 x[0] -= offset
@@ -547,7 +551,9 @@ class PlatoonController:
                 TruckMeasurement(
                     x=(float(x[0]), float(x[1]), float(x[2])),
                     xhat=(me.v_x, me.v_y, me.gamma),
-                    v_x_pred=all_states[a.predecessor].v_x,
+                    # in a formation the outer loop follows the ramp: a virtual predecessor
+                    # ``offset`` behind the real one, at its speed less the ramp's rate
+                    v_x_pred=all_states[a.predecessor].v_x - ramp_rate,
                     gamma_des=me.v_x * kappa + steady_rate,  # (13b)
                     x_min=(float(x_min[0]), float(x_min[1]), float(x_min[2])),
                     x_max=(float(x_max[0]), float(x_max[1]), float(x_max[2])),
@@ -617,7 +623,10 @@ class PlatoonController:
 
     # -- the formation after a take-over ---------------------------------------------------------
     def _start_formations(
-        self, drivable: Mapping[str, fsm.Assignment], errors: Mapping[str, FloatArray]
+        self,
+        drivable: Mapping[str, fsm.Assignment],
+        errors: Mapping[str, FloatArray],
+        states: Mapping[str, RoadState],
     ) -> None:
         """A formation for each member first driven with a spacing error beyond e_x^s.
 
@@ -634,37 +643,54 @@ class PlatoonController:
             self._formed.add(vid)
             e = float(errors[vid][0])
             if a.member and a.positions_apart == 1 and abs(e) > self._outer.e_x_s:
-                self._forming[vid] = _Formation(
-                    a.predecessor, e, math.pi * abs(e) / (2.0 * self.params.formation_speed)
-                )
+                # the error's rate: the predecessor's speed over the truck's (a truck that joins
+                # from SUMO's driver, or a platoon that merges, comes at its own speed)
+                rate = states[a.predecessor].v_x - states[vid].v_x
+                duration = math.pi * abs(e) / (2.0 * self.params.formation_speed)
+                if rate * e < 0.0:  # closing already: no overshoot past the desired spacing
+                    duration = min(duration, FORMATION_OVERSHOOT_FREE * abs(e / rate))
+                self._forming[vid] = _Formation(a.predecessor, e, duration, rate=rate)
 
-    def _formation_offset(self, vid: str, a: fsm.Assignment, t: float) -> tuple[float, bool]:
-        """``(offset [m], ramping)`` of truck ``vid``'s spacing error in its formation.
+    def _formation_offset(self, vid: str, a: fsm.Assignment, t: float) -> tuple[float, float, bool]:
+        """``(offset [m], a rate [m/s], ramping)`` of truck ``vid``'s formation ramp.
 
-        The offset is the error at take-over while the member behind it forms, then
-        ``e_0 (1 + cos(pi tau / T)) / 2`` over ``T = pi |e_0| / (2 v_f)`` (peak rate ``v_f``,
-        ``formation_speed``, default :data:`FORMATION_SPEED`), then 0. A new predecessor ends the
-        formation.
+        The spacing error the outer loop sees is taken from the offset, and its predecessor's
+        speed from the rate: that of the ramp's part that carries the error's rate at take-over,
+        ``r_0 (1 - u) (1 - 3 u)``, so that the outer loop, which predicts the predecessor at a
+        constant speed, does not brake a truck that joins at its own speed to its predecessor's
+        at once. (The rest of the ramp, at most ``v_f``, the outer loop follows through the
+        offset alone, as measured for the six trucks in the README.) The offset is the error at
+        take-over while the member behind it forms (the truck holds its error: its rate is then
+        0), then ``e_0 (1 + cos(pi u)) / 2 + T r_0 u (1 - u)^2``
+        with ``u = tau / T``, then 0. It starts at the error ``e_0`` and its rate ``r_0`` at
+        take-over (a truck that joins at its own speed is not braked to its predecessor's at
+        once) and ends at rest. ``T = pi |e_0| / (2 v_f)``, the peak rate ``v_f``
+        (``formation_speed``, default :data:`FORMATION_SPEED`) for ``r_0 = 0``; at most
+        :data:`FORMATION_OVERSHOOT_FREE` ``|e_0 / r_0|`` when it starts closing. A new
+        predecessor ends the formation.
         """
         f = self._forming.get(vid)
         if f is None:
-            return 0.0, False
+            return 0.0, 0.0, False
         if a.predecessor != f.predecessor:
             del self._forming[vid]
-            return 0.0, False
+            return 0.0, 0.0, False
         if f.start is None:
             members = self.state.members
             i = members.index(vid) if vid in members else -1
             behind = members[i + 1] if 0 <= i < len(members) - 1 else None
             if behind is not None and behind in self._forming:
-                return f.offset, False
+                f.rate = 0.0  # held at its error until it starts
+                return f.offset, 0.0, False
             f.start = t
         tau = t - f.start
-        if tau >= f.duration:  # the ramp is over: a source until its error has settled
+        if tau >= f.duration:
             del self._forming[vid]
-            self._settling[vid] = None
-            return 0.0, False
-        return f.offset * 0.5 * (1.0 + math.cos(math.pi * tau / f.duration)), True
+            return 0.0, 0.0, False
+        u = tau / f.duration
+        offset = f.offset * 0.5 * (1.0 + math.cos(math.pi * u))
+        offset += f.duration * f.rate * u * (1.0 - u) ** 2
+        return offset, f.rate * (1.0 - u) * (1.0 - 3.0 * u), True
 
     # -- the supervisor ------------------------------------------------------------------------
     def _supervise(
@@ -915,6 +941,9 @@ _OVERLAP = 2.5
 SETTLE_DWELL_S = 5.0
 #: Largest relative speed at which a member forms its gap after its take-over [m/s].
 FORMATION_SPEED = 2.0
+#: A formation that starts closing at rate ``r_0`` lasts at most this times ``|e_0 / r_0|``:
+#: below pi^2 / 4 its ramp never passes the desired spacing (``_formation_offset``).
+FORMATION_OVERSHOOT_FREE = 2.4
 #: How far ahead the lateral motion of a faulted truck outside the platoon is previewed [s].
 FAULT_PREVIEW_S = 2.0
 #: Width of its body a vehicle must have inside the platoon's lane to be an intruder [m].

@@ -45,12 +45,15 @@ class FormationParams:
     # how far ahead of its front bumper a lone truck looks for a platoon's rear [m] (Plexe's
     # platoon-formation example advertises platoons within 50-200 m)
     look_ahead: float = 200.0
-    # the road ahead a truck must share with the platoon it joins [m]
-    shared_route: float = 2000.0
+    # the road ahead a truck must share with the platoon it joins [m]: a join takes 30-60 s at
+    # the catch-up margin, about 1 km at 80 km/h; a truck that leaves sooner gains nothing
+    shared_route: float = 1000.0
     # vehicles of a platoon at most, its leader included (simpla's maxVehicles, default 10)
     max_size: int = 10
-    # how much faster than its new predecessor a joining truck catches up, at most [m/s]
-    catch_up_margin: float = 2.0
+    # how much faster than its new predecessor a joining truck catches up, at most [m/s] (simpla's
+    # catch-up mode: a speedFactor of 1.2 in its examples, 4.4 m/s at 80 km/h; less here, as a
+    # truck's engine gives 0.36 m/s^2 at 25 m/s)
+    catch_up_margin: float = 3.0
 
     def __post_init__(self) -> None:
         _checks.positive("look_ahead", self.look_ahead)
@@ -133,6 +136,7 @@ class Refusal:
     truck: str
     target: str  # the platoon's name, or the truck ahead
     reason: str
+    kind: str  # "lane", "route", "size" or "busy": a refusal is reported once per kind
 
 
 def plan_merges(
@@ -163,7 +167,7 @@ def plan_merges(
         busy = tail.busy or h.busy
         why = _refuse(h.lane, tail.lane, shared, tail.size + h.size - 1, busy, params)
         if why:
-            refusals.append(Refusal(h.leader, tail.platoon, why))
+            refusals.append(Refusal(h.leader, tail.platoon, *why))
             continue
         merges.append(Merge(h.platoon, tail.platoon, gap))
         taken.update((h.platoon, tail.platoon))
@@ -207,7 +211,7 @@ def plan_joins(
             shared = min(x.route_left, tail.route_left)
             why = _refuse(x.lane, tail.lane, shared, tail.size, tail.busy, params)
             if why:
-                refusals.append(Refusal(x.id, tail.platoon, why))
+                refusals.append(Refusal(x.id, tail.platoon, *why))
                 continue
             joins.append(Join(x.id, tail.leader, gap, platoon=tail.platoon or None))
             taken.add(x.id)
@@ -221,7 +225,7 @@ def plan_joins(
         shared = min(x.route_left, front.route_left)
         why = _refuse(x.lane, front.lane, shared, 1, "", params)
         if why:
-            refusals.append(Refusal(x.id, front.id, why))
+            refusals.append(Refusal(x.id, front.id, *why))
             continue
         joins.append(Join(x.id, front.id, gap))
         taken.update((x.id, front.id))
@@ -241,18 +245,20 @@ def _place(x: Lone, loners: Mapping[str, Lone]) -> float:
 
 def _refuse(
     lane: int, target_lane: int, shared: float, size: int, busy: str, params: FormationParams
-) -> str:
-    """Why a truck in ``lane`` may not join the rear ahead of it now ("" if it may)."""
+) -> tuple[str, str] | None:
+    """``(why, kind)`` a truck in ``lane`` may not join the rear ahead of it now, else None."""
     if lane != target_lane:
-        return f"in lane {lane}, the platoon in lane {target_lane}"
+        return f"in lane {lane}, the platoon in lane {target_lane}", "lane"
     if shared < params.shared_route:
         left = "the road's end" if math.isinf(shared) else f"{shared:.0f} m"
-        return f"shares {left} of road with it, less than shared_route {params.shared_route:g} m"
+        why = f"shares {left} of road with it, less than shared_route {params.shared_route:g} m"
+        return why, "route"
     if size >= params.max_size:
-        return f"the platoon would have {size + 1} vehicles, above max_size {params.max_size}"
+        why = f"the platoon would have {size + 1} vehicles, above max_size {params.max_size}"
+        return why, "size"
     if busy:
-        return f"waits for the platoon's {busy} (one manoeuvre at a time)"
-    return ""
+        return f"waits for the platoon's {busy} (one manoeuvre at a time)", "busy"
+    return None
 
 
 def capable(vid: str, type_id: str, types: frozenset[str], penetration: float, seed: int) -> bool:

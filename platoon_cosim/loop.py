@@ -76,6 +76,12 @@ LEADER_ACCEL_SHARE = 0.8
 #: The least acceleration ability a formed platoon's leader keeps [m/s^2] (at the top speed,
 #: and while a member catches up).
 LEADER_ACCEL_MIN = 0.05
+#: How fast a formed platoon's leader slows to approach a platoon ahead [m/s^2] (comfortable,
+#: well inside ISO 15622's 3.5 m/s^2).
+APPROACH_DECELERATION = 1.0
+#: The gap [m] at which a formed leader approaching a platoon ahead is down to its speed plus
+#: ``catch_up_margin`` (then its merge's ramp takes over, or SUMO's car following).
+APPROACH_GAP_M = 30.0
 #: What a platoon whose member is still catching up is busy with (``_Former``).
 JOINING = "join in progress"
 #: How far ahead of a truck the world looks for the vehicle ahead of it in its lane, and how far
@@ -431,6 +437,7 @@ class _Former:
         self.joining: dict[str, tuple[str, float]] = {}  # truck -> (platoon, join time [s])
         self.refused: set[tuple[str, str, str]] = set()  # (truck, target, reason) reported
         self.formed: set[str] = set()  # names of the platoons formed from traffic
+        self.approaching: set[str] = set()  # formed leaders whose speed _lead sets
         self.ratio = round(run.controller.outer_loop.tau1 / run.step_length)
         self.edges = frozenset(road.edges)
 
@@ -460,7 +467,6 @@ class _Former:
             self.lone.discard(vid)  # arrived or teleported
         if k % self.ratio != 0:
             return
-        self._lead(step, world, runs)
         tails = [t for r in runs if (t := self._tail(r, step)) is not None]
         heads = [h for r in runs if (h := self._head(r, step)) is not None]
         merges, refusals = plan_merges(heads, tails, f.rules)
@@ -471,7 +477,7 @@ class _Former:
         lone = [x for vid in sorted(self.lone) if (x := self._lone(vid, step)) is not None]
         joins, more = plan_joins(lone, tails, f.rules)
         for r in [*refusals, *more]:
-            key = (r.truck, r.target, r.reason.split(" (")[0])
+            key = (r.truck, r.target, r.kind)
             if key not in self.refused:
                 self.refused.add(key)
                 why = f"refused: {r.truck} does not join {r.target}: {r.reason}"
@@ -493,6 +499,7 @@ class _Former:
             why = (f"joined: {j.truck} joins {run.spec.name} at its rear behind {behind} "
                    f"({j.gap:.1f} m ahead)")  # fmt: skip
             rec.event(fsm.Event(step.time, j.truck, "", "", why), platoon=run.spec.name)
+        self._lead(step, world, runs)  # the formed platoons' leaders, new ones included
 
     def _take(
         self,
@@ -538,8 +545,8 @@ class _Former:
         behind = ahead[-1] if ahead else front.spec.leader
         leader = back.spec.leader
         self._take(leader, front, step, world, st, owner, rec, plant)
-        for vid in members:  # they keep their plants and follow the same vehicle as before
-            front.controller.join_rear(vid)
+        for vid in members:  # they keep their plants, places and predecessors
+            front.controller.join_rear(vid, formed=vid not in self.joining)
             owner[vid] = front
             if vid in self.joining:
                 self.joining[vid] = (front.spec.name, self.joining[vid][1])
@@ -668,7 +675,10 @@ class _Former:
         :data:`LEADER_ACCEL_SHARE` of what a truck delivers at its speed, so that the members
         keep the rest to close their spacing errors (simpla likewise gives a leader its own
         vType); while a member joins, to :data:`LEADER_ACCEL_MIN`, so that the member can catch
-        up at ``catch_up_margin``.
+        up at ``catch_up_margin``. Behind another platoon, within the look-ahead, its speed is
+        held to that platoon's last vehicle's plus what braking at
+        :data:`APPROACH_DECELERATION` takes away by :data:`APPROACH_GAP_M`, and at least plus
+        ``catch_up_margin``; it slows at that deceleration at most.
         """
         veh = self.run.controller.vehicle
         for run in runs:
@@ -683,6 +693,34 @@ class _Former:
             if self._busy(run) == JOINING:  # a member catches up: the leader holds its speed
                 a = 0.0
             world.set_accel(run.spec.leader, max(a, LEADER_ACCEL_MIN))
+            # behind another platoon within the look-ahead: approach it at catch_up_margin, so
+            # that a merge starts as gently as a join (SUMO's driver would close in at its own
+            # speed and brake late)
+            ahead = step.leaders.get(run.spec.leader)
+            other = step.vehicles.get(ahead[0]) if ahead is not None else None
+            near = ahead is not None and ahead[1] <= self.formation.rules.look_ahead
+            if near and other is not None and other.id in self.platooned(runs):
+                # braking at APPROACH_DECELERATION brings it to catch_up_margin at APPROACH_GAP_M
+                room = max(ahead[1] - APPROACH_GAP_M, 0.0)
+                margin = max(self.formation.rules.catch_up_margin,
+                             math.sqrt(2.0 * APPROACH_DECELERATION * room))  # fmt: skip
+                target = other.speed + margin
+                slower = v.speed - APPROACH_DECELERATION * self.ratio * self.run.step_length
+                world.set_speed(run.spec.leader, max(target, slower))
+                self.approaching.add(run.spec.leader)
+            elif run.spec.leader in self.approaching:
+                world.set_speed(run.spec.leader, -1.0)  # back to SUMO's own speed
+                self.approaching.discard(run.spec.leader)
+
+    @staticmethod
+    def platooned(runs: list[LoopPlatoon]) -> set[str]:
+        """Every vehicle of a running platoon, its leader included."""
+        out: set[str] = set()
+        for r in runs:
+            if r.controller is not None:
+                out.add(r.spec.leader)
+                out.update(r.controller.state.members)
+        return out
 
 
 def observe(

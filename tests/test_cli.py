@@ -291,6 +291,11 @@ def test_signal_handlers_are_restored_and_an_ignored_signal_stays_ignored(monkey
         ("v = [20.0, 20.0, 24.0", "v = [20.0, 20.0, 36.0",
          r"leader.speed_profile.v\[2\]: leader speed 36.0 m/s at t = 30.0 s .*"
          r"expected 0.0 <= v <= 35.0 m/s"),
+        # issue #20: bad formation input is exit 2, nothing written
+        ("[spacing]", '[formation]\nvtypes = ["truck"]\npenetration = 2.0\n\n[spacing]',
+         r"formation.penetration: expected a share of the vTypes' vehicles in \[0, 1\], got 2.0"),
+        ("[spacing]", '[formation]\nvtypes = ["lorry"]\n\n[spacing]',
+         r"formation.vtypes\[0\]: vType 'lorry' is not defined in the routes"),
     ],
 )  # fmt: skip
 def test_run_refuses_a_scenario_the_trucks_cannot_drive(tmp_path, old, new, message):

@@ -47,8 +47,8 @@ def test_beyond_the_look_ahead_nothing_happens():
         ({"size": 10}, {}, "the platoon would have 11 vehicles, above max_size 10"),
         ({"busy": "cut-in of V2 behind V1"}, {},
          "waits for the platoon's cut-in of V2 behind V1 (one manoeuvre at a time)"),
-        ({"route_left": 1500.0}, {}, "shares 1500 m of road with it, less than shared_route 2000 m"),
-        ({}, {"route_left": 900.0}, "shares 900 m of road with it, less than shared_route 2000 m"),
+        ({"route_left": 800.0}, {}, "shares 800 m of road with it, less than shared_route 1000 m"),
+        ({}, {"route_left": 900.0}, "shares 900 m of road with it, less than shared_route 1000 m"),
     ],
 )  # fmt: skip
 def test_a_join_is_refused_with_its_reason(kw, truck_kw, reason):

@@ -423,3 +423,47 @@ def test_the_readmes_example_of_several_platoons_loads(two_platoons):
     assert p0.spacing.d0 == 20.0 and p1.spacing.d0 == 15.0
     assert [m.request.vehicle for m in p0.manoeuvres] == ["V2"]
     assert [m.request.vehicle for m in p1.manoeuvres] == ["W2"]
+
+
+# -- formation from traffic ([formation]) ----------------------------------------------------------
+def test_formation_by_vtype_and_by_vtype_param(scenario_dir):
+    toml = scenario_dir / "platoon.toml"
+    toml.write_text(toml.read_text() + '\n[formation]\nvtypes = ["truck"]\npenetration = 0.25\n'
+                    "look_ahead = 150.0\nmax_size = 4\n")  # fmt: skip
+    s = load_scenario(scenario_dir / "scenario.sumocfg")
+    assert s.formation is not None
+    assert s.formation.types == {"truck"} and s.formation.penetration == 0.25
+    assert s.formation.rules.look_ahead == 150.0 and s.formation.rules.max_size == 4
+    assert s.coordinator_params().formation_speed == s.formation.rules.catch_up_margin
+    routes = scenario_dir / "routes.rou.xml"
+    edit(routes, '<vType id="car"', '<vType id="hgv" vClass="truck"><param key="platooning" '
+                                    'value="true"/></vType>\n    <vType id="car"')  # fmt: skip
+    toml.write_text(toml.read_text().replace('vtypes = ["truck"]', 'vtype_param = "platooning"'))
+    s = load_scenario(scenario_dir / "scenario.sumocfg")
+    assert s.formation is not None and s.formation.types == {"hgv"}
+    assert load_scenario(ROOT / "cut_in_constant_speed").formation is None
+
+
+FORMATION_CASES = [
+    ('vtypes = ["truck"]', 'vtypes = ["lorry"]', r"formation.vtypes\[0\]: vType 'lorry' is not defined in the routes \(routes.rou.xml\): expected one of .*truck"),
+    ('vtypes = ["truck"]', "vtypes = []", r"formation: expected vtypes \(a list of vType ids\) or vtype_param"),
+    ('vtypes = ["truck"]', 'vtypes = "truck"', r"formation.vtypes: expected a list of vType ids, got 'truck'"),
+    ('vtypes = ["truck"]', 'vtype_param = "platooning"', r"formation.vtype_param: no vType of the routes \(routes.rou.xml\) has <param key='platooning' value=\"true\"/>"),
+    ("penetration = 0.5", "penetration = 1.5", r"formation.penetration: expected a share of the vTypes' vehicles in \[0, 1\], got 1.5"),
+    ("penetration = 0.5", "penetration = -0.1", r"formation.penetration: expected a share .* got -0.1"),
+    ("penetration = 0.5", "max_size = 1", r"formation.max_size: expected a whole number >= 2 \(a leader and one member\), got 1"),
+    ("penetration = 0.5", "look_ahead = 0.0", r"formation.look_ahead: expected a positive number"),
+    ("penetration = 0.5", "catch_up = 3.0", r"formation.catch_up: unknown key; expected one of: catch_up_margin, look_ahead"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("old", "new", "match"), FORMATION_CASES,
+                         ids=[c[2][:40] for c in FORMATION_CASES])  # fmt: skip
+def test_mistakes_in_formation_are_named(scenario_dir, old, new, match):
+    toml = scenario_dir / "platoon.toml"
+    toml.write_text(toml.read_text() + '\n[formation]\nvtypes = ["truck"]\npenetration = 0.5\n')
+    edit(toml, old, new)
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(scenario_dir / "scenario.sumocfg")
+    assert e.value.path.name == "platoon.toml"
+    assert re.search(match, str(e.value)), str(e.value)

@@ -497,13 +497,18 @@ def make_platoons(
     end: float,
     flow_per_lane: float = FLOW_PER_LANE,
     safety: dict[str, float] | None = None,
+    lone: tuple[tuple[str, float, int], ...] = (),
+    formation: dict[str, Any] | None = None,
 ) -> Path:
     """Write a scenario folder with several platoons (``[[platoon]]`` entries) on ``network``.
 
     Every vehicle departs at ``speed`` [m/s]; each leader holds it (a constant speed profile).
-    Background demand as :func:`make_scenario`'s. Returns the folder.
+    ``lone`` trucks ``(id, front bumper [m], lane)`` of the platoon trucks' vType depart too,
+    driven by SUMO; ``formation`` is a ``[formation]`` table (values as TOML text). Background
+    demand as :func:`make_scenario`'s. Returns the folder.
     """
     rows, toml = [], [f"# {len(platoons)} platoons at {speed:g} m/s on {network.name}.", ""]
+    rows += [generate.vehicle(vid, "platoon_truck", pos, lane, speed) for vid, pos, lane in lone]
     for layout in platoons:
         gap = desired_spacing(layout.policy, speed)
         rows.append(generate.vehicle(layout.leader, "leader_truck", layout.head, layout.lane,
@@ -536,6 +541,8 @@ def make_platoons(
                      f"trigger = {{ time = {float(layout.trigger_time)} }}", ""]  # fmt: skip
     if safety:
         toml += ["[safety]", *(f"{k} = {v}" for k, v in safety.items()), ""]
+    if formation is not None:
+        toml += ["[formation]", *(f"{k} = {v}" for k, v in formation.items()), ""]
     title = f"{len(platoons)} platoons at {speed:g} m/s on {network.name}"
     dst.mkdir(parents=True, exist_ok=True)
     for suffix in ("net.xml", "nod.xml", "edg.xml"):

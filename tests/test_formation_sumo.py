@@ -1,0 +1,193 @@
+"""Platoons formed from traffic in SUMO (issue #20, ``[formation]``): rear joins, new platoons
+from lone trucks, merges, the maximum size and the penetration draw.
+
+Scenarios written by :func:`variants.make_platoons`: a configured platoon P0 (leader V0 and one
+member V1 at 22 m/s) and platoon-capable trucks that SUMO drives behind it in the same lane, on
+the straight highway and on the 600 m curve drawn every 20 m, with background traffic of
+600 veh/h per lane.
+
+* ``join-merge``: T1 (68 m behind P0) joins P0's rear; T2 and T3 (248 m further back, beyond
+  the look-ahead, 60 m apart) form P1, led by T2, and P1 merges into P0 once it has caught
+  up.
+* ``join-merge-curve``: the same on the curve, with everything on the arc from 20 s on.
+* ``max-size``: the same with ``max_size = 3``: T1 fills P0, P1 may not merge.
+* ``penetration``: six trucks behind P0, a share of 0.5 of the type platoon-capable: exactly
+  those that :func:`controllers.formation.capable` draws with the run's seed join.
+
+Each run is ``platoon-cosim run`` in its own process, two at a time.
+"""
+
+from __future__ import annotations
+
+import re
+from concurrent.futures import Future, ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from test_cosim import run_cli
+from variants import (
+    PlatoonLayout,
+    Run,
+    build,
+    build_networks,
+    envelope_problems,
+    make_platoons,
+    worst_lateral_error,
+)
+
+from controllers.formation import capable
+from controllers.vehicle import VehicleParams
+from platoon_cosim.loop import LEADER_ACCEL_SHARE
+from platoon_cosim.outputs import read_fcd
+
+END = 120.0  # [s]
+SEED = 1
+SPEED = 22.0  # [m/s]
+P0 = PlatoonLayout("V0", ("V1",), head=1000.0)
+TRUCKS = (("T1", 900.0, 0), ("T2", 640.0, 0), ("T3", 580.0, 0))
+SIX = tuple((f"T{i}", 820.0 - 60.0 * i, 0) for i in range(1, 7))
+CASES: dict[str, dict[str, Any]] = {
+    "join-merge": dict(road="straight", lone=TRUCKS, formation={"vtypes": '["platoon_truck"]'}),
+    "join-merge-curve": dict(road="curve600", lone=TRUCKS,
+                             formation={"vtypes": '["platoon_truck"]'}),
+    "max-size": dict(road="straight", lone=TRUCKS,
+                     formation={"vtypes": '["platoon_truck"]', "max_size": 3}),
+    "penetration": dict(road="straight", lone=SIX,
+                        formation={"vtypes": '["platoon_truck"]', "penetration": 0.5}),
+}  # fmt: skip
+
+
+class Runs:
+    """The cases' runs on two worker threads (each run is its own process)."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.networks = build_networks(root / "networks")
+        self.pool = ThreadPoolExecutor(max_workers=2)
+        self.futures: dict[str, Future[Run]] = {}
+
+    def submit(self, name: str) -> None:
+        case = CASES[name]
+        network = self.networks[case["road"]]
+        shift = 0.0
+        if network.arc is not None:  # the leader 10 m before the arc: all depart on the approach
+            shift = network.arc[0] - 10.0 - P0.head
+        p0 = PlatoonLayout(**{**P0.__dict__, "head": P0.head + shift})
+        lone = tuple((vid, pos + shift, lane) for vid, pos, lane in case["lone"])
+        folder = make_platoons(self.root / name, network, [p0], speed=SPEED, end=END,
+                               lone=lone, formation=case["formation"])  # fmt: skip
+        out = self.root / f"{name}-out"
+        self.futures[name] = self.pool.submit(
+            lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, END, seed=SEED))
+        )
+
+    def get(self, name: str) -> Run:
+        return self.futures[name].result()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory):
+    r = Runs(tmp_path_factory.mktemp("formation"))
+    for name in CASES:
+        r.submit(name)
+    yield r
+    r.pool.shutdown(cancel_futures=True)
+
+
+def reasons(run: Run, prefix: str) -> list[tuple[str, str]]:
+    ev = run.events
+    hits = ev[ev["reason"].str.startswith(prefix)]
+    return list(zip(hits["vehicle"], hits["reason"], strict=True))
+
+
+cases = pytest.mark.parametrize("case", list(CASES))
+
+
+@cases
+def test_no_collision_and_the_envelope_held(runs, case):
+    run = runs.get(case)
+    assert run.summary["collisions_platoon"] == 0, run.summary["collisions"]
+    assert run.summary["min_gap_m"] >= 2.0
+    problems = envelope_problems(run.summary)
+    assert not problems, problems
+    worst = worst_lateral_error(run.ts, run.summary["envelope"]["lane_changes"])
+    assert abs(worst["e_y"]) <= build.LANE_WIDTH / 2, worst.to_dict()
+
+
+@pytest.mark.parametrize("case", ["join-merge", "join-merge-curve"])
+def test_a_rear_join_a_new_platoon_and_a_merge(runs, case):
+    run = runs.get(case)
+    joined = reasons(run, "joined:")
+    assert [v for v, _ in joined] == ["T1", "T3"], joined
+    assert re.fullmatch(r"joined: T1 joins P0 at its rear behind V1 \((67\.9|68\.0) m ahead\)",
+                        joined[0][1]), joined  # fmt: skip
+    assert joined[1][1].startswith("joined: T3 joins P1 at its rear behind T2 ("), joined
+    assert reasons(run, "formed:") == [("T2", "formed: P1 led by T2 in lane 0")]
+    (merged,) = reasons(run, "merged:")
+    assert merged[0] == "T2" and merged[1].startswith("merged: P1 (T2, T3) joins P0 at its rear "
+                                                      "behind T1")  # fmt: skip
+    assert merged[1].endswith("P0 has 5 vehicles")
+    done = dict(reasons(run, "join complete:"))
+    assert set(done) >= {"T1", "T3"}, done
+    # each truck's rows name its platoon: T2 and T3 in P1 until the merge, in P0 after it
+    ev, ts = run.events, run.ts
+    t_merge = float(ev.loc[ev["reason"].str.startswith("merged:"), "t"].iloc[0])
+    t3 = ts[ts["vehicle"] == "T3"]
+    assert set(t3.loc[t3["t"] < t_merge, "platoon"]) == {"P1"}
+    assert set(t3.loc[t3["t"] > t_merge, "platoon"]) == {"P0"}
+    t2 = ts[ts["vehicle"] == "T2"]  # SUMO drove it as P1's leader: rows from the merge on
+    assert t2["t"].min() >= t_merge - 1e-6 and set(t2["platoon"]) == {"P0"}
+    p0, p1 = run.summary["platoons"]["P0"], run.summary["platoons"]["P1"]
+    assert p0["trucks"] == ["T1", "T2", "T3", "V1"] and p1["leader"] == "T2"
+    # the members caught up and closed their gaps: all of P0 in place at the end
+    last = ts[(ts["t"] >= END - 2.0) & (ts["platoon"] == "P0")]
+    assert set(last["vehicle"]) == {"V1", "T1", "T2", "T3"}
+    assert last["e_x"].abs().max() < 0.5, last.groupby("vehicle")["e_x"].describe()
+
+
+def test_the_maximum_size_is_kept(runs):
+    run = runs.get("max-size")
+    ts = run.ts
+    last = ts[ts["t"] >= END - 1.0]
+    sizes = last.groupby("platoon")["vehicle"].nunique() + 1  # the leader
+    assert sizes.max() <= 3, sizes
+    assert reasons(run, "merged:") == []
+    refused = reasons(run, "refused:")
+    assert any(v == "T2" and "above max_size 3" in r for v, r in refused), refused
+    # a refusal is reported once, not at every instant
+    assert len(refused) == len(set(refused))
+
+
+def test_the_penetration_draw_decides_who_joins(runs):
+    run = runs.get("penetration")
+    drawn = {vid for vid, _, _ in SIX if capable(vid, "platoon_truck", frozenset({"platoon_truck"}),
+                                                0.5, SEED)}  # fmt: skip
+    assert 0 < len(drawn) < len(SIX)  # the seed draws some, not all (else the test says nothing)
+    # only drawn trucks platoon (as members, or as the leaders of new platoons), and some do (a
+    # drawn truck behind one that is not may never come right behind a platoon)
+    platooned = set(run.ts["vehicle"]) - {"V1"}
+    leaders = {r.split(" led by ")[1].split()[0] for _, r in reasons(run, "formed:")}
+    assert platooned and platooned | leaders <= drawn, (platooned, leaders, drawn)
+
+
+def test_a_formed_leader_accelerates_as_its_members_can(runs):
+    """SUMO drives P1's leader T2 with at most LEADER_ACCEL_SHARE of a truck's engine
+    acceleration at its speed (its vType's accel is 1 m/s^2 at any speed); the fcd of a run
+    with [formation] holds every vehicle."""
+    run = runs.get("join-merge")
+    fcd = read_fcd(run.out, ("t", "id", "speed"))
+    assert len(set(fcd["id"])) > 10  # the background traffic too
+    ev = run.events
+    t_merge = float(ev.loc[ev["reason"].str.startswith("merged:"), "t"].iloc[0])
+    t_formed = float(ev.loc[ev["reason"].str.startswith("formed:"), "t"].iloc[0])
+    leads = fcd["t"].between(t_formed + 0.1, t_merge)  # from the first step it leads P1
+    t2 = fcd[(fcd["id"] == "T2") & leads].sort_values("t")
+    v, t = t2["speed"].to_numpy(float), t2["t"].to_numpy(float)
+    a = np.diff(v) / np.diff(t)
+    truck = VehicleParams.default_truck()
+    can = np.array([(truck.drive_force_limit(x) - truck.resistance(x)) / truck.m for x in v[:-1]])
+    worst = float(np.max(a - LEADER_ACCEL_SHARE * can))
+    assert worst <= 0.02, worst  # SUMO applies the new accel from the next step
+    assert a.max() > 0.1  # it did accelerate (the limit bound, not the leader's own wish)
