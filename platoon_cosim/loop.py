@@ -697,11 +697,12 @@ class _Former:
             # that a merge starts as gently as a join (SUMO's driver would close in at its own
             # speed and brake late)
             ahead = step.leaders.get(run.spec.leader)
+            gap = ahead[1] if ahead is not None else math.inf
             other = step.vehicles.get(ahead[0]) if ahead is not None else None
-            near = ahead is not None and ahead[1] <= self.formation.rules.look_ahead
+            near = gap <= self.formation.rules.look_ahead
             if near and other is not None and other.id in self.platooned(runs):
                 # braking at APPROACH_DECELERATION brings it to catch_up_margin at APPROACH_GAP_M
-                room = max(ahead[1] - APPROACH_GAP_M, 0.0)
+                room = max(gap - APPROACH_GAP_M, 0.0)
                 margin = max(self.formation.rules.catch_up_margin,
                              math.sqrt(2.0 * APPROACH_DECELERATION * room))  # fmt: skip
                 target = other.speed + margin
