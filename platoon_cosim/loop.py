@@ -35,7 +35,7 @@ import math
 import time
 from collections.abc import Callable, Iterable, Mapping
 from collections.abc import Set as AbstractSet
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Literal
 
@@ -58,8 +58,9 @@ from controllers.speed_limits import APPROACH_MARGIN_S, SpeedLimits
 from platoon_cosim.errors import SimulationError
 from platoon_cosim.recorder import Recorder
 from platoon_cosim.road import Road
-from platoon_cosim.scenario import Formation, Platoon, PlatoonSpec, Scenario
+from platoon_cosim.scenario import Formation, Manoeuvre, Platoon, PlatoonSpec, Scenario
 from platoon_cosim.sumo_adapter import SumoAdapter, sumo_to_cog
+from platoon_cosim.triggers import exit_trigger
 from platoon_cosim.world import Observation, VehicleReading, World, WorldStep
 
 FloatArray = NDArray[np.float64]
@@ -114,6 +115,14 @@ class LoopPlatoon:
     fired: set[int] = field(default_factory=set)  # its manoeuvres already triggered
     held: bool = False  # its leader was told to keep its lane (World.hold_lane)
     merged_into: str = ""  # the platoon it merged into (its controller is gone), if any
+    dissolved: bool = False  # its leader left without members to lead on (controller gone)
+    # the cut-outs of its members that joined from traffic and leave the road by a ramp
+    exits: list[Manoeuvre] = field(default_factory=list)
+
+    @property
+    def ended(self) -> bool:
+        """Whether the platoon is no more (merged into another, or dissolved)."""
+        return bool(self.merged_into) or self.dissolved
 
 
 def road_bounds(
@@ -325,7 +334,7 @@ def drive(
         seen: set[str] = set()  # every vehicle some platoon observed at this step
         for r in runs:
             spec = r.spec
-            if r.merged_into:
+            if r.ended:
                 continue
             here = spec.leader in step.vehicles
             if here and not r.held:  # a leader that overtakes leaves its platoon behind
@@ -346,7 +355,7 @@ def drive(
             obs = observe(step, st, platoon, r, road, k, dt, truck_states)
             seen.update(obs.states, obs.others)
             requests = []
-            for i, m in enumerate(spec.manoeuvres):
+            for i, m in enumerate((*spec.manoeuvres, *r.exits)):
                 if i not in r.fired and (req := m.trigger.fires(obs, m.request)) is not None:
                     r.fired.add(i)
                     requests.append(req)
@@ -440,6 +449,8 @@ class _Former:
         self.approaching: set[str] = set()  # formed leaders whose speed _lead sets
         self.ratio = round(run.controller.outer_loop.tau1 / run.step_length)
         self.edges = frozenset(road.edges)
+        # the network's lane connections (a Scenario's; none in the plant world)
+        self.connections = getattr(run, "connections", lambda a, b: ())
 
     def step(
         self,
@@ -467,6 +478,8 @@ class _Former:
             self.lone.discard(vid)  # arrived or teleported
         if k % self.ratio != 0:
             return
+        for each in runs:
+            self._hand_over(each, step, world, st, owner, rec)
         tails = [t for r in runs if (t := self._tail(r, step)) is not None]
         heads = [h for r in runs if (h := self._head(r, step)) is not None]
         merges, refusals = plan_merges(heads, tails, f.rules)
@@ -482,7 +495,7 @@ class _Former:
                 self.refused.add(key)
                 why = f"refused: {r.truck} does not join {r.target}: {r.reason}"
                 rec.event(fsm.Event(step.time, r.truck, "", "", why))
-        by_leader = {r.spec.leader: r for r in runs}
+        by_leader = {r.spec.leader: r for r in runs if not r.ended}
         for j in joins:
             v = step.vehicles.get(j.truck)
             if v is None:
@@ -524,6 +537,72 @@ class _Former:
         owner[vid] = run
         self.joining[vid] = (run.spec.name, step.time)
         rec.add_platoon_vehicle(vid)
+        self._exit(vid, run, step)
+
+    def _exit(self, vid: str, run: LoopPlatoon, step: WorldStep) -> None:
+        """Member ``vid``'s cut-out where its route leaves the road by a ramp, if it does."""
+        route = step.routes.get(vid)
+        if not route:
+            return
+        lc = self.run.safety.lane_change_timeout
+        trigger = exit_trigger(vid, route, self.road, self.connections, lc)
+        if trigger is not None:
+            run.exits.append(Manoeuvre(fsm.Request(fsm.Kind.CUT_OUT, vid), trigger))
+
+    def _hand_over(
+        self,
+        run: LoopPlatoon,
+        step: WorldStep,
+        world: World,
+        st: LoopState,
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+    ) -> None:
+        """A leader that leaves the road: its first member leads on, handed to SUMO's driver.
+
+        The leader leaves when it is on an edge off the road (its exit; a junction's internal
+        edge still counts as the road) or gone from the world. Up to there its platoon follows
+        it, in its own lane. The first member is then released to SUMO's driver (from its
+        plant's speed), with the old leader no longer ahead of it in its lane (SUMO's driver
+        would brake hard to open its own time gap behind it), and keeps its lane as a leader;
+        the others follow it as before. A leader without members leaves its platoon dissolved.
+        """
+        ctrl = run.controller
+        if ctrl is None:
+            return
+        leader = run.spec.leader
+        v = step.vehicles.get(leader)
+        if v is not None:
+            if v.edge_id in self.edges or v.edge_id.startswith(":"):
+                return  # still on the road
+            why = f"it took {v.edge_id}"
+        else:
+            why = "it left the simulation"
+        members = ctrl.state.members
+        if not members:
+            run.controller, run.dissolved = None, True
+            rec.event(fsm.Event(step.time, leader, "", "",
+                                f"dissolved: {run.spec.name}: {leader} leaves ({why})"),
+                      platoon=run.spec.name)  # fmt: skip
+            return
+        first, rest = members[0], members[1:]
+        speed = float(st.plants[first][3]) if first in st.plants else math.nan
+        world.release(first)  # SUMO drives it on from the plant's pose and speed
+        st.plants.pop(first, None)
+        owner.pop(first, None)
+        self.joining.pop(first, None)
+        new = PlatoonController(run.params, first, [])
+        for vid in rest:
+            new.join_rear(vid, formed=vid not in self.joining)
+        run.controller = new
+        run.spec = replace(run.spec, leader=first, members=tuple(rest))
+        world.hold_lane(first)
+        run.held = True
+        self.formed.add(run.spec.name)  # its leader drives as a formed platoon's
+        rec.event(fsm.Event(step.time, leader, "", "",
+                            f"handed over: {leader} leaves {run.spec.name} ({why}); {first} "
+                            f"leads it, handed to SUMO's driver at {speed:.1f} m/s"),
+                  platoon=run.spec.name)  # fmt: skip
 
     def _merge(
         self,
@@ -547,6 +626,7 @@ class _Former:
         self._take(leader, front, step, world, st, owner, rec, plant)
         for vid in members:  # they keep their plants, places and predecessors
             front.controller.join_rear(vid, formed=vid not in self.joining)
+            self._exit(vid, front, step)
             owner[vid] = front
             if vid in self.joining:
                 self.joining[vid] = (front.spec.name, self.joining[vid][1])

@@ -102,7 +102,7 @@ LEADER_KEYS = frozenset({"speed_profile"})
 MANOEUVRE_KEYS = frozenset({"kind", "vehicle", "behind", "target_lane", "trigger", "platoon"})
 FAULT_KEYS = frozenset({"vehicle", "t", "kind", "yaw_rate", "actuator", "mode"})
 #: ``[formation]``'s own keys (the rest are :class:`~controllers.formation.FormationParams`').
-FORMATION_KEYS = frozenset({"vtypes", "vtype_param", "penetration"})
+FORMATION_KEYS = frozenset({"vtypes", "vtype_param", "penetration", "road"})
 #: The values of a vType's ``<param key="..." value="..."/>`` that mark it platoon-capable.
 CAPABLE_VALUES = frozenset({"true", "1", "yes"})
 PLATOON_TOML = "platoon.toml"
@@ -306,6 +306,11 @@ class Scenario(Platoon):
     additional_files: tuple[Path, ...] = ()
     # the leader's route in road coordinates, its reference line along the platoon's lane
     road: Road | None = field(default=None, compare=False, repr=False)
+    # the SUMO lane indices of an edge that connect to another: (from, to) -> indices (the
+    # network read on the first call; for the exits of trucks that join from traffic)
+    connections: Callable[[str, str], tuple[int, ...]] = field(
+        default=lambda a, b: (), compare=False, repr=False
+    )
 
     @property
     def detectors(self) -> tuple[str, ...]:
@@ -360,6 +365,7 @@ class _Routes:
     vehicles: dict[str, _RouteVehicle] = field(default_factory=dict)
     vtypes: dict[str, tuple[Path, str | None]] = field(default_factory=dict)  # id -> file, length
     vtype_params: dict[str, dict[str, str]] = field(default_factory=dict)  # id -> <param>s
+    named: dict[str, tuple[str, ...]] = field(default_factory=dict)  # <route id> -> edges
     distributions: dict[str, tuple[str, ...]] = field(default_factory=dict)  # id -> vType ids
 
 
@@ -372,6 +378,7 @@ def _routes(path: Path, into: _Routes) -> None:
     named = {
         r.attrib["id"]: r.attrib.get("edges", "") for r in root.iter("route") if "id" in r.attrib
     }
+    into.named.update({k: tuple(v.split()) for k, v in named.items()})
     for vt in root.iter("vType"):
         if "id" in vt.attrib:
             into.vtypes[vt.attrib["id"]] = (path, vt.attrib.get("length"))
@@ -482,8 +489,12 @@ def load_scenario(sumocfg: Path) -> Scenario:
         raise ScenarioError(
             toml_path, f"{entries[0][0]}.lane", f"expected a lane index >= 0, got {spine!r}"
         )
+    road_edges = routes[first_leader]
+    road_route = _formation_road(data, toml_path, parsed, route_files)
+    if road_route is not None:
+        road_edges = parsed.named[road_route]
     try:  # the road follows the first leader's route, its reference line along its lane
-        road = Road.from_net(net_file, routes[first_leader], spine_lane=spine)
+        road = Road.from_net(net_file, road_edges, spine_lane=spine)
     except ScenarioError as e:
         if e.key != "spine_lane":
             raise
@@ -558,7 +569,7 @@ def load_scenario(sumocfg: Path) -> Scenario:
         end=end, leader=first.leader, members=first.members, topology=first.topology,
         lane=first.lane, spacing=first.spacing, leader_profile=first.leader_profile,
         manoeuvres=first.manoeuvres, controller=controller, safety=safety, truck=truck,
-        routes=routes, additional_files=additional_files, road=road,
+        routes=routes, additional_files=additional_files, road=road, connections=ctx.connections,
         truck_speed_limit=first.truck_speed_limit, more_platoons=tuple(specs[1:]),
         formation=_formation(data, toml_path, parsed, route_files),
     )  # fmt: skip
@@ -573,6 +584,28 @@ def load_scenario(sumocfg: Path) -> Scenario:
         _check_standstill_spacing(spec.spacing, toml_path, spec.leader, spec.controlled, parsed,
                                   key=key)  # fmt: skip
     return scenario
+
+
+def _formation_road(
+    data: Mapping[str, Any], path: Path, routes: _Routes, route_files: Sequence[Path]
+) -> str | None:
+    """``[formation] road``: the id of a ``<route>`` whose edges are the road (None if unset).
+
+    Without it the road follows the first platoon's leader's route; with it a leader may leave
+    the road by a ramp (its platoon goes on, led by its first member).
+    """
+    table = data.get("formation")
+    if not isinstance(table, Mapping) or "road" not in table:
+        return None
+    rid = table["road"]
+    if not isinstance(rid, str) or rid not in routes.named or not routes.named[rid]:
+        files = ", ".join(str(r.name) for r in route_files)
+        raise ScenarioError(
+            path, "formation.road",
+            f"expected the id of a <route> of the routes ({files}): one of "
+            f"{', '.join(sorted(routes.named)) or 'none'}, got {rid!r}",
+        )  # fmt: skip
+    return rid
 
 
 def _formation(

@@ -299,21 +299,13 @@ def _route(table: Mapping[str, Any], ctx: LoadContext) -> OffRampTrigger | OnRam
                 f"{ctx.leader!r}) by a ramp: the trigger could never fire",
             )  # fmt: skip
         last, ramp = route[exits[0]], route[exits[0] + 1]
-        lanes = ctx.connections(last, ramp)
-        if not lanes:
+        trigger = exit_trigger(vid, route, road, ctx.connections, ctx.lane_change_time)
+        if trigger is None:
             raise ScenarioError(
                 ctx.path, f"{ctx.where}.route",
                 f"no lane of edge {last!r} leads to {ramp!r} in the network",
             )  # fmt: skip
-        here = [road.road_lane(last, j) for j in lanes]
-        lane = min(here, key=lambda j: abs(road.lane_offsets()[j]))  # nearest the platoon's
-        # the stretch of that lane that ends at the ramp: the edges before it that have it
-        k = road.edges.index(last)
-        first = k
-        while first > 0 and lane in _road_lanes(road, road.edges[first - 1]):
-            first -= 1
-        start, end = road.edge_span(road.edges[first])[0], road.edge_span(last)[1]
-        return OffRampTrigger(vid, ramp, lane, start, end, ctx.lane_change_time + RAMP_MARGIN_S)
+        return trigger
     if not route or on[0] or not any(on):
         raise ScenarioError(
             ctx.path, f"{ctx.where}.route",
@@ -321,6 +313,39 @@ def _route(table: Mapping[str, Any], ctx: LoadContext) -> OffRampTrigger | OnRam
             f"{ctx.leader!r}) from a ramp: the trigger could never fire",
         )  # fmt: skip
     return OnRampTrigger(vid, route[0])
+
+
+def exit_trigger(
+    vid: str,
+    route: Sequence[str],
+    road: Road,
+    connections: Callable[[str, str], tuple[int, ...]],
+    lane_change_time: float,
+) -> OffRampTrigger | None:
+    """The cut-out of truck ``vid`` whose route leaves ``road`` by a ramp, else None.
+
+    The target lane is the lane of the road's last edge on the route that leads to the ramp
+    (the one nearest the reference line, if several), from where that lane begins on the road;
+    the request comes once its end is within ``lane_change_time`` + :data:`RAMP_MARGIN_S` at the
+    truck's speed (:class:`OffRampTrigger`). Also the formation layer's, for a truck that joins
+    a platoon from traffic.
+    """
+    on = [e in road.edges for e in route]
+    exits = [i for i in range(len(route) - 1) if on[i] and not on[i + 1]]
+    if not exits:
+        return None
+    last, ramp = route[exits[0]], route[exits[0] + 1]
+    lanes = connections(last, ramp)
+    if not lanes:
+        return None
+    here = [road.road_lane(last, j) for j in lanes]
+    lane = min(here, key=lambda j: abs(road.lane_offsets()[j]))  # nearest the platoon's
+    # the stretch of that lane that ends at the ramp: the edges before it that have it
+    first = road.edges.index(last)
+    while first > 0 and lane in _road_lanes(road, road.edges[first - 1]):
+        first -= 1
+    start, end = road.edge_span(road.edges[first])[0], road.edge_span(last)[1]
+    return OffRampTrigger(vid, ramp, lane, start, end, lane_change_time + RAMP_MARGIN_S)
 
 
 def _road_lanes(road: Road, edge: str) -> set[int]:

@@ -20,6 +20,7 @@ Each run is ``platoon-cosim run`` in its own process, two at a time.
 from __future__ import annotations
 
 import re
+import shutil
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -191,3 +192,84 @@ def test_a_formed_leader_accelerates_as_its_members_can(runs):
     worst = float(np.max(a - LEADER_ACCEL_SHARE * can))
     assert worst <= 0.02, worst  # SUMO applies the new accel from the next step
     assert a.max() > 0.1  # it did accelerate (the limit bound, not the leader's own wish)
+
+
+# -- exits: a member that joined from traffic leaves by its ramp; a leader that exits ------------
+OFF_RAMP = Path(__file__).resolve().parent.parent / "sumo_scenarios" / "off_ramp_cut_out"
+EXIT_END = 95.0  # [s] (the bundled scenario's end)
+
+
+def _exit_scenario(dst: Path, leader_route: str) -> Path:
+    """The bundled ``off_ramp_cut_out`` with V0 and V1 the only configured platoon, V2 (its
+    route takes the off-ramp) and V3 platoon-capable trucks that SUMO drives, and V0 on
+    ``leader_route``."""
+    shutil.copytree(OFF_RAMP, dst)
+    routes = dst / "routes.rou.xml"
+    text = routes.read_text()
+    text = text.replace('<vehicle id="V0" type="leader_truck" route="main"',
+                        f'<vehicle id="V0" type="leader_truck" route="{leader_route}"')  # fmt: skip
+    routes.write_text(text)
+    toml = dst / "platoon.toml"
+    text = toml.read_text()
+    text = text.replace('members = ["V1", "V2", "V3"]', 'members = ["V1"]')
+    text = text[: text.index("[[manoeuvre]]")] + (
+        '[formation]\nvtypes = ["platoon_truck"]\nroad = "through"\n'
+    )
+    toml.write_text(text)
+    return dst
+
+
+@pytest.fixture(scope="module")
+def exits(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Run]:
+    root = tmp_path_factory.mktemp("exits")
+    pool = ThreadPoolExecutor(max_workers=2)
+    futures = {}
+    for name, route in (("member-exits", "main"), ("leader-exits", "exit")):
+        folder = _exit_scenario(root / name, route)
+        out = root / f"{name}-out"
+        futures[name] = pool.submit(
+            lambda f=folder, o=out: Run({}, o, run_cli(f, o, EXIT_END, seed=SEED))
+        )
+    runs = {name: f.result() for name, f in futures.items()}
+    pool.shutdown()
+    return runs
+
+
+def test_a_member_that_joined_from_traffic_leaves_by_its_ramp(exits):
+    run = exits["member-exits"]
+    assert run.summary["collisions_platoon"] == 0
+    assert not envelope_problems(run.summary), envelope_problems(run.summary)
+    assert [v for v, _ in reasons(run, "joined:")] == ["V2", "V3"]
+    ev = run.events
+    out = ev[(ev["vehicle"] == "V2") & ev["reason"].str.startswith("cut-out of V2 requested")]
+    assert len(out) == 1 and "route leaves by offramp" in out["reason"].iloc[0], ev.to_string()
+    gone = ev[ev["reason"].str.contains("V2 in its lane for its route's offramp")]
+    assert len(gone) == 1, ev.to_string()
+    # V3 closes the gap behind V1 and ends in place
+    ts = run.ts
+    v3 = ts[ts["vehicle"] == "V3"]
+    assert v3["predecessor"].iloc[-1] == "V1"
+    assert abs(v3["e_x"].iloc[-1]) < 0.5
+
+
+def test_a_leader_that_exits_hands_its_platoon_to_its_first_member(exits):
+    run = exits["leader-exits"]
+    assert run.summary["collisions_platoon"] == 0
+    assert not envelope_problems(run.summary), envelope_problems(run.summary)
+    (handed,) = reasons(run, "handed over:")
+    assert handed[0] == "V0" and "V1 leads it, handed to SUMO's driver at" in handed[1], handed
+    ev = run.events
+    t_hand = float(ev.loc[ev["reason"].str.startswith("handed over:"), "t"].iloc[0])
+    ts = run.ts
+    # V1 is SUMO's from then on (no rows); V2 follows it
+    assert ts.loc[ts["vehicle"] == "V1", "t"].max() < t_hand + 0.06
+    v2 = ts[(ts["vehicle"] == "V2") & (ts["t"] > t_hand + 1.0)]
+    assert (v2["predecessor"] == "V1").all()
+    # V1's speed and acceleration carry on across the hand-over (SUMO's speeds in the fcd)
+    fcd = read_fcd(run.out, ("t", "id", "speed"))
+    v1 = fcd[fcd["id"] == "V1"].sort_values("t")
+    near = v1[v1["t"].between(t_hand - 1.0, t_hand + 1.0)]
+    a = np.diff(near["speed"].to_numpy()) / np.diff(near["t"].to_numpy())
+    assert np.abs(a).max() < 1.0, a
+    # and V0 took its exit as SUMO drives it
+    assert "offramp" in set(read_fcd(run.out, ("id", "lane")).query("id == 'V0'")["lane"].str[:7])
