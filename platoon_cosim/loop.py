@@ -37,7 +37,7 @@ from collections.abc import Callable, Iterable, Mapping
 from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -413,6 +413,8 @@ def drive(
             break
         if step.finished:
             break
+    if former is not None:
+        rec.formation = former.summary(rec)
     for r in runs:  # never silent: a request that never came
         for i, m in enumerate(r.spec.manoeuvres):
             if i not in r.fired:
@@ -447,6 +449,14 @@ class _Former:
         self.refused: set[tuple[str, str, str]] = set()  # (truck, target, reason) reported
         self.formed: set[str] = set()  # names of the platoons formed from traffic
         self.approaching: set[str] = set()  # formed leaders whose speed _lead sets
+        # the fleet's figures (summary.json "formation"): joins, and distances and sizes
+        self.joins = 0
+        self.merges = 0
+        self.aborted = 0  # joins whose truck was gone (or handed back) before it completed
+        self.join_times: list[float] = []  # of the completed joins [s]
+        self.km = [0.0, 0.0]  # capable trucks' distance on the road: all, in a platoon [m]
+        self.size_time: dict[int, float] = {}  # platoon size -> platoon-seconds
+        self.peak = 0  # most platoons (with at least one member) at once
         self.ratio = round(run.controller.outer_loop.tau1 / run.step_length)
         self.edges = frozenset(road.edges)
         # the network's lane connections (a Scenario's; none in the plant world)
@@ -476,6 +486,7 @@ class _Former:
                 world.watch_vehicle(vid)
         for vid in [v for v in self.lone if v not in step.vehicles]:
             self.lone.discard(vid)  # arrived or teleported
+        self._count(step, runs)
         if k % self.ratio != 0:
             return
         for each in runs:
@@ -509,6 +520,7 @@ class _Former:
             behind = ctrl.state.members[-1] if ctrl.state.members else run.spec.leader
             self._take(j.truck, run, step, world, st, owner, rec, plant)
             self.lone.discard(j.truck)
+            self.joins += 1
             why = (f"joined: {j.truck} joins {run.spec.name} at its rear behind {behind} "
                    f"({j.gap:.1f} m ahead)")  # fmt: skip
             rec.event(fsm.Event(step.time, j.truck, "", "", why), platoon=run.spec.name)
@@ -631,6 +643,7 @@ class _Former:
             if vid in self.joining:
                 self.joining[vid] = (front.spec.name, self.joining[vid][1])
         back.controller, back.merged_into = None, front.spec.name
+        self.merges += 1
         size = 1 + len(front.controller.state.members)
         why = (f"merged: {back.spec.name} ({', '.join([leader, *members])}) joins "
                f"{front.spec.name} at its rear behind {behind} ({m.gap:.1f} m ahead); "
@@ -726,6 +739,53 @@ class _Former:
             end = self.route_end[vid] = self.road.edge_span(last)[1]
         return end - s
 
+    def _count(self, step: WorldStep, runs: list[LoopPlatoon]) -> None:
+        """Each step: the capable trucks' distance (in a platoon or not) and platoon sizes."""
+        dt = self.run.step_length
+        grouped: set[str] = set()
+        active = 0
+        for r in runs:
+            if r.controller is None or not r.controller.state.members:
+                continue
+            members = r.controller.state.members
+            grouped.add(r.spec.leader)
+            grouped.update(members)
+            size = 1 + len(members)
+            self.size_time[size] = self.size_time.get(size, 0.0) + dt
+            active += 1
+        self.peak = max(self.peak, active)
+        for vid, ok in self.capable.items():
+            v = step.vehicles.get(vid)
+            if ok and v is not None and v.edge_id in self.edges:
+                self.km[0] += v.speed * dt
+                if vid in grouped:
+                    self.km[1] += v.speed * dt
+
+    def summary(self, rec: Recorder) -> dict[str, Any]:
+        """The fleet's formation figures for ``summary.json`` (README, "Outputs")."""
+        times = np.asarray(self.join_times, dtype=float)
+        waits = [w for p in rec.queue_waits().values() for w in p]
+        return {
+            "capable_trucks": sum(self.capable.values()),
+            "platoons_formed": len(self.formed),
+            "platoons_at_once_max": self.peak,
+            "joins": self.joins,
+            "joins_completed": len(self.join_times),
+            "joins_aborted": self.aborted,
+            "join_time_s": {
+                "p50": float(np.median(times)) if times.size else None,
+                "max": float(times.max()) if times.size else None,
+            },
+            "merges": self.merges,
+            "capable_km": self.km[0] / 1000.0,
+            "capable_km_in_platoon": self.km[1] / 1000.0,
+            "share_km_in_platoon": self.km[1] / self.km[0] if self.km[0] > 0 else None,
+            # platoon-seconds by size (its leader included)
+            "size_seconds": {str(k): v for k, v in sorted(self.size_time.items())},
+            "requests_queued": sum(e.reason.startswith("queued:") for e in rec.events),
+            "queue_wait_max_s": max(waits) if waits else None,
+        }
+
     def completed(self, t: float, run: LoopPlatoon, out: StepOutput, rec: Recorder) -> None:
         """``join complete:`` for each of ``run``'s joining trucks whose gap has closed.
 
@@ -739,10 +799,12 @@ class _Former:
                 continue
             if vid not in ctrl.trucks:
                 del self.joining[vid]  # gone before it completed (its own event says why)
+                self.aborted += 1
                 continue
             e = out.errors.get(vid)
             if e is not None and not ctrl.forming(vid) and abs(float(e[0])) <= e_x_s:
                 del self.joining[vid]
+                self.join_times.append(t - t0)
                 rec.event(fsm.Event(t, vid, "", "", f"join complete: {vid} in {name} after "
                                     f"{t - t0:.1f} s"), platoon=name)  # fmt: skip
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -37,6 +38,7 @@ TIMESERIES_COLUMNS = [
 EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason", "platoon"]
 #: The wait a manoeuvre's start event gives (controllers.decision: "after 3.25 s in the queue").
 _QUEUE_WAIT = r"after (\d+(?:\.\d+)?) s in the queue"
+_QUEUE_WAIT_RE = re.compile(_QUEUE_WAIT)
 #: How long after the last phase switch the errors count as settled [s].
 SETTLE_S = 10.0
 
@@ -58,6 +60,7 @@ class Recorder:
         self.background: dict[str, list[float]] = {}
         self._platoon = frozenset([*scenario.controlled, *scenario.leaders])
         self.formed: list[PlatoonSpec] = []  # the platoons formed during the run
+        self.formation: dict[str, Any] | None = None  # the fleet's figures, with [formation]
         self.sumo_s = 0.0
         self.control_s = 0.0
         self.wall_s = 0.0
@@ -233,6 +236,7 @@ class Recorder:
             # the first platoon's phases (the only one's, in a run of one platoon)
             "phases": next(iter(phases.values()), []),
             "platoons": self._platoons(ts, phases),
+            "formation": self.formation,
             "settled_from_s": settled_from,
             "spacing_error_settled": stats("e_x"),
             "lateral_error_settled": stats("e_y"),
@@ -256,6 +260,15 @@ class Recorder:
                 emergency=self.emergency,
             ),
         }
+
+    def queue_waits(self) -> dict[str, list[float]]:
+        """Each platoon's waits of the requests that waited in its queue [s] (Remark 2)."""
+        out: dict[str, list[float]] = {}
+        for e, p in zip(self.events, self.event_platoons, strict=True):
+            m = _QUEUE_WAIT_RE.search(e.reason)
+            if m:
+                out.setdefault(p, []).append(float(m[1]))
+        return out
 
     def _platoons(self, ts: pd.DataFrame, phases: Mapping[str, list[str]]) -> dict[str, Any]:
         """Per platoon of the run: its leader, trucks, phases, events and errors."""

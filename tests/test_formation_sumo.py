@@ -140,6 +140,13 @@ def test_a_rear_join_a_new_platoon_and_a_merge(runs, case):
     assert set(t3.loc[t3["t"] > t_merge, "platoon"]) == {"P0"}
     t2 = ts[ts["vehicle"] == "T2"]  # SUMO drove it as P1's leader: rows from the merge on
     assert t2["t"].min() >= t_merge - 1e-6 and set(t2["platoon"]) == {"P0"}
+    f = run.summary["formation"]  # the fleet's figures
+    # V1 (configured) and T1-T3 are of the capable type; V0 is not
+    assert (f["capable_trucks"], f["platoons_formed"], f["joins"], f["merges"]) == (4, 1, 2, 1)
+    assert f["joins_completed"] >= 2 and f["joins_aborted"] == 0
+    assert 0.5 < f["share_km_in_platoon"] <= 1.0  # V1, T1-T3 from the start, T2 after it leads
+    assert f["platoons_at_once_max"] == 2 and set(f["size_seconds"]) <= {"2", "3", "4", "5"}
+    assert f["size_seconds"]["5"] > 0  # P0 at its five vehicles after the merge
     p0, p1 = run.summary["platoons"]["P0"], run.summary["platoons"]["P1"]
     assert p0["trucks"] == ["T1", "T2", "T3", "V1"] and p1["leader"] == "T2"
     # the members caught up and closed their gaps: all of P0 in place at the end
