@@ -35,7 +35,7 @@ from controllers.speed_limits import SpeedLimits, TruckLimit, binding_limits, li
 from controllers.supervisor import FaultMonitor, FaultParams, TruckReading
 from controllers.terminal import gamma_h, terminal_ingredients
 from controllers.topology import TopologyParams, neighbour_trajectories, neighbours
-from controllers.vehicle import VehicleParams, steady_sideslip
+from controllers.vehicle import VehicleParams, sideslip_delay, steady_sideslip
 
 FloatArray = NDArray[np.float64]
 
@@ -180,6 +180,8 @@ class PlatoonController:
         # each truck's last steady heading: (t [s], desired lane, heading [rad]), for its rate
         self._steady: dict[str, tuple[float, int, float]] = {}
         self._sideslips: dict[tuple[float, float], float] = {}  # (v_x, kappa) -> v_y, this step
+        self._road_curvature: Callable[[float], float] | None = None  # step's curvature_at
+        self._delays: dict[tuple[float, float], float] = {}  # (v_x, kappa) -> delay, this step
 
     def add_truck(self, vid: str) -> None:
         """Create the controllers of truck ``vid``."""
@@ -263,7 +265,7 @@ class PlatoonController:
         """``[e_x, e_y, e_psi]`` of truck ``vid`` under assignment ``a`` (14), (11), (12b)."""
         me, pred = states[vid], states[a.predecessor]
         d_des = self.params.spacing.desired_distance(me.v_x, a.positions_apart)
-        kappa = self._curvature(me, lane_offsets[a.lane])
+        kappa = self._slip_curvature(me, lane_offsets[a.lane])
         return np.array(
             [
                 pred.s - me.s - d_des,  # (14), centres of gravity
@@ -283,10 +285,74 @@ class PlatoonController:
         outer loop (no integral action) holds with a lateral bias (3 cm at 33 m/s). Without
         the envelope the reference line's, the paper's road radius R.
         """
-        k = me.curvature
+        return self._centreline(me.curvature, lane_offset)
+
+    def _centreline(self, k: float, lane_offset: float) -> float:
+        """The reference line's curvature ``k`` [1/m] as the centreline's at ``lane_offset``."""
         if self.params.envelope is None or k == 0.0:
             return k
         return k / (1.0 - k * lane_offset)
+
+    def _slip_curvature(self, me: RoadState, lane_offset: float) -> float:
+        """Curvature [1/m] of the desired centreline whose steady turn's sideslip ``me`` can have.
+
+        With the envelope and the road's curvature along it (``step``'s ``curvature_at``), the
+        centreline's curvature :func:`~controllers.vehicle.sideslip_delay` behind the truck:
+        a truck that keeps to its path slips sideways as the steady turn of that curvature does,
+        not yet as the steady turn where it is. The sideslip ``v_y_steady`` and the heading of
+        the turn (:meth:`_steady_heading`, e_psi (12b)) are those of this curvature, the yaw
+        rate (13b) that of the curvature where the truck is. Otherwise, and on a road of
+        constant curvature, the curvature where the truck is (:meth:`_curvature`).
+        """
+        kappa = self._curvature(me, lane_offset)
+        road = self._road_curvature
+        if road is None or self.params.envelope is None:
+            return kappa
+        delay = self._sideslip_delay(me, kappa)
+        if delay == 0.0:
+            return kappa
+        return self._centreline(road(me.s - _s_rate(me) * delay), lane_offset)
+
+    def _sideslip_delay(self, me: RoadState, curvature: float) -> float:
+        """The sideslip's delay [s] at ``me``'s speed in a turn of ``curvature`` [1/m].
+
+        :func:`~controllers.vehicle.sideslip_delay`, once per speed and curvature and step.
+        """
+        key = (me.v_x, curvature)
+        delay = self._delays.get(key)
+        if delay is None:
+            delay = self._delays[key] = sideslip_delay(
+                self.params.vehicle, me.v_x, me.v_x * curvature
+            )
+        return delay
+
+    def _preview(
+        self, me: RoadState, lane_offset: float, heading: float
+    ) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``(gamma_des, v_y_steady)`` at the inner steps ``1..h~`` ahead, from the road ahead.
+
+        Where the truck will be at ``t + j tau2`` (``s + j tau2 ds/dt``), the yaw rate (13b) of
+        the centreline's curvature there plus the rate of the steady heading from the step
+        before, and the sideslip of the curvature :func:`~controllers.vehicle.sideslip_delay`
+        behind it (:meth:`_slip_curvature`); ``heading`` is the steady heading now. The speed is
+        held over the horizon. Empty without the envelope or the road's curvature.
+        """
+        road = self._road_curvature
+        if road is None or self.params.envelope is None:
+            return (), ()
+        tau2 = self.params.inner.tau2
+        rate = _s_rate(me)
+        delay = self._sideslip_delay(me, self._curvature(me, lane_offset))
+        gamma, v_y = [], []
+        for j in range(1, self.params.inner.h + 1):
+            t = j * tau2
+            slip = self._centreline(road(me.s + rate * (t - delay)), lane_offset)
+            v_y.append(self._steady_sideslip(me, slip))
+            turn = self._steady_heading(me, slip)
+            kappa = self._centreline(road(me.s + rate * t), lane_offset)
+            gamma.append(me.v_x * kappa + (turn - heading) / tau2)
+            heading = turn
+        return tuple(gamma), tuple(v_y)
 
     def _steady_sideslip(self, me: RoadState, curvature: float) -> float:
         """``v_y`` of the steady turn at ``curvature`` (with the envelope), else 0 [m/s].
@@ -345,6 +411,7 @@ class PlatoonController:
         obstacles: Mapping[str, RoadState] | None = None,
         k: int | None = None,
         speed_limits: SpeedLimits | None = None,
+        curvature_at: Callable[[float], float] | None = None,
     ) -> StepOutput:
         """One inner step of Algorithm 1 for every controlled truck.
 
@@ -383,12 +450,20 @@ class PlatoonController:
             envelope each truck keeps the lowest of them and ``v_x_max``, whoever it follows; a
             truck without a row keeps ``v_x_max`` alone. Each episode of a binding limit is a
             ``limit:`` event that names its source.
+        curvature_at
+            The road's reference-line curvature [1/m] at any ``s`` [m] (the road's geometry, as
+            a map's electronic horizon gives it). With the envelope, each truck's inner loop then
+            sees the curvature over its horizon (:meth:`_preview`) and the sideslip its tyres can
+            build (:meth:`_slip_curvature`); None: the curvature where each truck is
+            (``RoadState.curvature``), held over the horizon.
         """
         intruders = dict(intruders or {})
+        self._road_curvature = curvature_at
         p = self.params
         k = round(t / p.inner.tau2) if k is None else k
         outer_instant = k % round(p.outer.tau1 / p.inner.tau2) == 0
         self._sideslips.clear()  # the steady turns of this step's states
+        self._delays.clear()
         all_states = dict(states)
         for oid, ost in (obstacles or {}).items():
             all_states.setdefault(oid, ost)
@@ -483,10 +558,14 @@ class PlatoonController:
         for vid, a in drivable.items():
             me = all_states[vid]
             kappa = self._curvature(me, lane_offsets[a.lane])  # of its desired centreline
+            slip = self._slip_curvature(me, lane_offsets[a.lane])  # of the sideslip it can have
             steady_rate = 0.0
+            gamma_ahead: tuple[float, ...] = ()
+            v_y_ahead: tuple[float, ...] = ()
             if p.envelope is not None:
-                heading = self._steady_heading(me, kappa)
+                heading = self._steady_heading(me, slip)
                 steady_rate = self._steady_heading_rate(vid, t, a.lane, heading)
+                gamma_ahead, v_y_ahead = self._preview(me, lane_offsets[a.lane], heading)
             x = errors[vid]
             offset, forming = self._formation_offset(vid, a, t)
             if offset:  # the outer loop sees the error against the formation's ramp
@@ -534,10 +613,12 @@ class PlatoonController:
                     neighbours=nbrs,
                     emergency_deceleration=emergency,
                     gap_manoeuvre=gap_manoeuvre,
-                    v_y_steady=self._steady_sideslip(me, kappa),
+                    v_y_steady=self._steady_sideslip(me, slip),
                     minimal_risk=self._minimal_risk(vid),
                     actuators=me.actuators,
                     v_x_limit=binding[vid].speed if vid in binding else math.inf,
+                    gamma_des_ahead=gamma_ahead,
+                    v_y_steady_ahead=v_y_ahead,
                 ),
                 k,
             )
@@ -901,6 +982,11 @@ INTRUSION_DEPTH = 0.5
 _LANE_WIDTH = 3.75
 #: A limit seen again within this time continues its episode (one event per episode) [s].
 _EPISODE_GAP_S = 2.0
+
+
+def _s_rate(me: RoadState) -> float:
+    """``ds/dt`` [m/s] of a vehicle along the reference line: ``v_x / (1 - kappa d)``."""
+    return me.v_x / (1.0 - me.curvature * me.d)
 
 
 def _gap(rear: RoadState, front: RoadState) -> float:

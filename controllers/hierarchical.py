@@ -9,7 +9,10 @@ gives the input sequence ``u*(0..h-1|k)`` (32); it is interpolated linearly onto
 is formed over the inner horizon and the NMPC (Problem 3) gives ``[F_x, delta_f]``. (33) is
 evaluated at each inner step with the predecessor's speed and the desired yaw rate *measured at
 that step*, not frozen at the outer instant: between two outer steps the predecessor keeps
-changing speed, and the outer loop's input is a speed *difference* (16).
+changing speed, and the outer loop's input is a speed *difference* (16). Over the inner
+horizon each row of (33) has the desired yaw rate and steady sideslip of its own instant, where
+the truck will be then, when the coordinator knows the road ahead
+(:attr:`TruckMeasurement.gamma_des_ahead`, ``v_y_steady_ahead``), else those of now, held.
 
 The previous outer input ``u(k-1)`` (29b) is kept across everything (a new predecessor, a new
 centreline, a phase switch), so the increment bounds hold across switches (bumpless transfer).
@@ -102,6 +105,11 @@ class TruckMeasurement:
     # approach to a lower one ahead, its speed limiter's, the trucks' legal one); v_x_max always
     # applies; inf: no other. Only with the envelope.
     v_x_limit: float = math.inf
+    # the road ahead (with the envelope and the road's curvature, PlatoonController._preview):
+    # gamma_des and v_y_steady at the inner steps 1..h~ ahead, where the truck will be then; ()
+    # holds gamma_des and v_y_steady over the inner horizon, a shorter tuple its last value
+    gamma_des_ahead: tuple[float, ...] = ()
+    v_y_steady_ahead: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -278,9 +286,9 @@ class TruckController:
             self._last_outer, self._last_v = outer_result, v_now
             self._u_fine = interpolate_inputs(outer_result.u, self.tau1, self.tau2)
             self._offset = 0
-        zeta = self.reference(v_pred, m.gamma_des)
-        if m.v_y_steady:
-            zeta[:, 1] += m.v_y_steady
+        zeta = self.reference(v_pred, m.gamma_des, m.gamma_des_ahead)
+        if m.v_y_steady or m.v_y_steady_ahead:
+            zeta[:, 1] += _over_horizon(m.v_y_steady, m.v_y_steady_ahead, zeta.shape[0])
         limits = None
         feedforward = 0.0  # the resistance the model (2a) leaves out [N]
         if env is not None:
@@ -376,8 +384,14 @@ class TruckController:
             r.x, self._last_v, self.tau1, None, h if isinstance(h, int) else None
         )
 
-    def reference(self, v_x_pred: float, gamma_des: float) -> FloatArray:
-        """Reference (33) over the inner horizon from the current point of ``u*`` on."""
+    def reference(
+        self, v_x_pred: float, gamma_des: float, gamma_des_ahead: tuple[float, ...] = ()
+    ) -> FloatArray:
+        """Reference (33) over the inner horizon from the current point of ``u*`` on.
+
+        ``gamma_des`` is the desired yaw rate now, ``gamma_des_ahead`` that of the inner steps
+        ``1..h~`` (the road ahead; empty: ``gamma_des`` held).
+        """
         assert self._u_fine is not None  # set by the first outer solve
         n, k, last = self.inner.params.h + 1, self._offset, len(self._u_fine) - 1
         if k + n - 1 <= last:
@@ -386,8 +400,17 @@ class TruckController:
             u = self._u_fine[np.minimum(np.arange(k, k + n), last)]
         zeta = u * _REFERENCE_SIGNS  # [v_x_pred - u_1, u_2, gamma_des - u_3]
         zeta[:, 0] += v_x_pred
-        zeta[:, 2] += gamma_des
+        zeta[:, 2] += _over_horizon(gamma_des, gamma_des_ahead, n)
         return zeta
+
+
+def _over_horizon(now: float, ahead: tuple[float, ...], n: int) -> FloatArray:
+    """``[now, ahead[0], .., ahead[n - 2]]``, the last value held if ``ahead`` is shorter."""
+    out = np.full(n, float(ahead[-1]) if ahead else now)
+    out[0] = now
+    m = min(len(ahead), n - 1)
+    out[1 : 1 + m] = ahead[:m]
+    return out
 
 
 def predecessor_speed(v_pred: float, cap: float, v_x: float) -> float:

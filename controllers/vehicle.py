@@ -64,6 +64,7 @@ __all__ = [
     "plant_step",
     "pose_rates",
     "rk4_step",
+    "sideslip_delay",
     "sideslip_lever",
     "slip_angles",
     "steady_sideslip",
@@ -287,27 +288,43 @@ def _steady_rear_slip(p: VehicleParams, v_x: Any, gamma: Any) -> tuple[Any, Any]
     ``m v_x gamma`` in the ratio (2c) gives, the rear ``F_yr = m v_x gamma l_f / (l_f + l_r)``;
     the Magic Formula (4) is inverted for it by Newton's method from the linear guess
     ``F_yr / (B_r C_r D_r)`` (it rises monotonically up to its peak; a force beyond the peak, a
-    turn the tyres cannot hold, is given the peak's slip angle). Elementwise on arrays.
+    turn the tyres cannot hold, is given the peak's slip angle). Elementwise on arrays; plain
+    numbers on the math backend (the hot path: the controllers solve it every step).
     """
     B, C, D, E = p.B_r, p.C_r, p.D_r, p.E_r
+    kind = _backend(v_x, gamma)
+    ops = _ops(kind)
+    clip = _clip_number if kind == _MATH else np.clip
     force = p.m * v_x * gamma * p.l_f / (p.l_f + p.l_r)
     peak = _rear_peak_slip(B, C, D, E)
     held = 0.999 * float(magic_formula(peak, B, C, D, E))  # just below the peak force
-    force = np.clip(force, -held, held)
+    force = clip(force, -held, held)
     alpha = force / (B * C * D)
     for _ in range(_NEWTON_STEPS):
-        value, slope = _mf_and_slope(alpha, B, C, D, E)
-        alpha = np.clip(alpha - (value - force) / slope, -peak, peak)
-    return alpha, _mf_and_slope(alpha, B, C, D, E)[1]
+        value, slope = _mf_and_slope(alpha, B, C, D, E, ops)
+        alpha = clip(alpha - (value - force) / slope, -peak, peak)
+    return alpha, _mf_and_slope(alpha, B, C, D, E, ops)[1]
 
 
-def _mf_and_slope(alpha: Any, B: float, C: float, D: float, E: float) -> tuple[Any, Any]:
-    """The Magic Formula (3)-(4) (corrected sign) and its derivative in ``alpha`` [N, N/rad]."""
+def _clip_number(x: float, lo: float, hi: float) -> float:
+    """``x`` within ``[lo, hi]`` (``np.clip`` for plain numbers)."""
+    return min(max(x, lo), hi)
+
+
+def _mf_and_slope(
+    alpha: Any, B: float, C: float, D: float, E: float,
+    ops: tuple[Callable[[Any], Any], Callable[[Any], Any], Callable[[Any], Any]],
+) -> tuple[Any, Any]:  # fmt: skip
+    """The Magic Formula (3)-(4) (corrected sign) and its derivative in ``alpha`` [N, N/rad].
+
+    ``ops``: ``(sin, cos, atan)`` of the backend (:func:`_ops`).
+    """
+    sin, cos, atan = ops
     Ba = B * alpha
-    phi = Ba - E * (Ba - np.arctan(Ba))
+    phi = Ba - E * (Ba - atan(Ba))
     dphi = B - E * (B - B / (1.0 + Ba * Ba))
-    arg = C * np.arctan(phi)
-    return D * np.sin(arg), D * np.cos(arg) * C / (1.0 + phi * phi) * dphi
+    arg = C * atan(phi)
+    return D * sin(arg), D * cos(arg) * C / (1.0 + phi * phi) * dphi
 
 
 #: Newton steps of the inverted Magic Formula (from the linear guess: 1e-12 rad after four).
@@ -338,6 +355,50 @@ def sideslip_lever(p: VehicleParams, v_x: Any, gamma: Any = 0.0) -> Any:
     """
     _, slope = _steady_rear_slip(p, v_x, gamma)
     return p.l_r - p.m * v_x * v_x * p.l_f / ((p.l_f + p.l_r) * slope)
+
+
+def sideslip_delay(p: VehicleParams, v_x: float, gamma: float = 0.0) -> float:
+    """How long [s] the sideslip of a truck that keeps to its path lags the steady turn's.
+
+    On its path (lateral offset 0, ``v_x`` constant) the centre of gravity has the lateral
+    acceleration ``v_x^2 kappa`` of the path and the heading ``-v_y / v_x`` relative to it, so
+    that ``gamma = v_x kappa - v_y_dot / v_x``. Then (2b) and (2c) leave the rear axle
+    ``F_yr = (l_f m v_x^2 kappa - I_z gamma_dot) / (l_f + l_r)``, and with (5b) linearised at the
+    steady turn (the slope ``C`` of (4) there, :func:`sideslip_lever`'s ``lever``) the path
+    leaves the truck one way to slip sideways, the zero dynamics
+
+        I_z / (C L) v_y'' + l_r / v_x v_y' + v_y = lever v_x kappa + I_z v_x^2 / (C L) kappa_dot,
+
+    ``L = l_f + l_r``. Its right side is the steady sideslip ``lever v_x kappa``
+    (:func:`steady_sideslip`) delayed by ``-I_z v_x / (C L lever)``, and its left side delays it
+    by ``l_r / v_x`` more: at low frequency ``v_y(t) = v_y,steady(t - tau)`` with
+
+        tau = l_r / v_x + I_z v_x / (C L (-lever)),
+
+    0.14 s at 33 m/s, 0.20 s at 25 m/s and 0.43 s at 15 m/s for the default 18 t truck. (The
+    oscillatory part, about 0.7 Hz and lightly damped at 33 m/s, is left out: it is the zero
+    dynamics of following the path exactly, which no reference should ask for.) A turn whose
+    sideslip is asked for without the delay is asked to slip sideways before the tyres can, and
+    to turn its body into the curve before that: its centre of gravity then cuts into the curve
+    at the entry and out of it at the exit. Where the rear rolls without slipping outwards
+    (``lever >= 0``, below 9.7 m/s) the sideslip is the small kinematic one, and the delay is 0;
+    just above, where the lever is near 0, the formula grows without bound while the sideslip
+    it delays vanishes: it is capped at :data:`SIDESLIP_DELAY_MAX`.
+    """
+    if not v_x > 0.0:
+        return 0.0
+    _, slope = _steady_rear_slip(p, v_x, gamma)
+    length = p.l_f + p.l_r
+    lever = p.l_r - p.m * v_x * v_x * p.l_f / (length * slope)
+    if not lever < 0.0:
+        return 0.0
+    tau = p.l_r / v_x + p.I_z * v_x / (slope * length * -lever)
+    return float(min(tau, SIDESLIP_DELAY_MAX))
+
+
+#: Cap of :func:`sideslip_delay` [s]: reached at 11.4 m/s for the default truck, where the
+#: steady sideslip of a 600 m curve is 1.1 cm/s (of a 100 m one, 6.5 cm/s).
+SIDESLIP_DELAY_MAX = 1.0
 
 
 def steady_sideslip(p: VehicleParams, v_x: float, curvature: float) -> float:

@@ -21,8 +21,9 @@ Each step (tau2, index ``k``):
 6. decide from it alone (:func:`decide`): intruders, the lane changer's target-lane neighbours,
    obstacles, then the decision layer, the supervisor, outer DMPC at the outer instants
    (``k % (tau1 / tau2) == 0``), inner NMPC every step
-   (:class:`controllers.coordinator.PlatoonController`); a truck the supervisor hands back goes
-   to the world's driver and becomes background traffic;
+   (:class:`controllers.coordinator.PlatoonController`, given the road's curvature along it for
+   the road ahead of the inner loops); a truck the supervisor hands back goes to the world's
+   driver and becomes background traffic;
 7. integrate each truck's plant over tau2 with its command and the injected faults
    (``[[fault]]``, :class:`controllers.plant.FaultInjector`); push the poses to the world;
 8. record (:class:`~platoon_cosim.recorder.Recorder`, the same for both worlds).
@@ -544,7 +545,8 @@ def decide(
     changer (of the manoeuvre in progress, else of the next to start) gets its target lane's
     nearest background vehicles ahead and behind; a truck outside the platoon's lane sees the
     vehicle ahead of it in its lane as an obstacle; each truck's lateral bounds (23) are the
-    road's edges where it is.
+    road's edges where it is; the road's curvature (:meth:`Road.curvature`) is the controller's
+    view of the road ahead (``curvature_at``).
     """
     states, others = obs.states, obs.others
     lanes = road.lane_offsets()
@@ -568,7 +570,7 @@ def decide(
     return ctrl.step(
         obs.t, states, lanes, platoon_lane, target_leader=lead, target_follower=follow,
         intruders=intruders, requests=requests, road_bounds=bounds, obstacles=obstacles,
-        k=obs.k, speed_limits=obs.speed_limits,
+        k=obs.k, speed_limits=obs.speed_limits, curvature_at=road.curvature,
     )  # fmt: skip
 
 

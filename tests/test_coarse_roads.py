@@ -147,8 +147,9 @@ def test_the_issues_case_keeps_every_truck_in_its_lane(runs):
     outcome, reason = manoeuvre_outcome(events, variant.trigger_time)
     assert outcome == "completed", f"{outcome}: {reason}"
     assert not envelope_problems(summary), envelope_problems(summary)
-    # outside the cut-in truck's lane change, every truck within 0.1 m of its centre (0.076 m
-    # measured at 35 m/s, the arc's ends included; before the fit: 2.01 m, a fault)
+    # outside the cut-in truck's lane change, every truck within 0.1 m of its centre (0.044 m
+    # measured at 35 m/s, the arc's ends included; 0.076 m before the road ahead of the inner
+    # loop, PlatoonController._preview; before the fit: 2.01 m, a fault)
     rest = ts[(ts["t"] >= SETTLED_AFTER_S) & (ts["vehicle"] != variant.vehicle)]
     assert rest["e_y"].abs().max() < 0.1, rest.loc[rest["e_y"].abs().idxmax()].to_dict()
 
@@ -212,7 +213,8 @@ def test_an_arc_too_tight_for_the_speed_slows_the_trucks_before_it(runs):
     assert not on_arc.empty
     assert on_arc["v_x"].max() <= v_curve + 0.1, on_arc.loc[on_arc["v_x"].idxmax()].to_dict()
     assert (on_arc["v_x"] ** 2 * on_arc["kappa"]).max() <= a_lat + 0.1  # [m/s^2]
-    # every truck keeps its lane: within 0.1 m of its centre (measured 0.076 m, at the arc's
-    # exit, where the curvature falls and the truck speeds up again: above e_y^s, open; the same
-    # with a_lat_curve = 1.5 m/s^2, 27.5 m/s in the arc: 0.072 m)
+    # every truck keeps its lane: within 0.1 m of its centre (measured 0.048 m, at the arc's
+    # exit, where the curvature falls and the truck speeds up again; 0.076 m before the road
+    # ahead of the inner loop, PlatoonController._preview, and then with a_lat_curve = 1.5 m/s^2,
+    # 27.5 m/s in the arc, 0.072 m)
     assert ts[ts["t"] >= SETTLED_AFTER_S]["e_y"].abs().max() <= 0.1

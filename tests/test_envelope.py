@@ -173,3 +173,89 @@ def test_the_lateral_speed_follows_the_yaw_rate_with_the_truck():
     u_min, u_max, du_min, du_max = outer_bounds(base, ENV, 30.0, TABLE_III)  # no truck: base's
     assert (u_min[1], u_max[1], du_min[1], du_max[1]) == (
         base.u_min[1], base.u_max[1], base.du_min[1], base.du_max[1])  # fmt: skip
+
+
+def _spied_controller():
+    """The default truck's platoon controller, V1 behind V0, with V1's measurements recorded."""
+    from controllers.coordinator import CoordinatorParams, PlatoonController
+
+    c = ControllerConfig.truck()
+    params = CoordinatorParams(
+        vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop, envelope=c.envelope
+    )
+    pc = PlatoonController(params, "V0", ["V1"])
+    seen = []
+    truck = pc.trucks["V1"]
+    step = truck.step
+
+    def spy(m, k=None):
+        seen.append(m)
+        return step(m, k)
+
+    truck.step = spy
+    return pc, seen
+
+
+def test_the_inner_loop_sees_the_road_ahead_and_the_sideslip_behind():
+    """With the road's curvature (``curvature_at``), V1's measurement holds the desired yaw
+    rate (13b) and the steady sideslip at the inner steps ahead: ``v kappa`` where it will be
+    then, plus the rate of the steady heading, and the sideslip of the curvature
+    ``vehicle.sideslip_delay`` behind that point; the sideslip and e_psi now are those of the
+    curvature that far behind the truck. Before a curve's entry, a straight road now."""
+    from controllers.coordinator import RoadState
+    from controllers.vehicle import sideslip_delay, steady_sideslip
+
+    def road(s: float) -> float:  # a straight, then 25 m of ramp into a 600 m curve at 100 m
+        return min(max((s - 100.0) / 25.0, 0.0), 1.0) / 600.0
+
+    pc, seen = _spied_controller()
+    v, tau2, h = 33.0, pc.params.inner.tau2, pc.params.inner.h
+    for k in range(3):
+        t = tau2 * k
+        s = 95.0 + v * t  # V1 reaches the ramp within its inner horizon
+        states = {
+            "V0": RoadState(s=s + 20.0, d=0.0, psi=0.0, v_x=v, curvature=road(s + 20.0)),
+            "V1": RoadState(s=s, d=0.0, psi=0.0, v_x=v, curvature=road(s)),
+        }
+        pc.step(t, states, [0.0], 0, curvature_at=road)
+    m = seen[-1]
+    assert m.gamma_des == pytest.approx(0.0, abs=1e-12)  # at 98.3 m: straight, none behind
+    assert m.v_y_steady == 0.0 and m.x[2] == 0.0
+    delay = sideslip_delay(TRUCK, v, 0.0)
+    at = s + v * tau2 * np.arange(1, h + 1)
+    slip = np.array([steady_sideslip(TRUCK, v, road(x - v * delay)) for x in at])
+    np.testing.assert_allclose(m.v_y_steady_ahead, slip, rtol=1e-12, atol=1e-15)
+    heading = -np.concatenate(([0.0], slip)) / v
+    gamma = v * np.array([road(x) for x in at]) + np.diff(heading) / tau2
+    np.testing.assert_allclose(m.gamma_des_ahead, gamma, rtol=1e-12, atol=1e-15)
+    # the sideslip lags the curvature: less of it than the steady turn's where the truck will be
+    assert 0.0 > m.v_y_steady_ahead[-1] > steady_sideslip(TRUCK, v, road(at[-1])) + 0.05
+    # without the road's curvature: the curvature where the truck is, held
+    pc, seen = _spied_controller()
+    pc.step(0.0, states, [0.0], 0)
+    assert seen[-1].gamma_des_ahead == () and seen[-1].v_y_steady_ahead == ()
+
+
+def test_on_a_curve_of_constant_curvature_the_road_ahead_changes_nothing():
+    """A 600 m curve everywhere: with or without ``curvature_at`` the same commands."""
+    from controllers.coordinator import RoadState
+
+    commands = []
+    for curvature_at in (None, lambda s: 1.0 / 600.0):
+        pc, seen = _spied_controller()
+        out = []
+        for k in range(12):
+            t = pc.params.inner.tau2 * k
+            states = {
+                vid: RoadState(s=s0 + 30.0 * t, d=0.1, psi=0.01, v_x=30.0, v_y=-0.6,
+                               gamma=0.05, curvature=1.0 / 600.0)
+                for vid, s0 in (("V0", 120.0), ("V1", 100.0))
+            }  # fmt: skip
+            cmd = pc.step(t, states, [0.0], 0, curvature_at=curvature_at).commands["V1"]
+            out.append((cmd.F_x, cmd.delta_f))
+        commands.append(np.array(out))
+        if curvature_at is not None:
+            v_y = seen[-1].v_y_steady
+            assert seen[-1].v_y_steady_ahead == pytest.approx((v_y,) * 5, rel=1e-12)
+            assert seen[-1].gamma_des_ahead == pytest.approx((30.0 / 600.0,) * 5, rel=1e-9)
+    np.testing.assert_allclose(commands[1], commands[0], rtol=1e-9, atol=1e-9)

@@ -143,3 +143,27 @@ def test_speed_reference_within_the_trucks_reach():
     behind = 31.0 - 4.0 * tau2 * np.arange(6)  # braking at 4 m/s^2, beyond d_max
     held = within_reach(behind, xhat, lim.F_min, lim, m, tau2)
     np.testing.assert_allclose(held, 33.0 + tau2 * np.arange(6) * (lim.F_min / m - 0.9 * 0.055))
+
+
+def test_the_reference_takes_the_road_ahead_row_by_row():
+    """(33) at each inner step with that step's gamma_des and v_y_steady
+    (``TruckMeasurement.gamma_des_ahead``, ``v_y_steady_ahead``): row 0 is now's, rows 1..h~
+    the road ahead's, a short tuple's last value held; without them, now's held."""
+    from controllers.coordinator import PlatoonController
+    from controllers.hierarchical import TruckMeasurement, _over_horizon
+
+    np.testing.assert_array_equal(_over_horizon(1.0, (), 4), [1.0, 1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(_over_horizon(1.0, (2.0, 3.0), 5), [1.0, 2.0, 3.0, 3.0, 3.0])
+    np.testing.assert_array_equal(_over_horizon(1.0, (2.0, 3.0, 4.0), 3), [1.0, 2.0, 3.0])
+    truck = PlatoonController(CoordinatorParams(), "V0", ["V1"]).trucks["V1"]
+    h = truck.inner.params.h
+    gamma, v_y = 0.01 * np.arange(1, h + 1), -0.1 * np.arange(1, h + 1)
+    base = dict(x=(0.0, 0.0, 0.0), xhat=(20.0, 0.0, 0.0), v_x_pred=20.0, gamma_des=0.005)
+    held = truck.step(TruckMeasurement(**base, v_y_steady=-0.05)).zeta
+    truck.reset()
+    ahead = truck.step(TruckMeasurement(**base, v_y_steady=-0.05, gamma_des_ahead=tuple(gamma),
+                                        v_y_steady_ahead=tuple(v_y))).zeta  # fmt: skip
+    np.testing.assert_allclose(ahead[0], held[0])
+    np.testing.assert_allclose(ahead[1:, 2] - held[1:, 2], gamma - 0.005)
+    np.testing.assert_allclose(ahead[1:, 1] - held[1:, 1], v_y + 0.05)
+    np.testing.assert_array_equal(ahead[:, 0], held[:, 0])

@@ -8,8 +8,8 @@ netconvert, with background traffic of 600 veh/h per lane.
    spacing (d0 = 20 m) / constant time headway (d0 = 15 m, T_h = 0.8 s), the curve drawn with a
    vertex every 20 m as OSM and netconvert draw arcs. No platoon collision; every manoeuvre
    completes inside the run; the envelope figures of ``tests/test_cosim.py::test_envelope_holds``;
-   plain following within e_y^s of the lane centre (but at 33 m/s on the curve, open); no truck
-   leaves its lane other than by a lane change.
+   plain following within e_y^s of the lane centre, the curve's ends included; no truck leaves
+   its lane other than by a lane change.
 2. Stop-and-go: the leader stops for 10 s and drives off again; a cut-in is requested while the
    platoon stands.
 3. A SUMO-driven leader faster than the trucks' top speed.
@@ -219,17 +219,18 @@ def assert_stays_in_lane(run: Run) -> None:
 SETTLED_AFTER_S = 10.0
 
 
-#: Sweep variants whose plain following leaves e_y^s, and why (issue #19, open): at 33 m/s on the
-#: 600 m curve (1.8 m/s^2 of lateral acceleration) the arc's entry and exit, a step of the
-#: curvature smoothed over 25 m (0.75 s), leave a transient of 0.056-0.067 m (measured); the
-#: controllers read the curvature where each truck is. A preview made it worse (measured on a
-#: 600 m arc drawn every 21 m at 35 m/s: 0.063 m without, 0.106 m with the desired yaw rate
-#: 0.15 s ahead, 0.54 m with the whole road state 0.3 s ahead): the trucks cut into the turn.
-PLAIN_FOLLOWING_OPEN = {
-    f"33mps-curve600-{m}-{p}": "issue #19: arc entry/exit transient 0.056-0.067 m > e_y^s at 33 m/s"
-    for m in ("cut-in", "cut-out")
-    for p in POLICIES
-}
+#: Sweep variants whose plain following leaves e_y^s, and why (none; issue #19). At 33 m/s on
+#: the 600 m curve (1.8 m/s^2 of lateral acceleration) the arc's entry and exit, a step of the
+#: curvature smoothed over 25 m (0.75 s), left 0.056-0.067 m while the controllers read the
+#: curvature where each truck is and asked for the steady turn's sideslip at once, which the
+#: tyres build only about 0.14 s later: the trucks cut into the curve at its entry and out of it
+#: at its exit. With the road ahead over the inner horizon and the sideslip delayed as the
+#: truck's dynamics delay it (``PlatoonController._preview``, ``vehicle.sideslip_delay``):
+#: 0.030-0.036 m at the arc's ends (measured; the largest of the four, 0.047 m in
+#: 33mps-curve600-cut-in-cth, is the cut-in truck ending its lane change on the straight).
+#: Measured on the way (33mps-curve600-cut-in-cs, 0.067 m before): the preview alone 0.130 m, the
+#: steady sideslip's rate left out 0.225 m, the sideslip delayed without the preview 0.099 m.
+PLAIN_FOLLOWING_OPEN: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("variant", [

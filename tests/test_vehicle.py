@@ -634,6 +634,60 @@ def test_sideslip_lever_changes_sign_where_the_rear_starts_to_slip() -> None:
     assert float(sideslip_lever(p, 30.0)) == pytest.approx(-12.9, abs=0.05)
 
 
+@pytest.mark.parametrize(("v", "tau"), [(15.0, 0.43), (25.0, 0.20), (33.0, 0.14)])
+def test_the_delayed_sideslip_is_a_path_the_model_can_follow(v: float, tau: float) -> None:
+    """vehicle.sideslip_delay: into a 600 m curve whose curvature ramps up over 25 m, a truck
+    whose centre of gravity keeps to the path (yaw rate ``v kappa - v_y_dot / v``) and slips
+    sideways as the steady turn ``tau`` earlier needs, along the ramp, one steer angle for both
+    (2b) and (2c): the yaw acceleration the angle that gives the needed ``v_y_dot`` leaves over
+    is at most 2 % of what it is with the steady turn's sideslip of the moment. The README's
+    delays."""
+    from scipy.optimize import brentq
+
+    from controllers.vehicle import sideslip_delay, steady_sideslip
+
+    p = VehicleParams.default_truck()
+    k_max, ramp = 1.0 / 600.0, 25.0 / v  # [1/m], [s]
+    delay = sideslip_delay(p, v, 0.5 * v * k_max)
+    assert delay == pytest.approx(tau, abs=0.005)
+    h = 1e-3  # [s], central differences
+
+    def kappa(t: float) -> float:
+        return k_max * min(max(t / ramp, 0.0), 1.0)
+
+    def yaw_left_over(lag: float) -> float:
+        def v_y(t: float) -> float:
+            return float(steady_sideslip(p, v, kappa(t - lag)))
+
+        def gamma(t: float) -> float:
+            return v * kappa(t) - (v_y(t + h) - v_y(t - h)) / (2 * h) / v
+
+        worst = 0.0
+        for t in np.linspace(lag + 0.1 * ramp, 0.9 * ramp, 7):  # inside the ramp, both ways
+            x = [v, v_y(t), gamma(t)]
+            need = ((v_y(t + h) - v_y(t - h)) / (2 * h), (gamma(t + h) - gamma(t - h)) / (2 * h))
+            steer = brentq(lambda d, x=x, n=need[0]: float(dynamics(x, [0.0, d], p)[1]) - n,
+                           -0.3, 0.3)  # fmt: skip
+            worst = max(worst, abs(float(dynamics(x, [0.0, steer], p)[2]) - need[1]))
+        return worst
+
+    steady = yaw_left_over(0.0)
+    assert steady > 0.01  # [rad/s^2]: the steady turn's sideslip is no path of the model
+    assert yaw_left_over(delay) <= 0.02 * steady
+
+
+def test_the_sideslip_delay_where_the_rear_does_not_slip_outwards() -> None:
+    """0 at standstill and below 9.7 m/s (the lever >= 0), capped just above it."""
+    from controllers.vehicle import SIDESLIP_DELAY_MAX, sideslip_delay
+
+    p = VehicleParams.default_truck()
+    assert sideslip_delay(p, 0.0) == 0.0 and sideslip_delay(p, 9.0) == 0.0
+    assert sideslip_delay(p, 9.8) == SIDESLIP_DELAY_MAX == 1.0
+    assert sideslip_delay(p, 12.0) == pytest.approx(0.82, abs=0.01)
+    speeds = np.linspace(11.5, 35.0, 48)
+    assert np.all(np.diff([sideslip_delay(p, v) for v in speeds]) < 0)  # falls with the speed
+
+
 @pytest.mark.parametrize(
     ("B", "C", "E"),
     [
