@@ -250,6 +250,18 @@ class PlatoonController:
         if vid not in st.members:
             self.state = replace(st, members=(*st.members, vid))
 
+    def add_candidate(self, vid: str, behind: str) -> None:
+        """Truck ``vid``, just taken over in a lane next to the platoon's, is a cut-in candidate.
+
+        Its slot is behind ``behind`` (the leader or a member); a cut-in request follows. The
+        formation layer's cut-in join (``controllers.formation``).
+        """
+        if vid not in self.trucks:
+            self.add_truck(vid)
+        st = self.state
+        if vid not in st.members and all(o[0] != vid for o in st.outsiders):
+            self.state = replace(st, outsiders=(*st.outsiders, (vid, behind, None)))
+
     def forming(self, vid: str) -> bool:
         """Whether member ``vid`` is still forming its gap after its take-over."""
         return vid in self._forming or vid not in self._formed

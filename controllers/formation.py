@@ -16,6 +16,10 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
 * **A new platoon.** A lone truck whose vehicle directly ahead is another lone capable truck,
   under the same conditions, forms a platoon with it: the truck ahead leads (SUMO's driver keeps
   driving it), the truck behind is its first member.
+* **Cut-in join.** A lone truck in a lane next to a platoon's, beside it (behind its leader,
+  at most ``look_ahead`` behind its last vehicle), under the same rules, joins by the paper's
+  cut-in (gap generation, then the lane change) behind the platoon vehicle nearest ahead of
+  it.
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
   neither busy), joins that platoon's rear: its leader is taken over and its members follow it
@@ -32,7 +36,7 @@ from __future__ import annotations
 import math
 import random
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from controllers import _checks
 from controllers.errors import ParameterError
@@ -75,6 +79,7 @@ class Lone:
     id: str
     lane: int  # road lane
     v: float  # speed [m/s]
+    s: float  # centre along the road [m]
     # the vehicle directly ahead in its lane within the look-ahead: (id, bumper gap [m]), or None
     ahead: tuple[str, float] | None
     route_left: float  # road its route still has ahead of it [m] (inf: to the road's end)
@@ -91,6 +96,8 @@ class Tail:
     size: int  # vehicles, its leader included
     busy: str  # its manoeuvre in progress or queued ("" if none): a join waits for it
     route_left: float  # road its leader's route still has ahead of the last vehicle [m]
+    # its vehicles front to back, the leader first: (id, centre along the road [m])
+    chain: tuple[tuple[str, float], ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -127,6 +134,8 @@ class Join:
     leader: str
     gap: float  # to its new predecessor, bumper to bumper [m]
     platoon: str | None = None
+    # a cut-in join: the platoon vehicle it cuts in behind (None: a rear join)
+    behind: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -201,7 +210,17 @@ def plan_joins(
     order = sorted(lone, key=lambda x: _place(x, loners))
     taken: set[str] = set()
     for x in order:
-        if x.ahead is None or x.id in taken:
+        if x.id in taken:
+            continue
+        if x.ahead is None or (x.ahead[0] not in by_last and x.ahead[0] not in loners):
+            # nothing to join at its rear ahead: a platoon beside it, in the next lane?
+            cut = _cut_in(x, by_last.values(), params, refusals)
+            if cut is not None:
+                joins.append(cut)
+                taken.add(x.id)
+                for k, t in list(by_last.items()):  # one manoeuvre at a time (Remark 2)
+                    if t.platoon == cut.platoon:
+                        by_last[k] = replace(t, size=t.size + 1, busy=CUTTING_IN)
             continue
         ahead, gap = x.ahead
         if gap > params.look_ahead:
@@ -231,6 +250,34 @@ def plan_joins(
         taken.update((x.id, front.id))
         by_last[x.id] = Tail("", front.id, x.id, front.lane, 2, "", shared)
     return joins, refusals
+
+
+#: What a platoon is busy with once a truck cuts into it at this instant.
+CUTTING_IN = "cut-in join"
+
+
+def _cut_in(
+    x: Lone, tails: Iterable[Tail], params: FormationParams, refusals: list[Refusal]
+) -> Join | None:
+    """A cut-in join of lone truck ``x`` into a platoon in the next lane, beside it, or None."""
+    best: tuple[float, Tail, str, float] | None = None
+    for t in tails:
+        if abs(x.lane - t.lane) != 1 or len(t.chain) < 1 or not t.platoon:
+            continue
+        front, rear = t.chain[0][1], t.chain[-1][1]
+        if not rear - params.look_ahead <= x.s < front:
+            continue  # beyond its leader, or too far behind it
+        ahead = min((s - x.s, vid) for vid, s in t.chain if s > x.s)
+        if best is None or ahead[0] < best[0]:
+            best = (ahead[0], t, ahead[1], ahead[0])
+    if best is None:
+        return None
+    _, t, behind, dist = best
+    why = _refuse(t.lane, t.lane, min(x.route_left, t.route_left), t.size, t.busy, params)
+    if why:
+        refusals.append(Refusal(x.id, t.platoon, *why))
+        return None
+    return Join(x.id, t.leader, dist, platoon=t.platoon, behind=behind)
 
 
 def _place(x: Lone, loners: Mapping[str, Lone]) -> float:

@@ -53,7 +53,16 @@ from controllers.coordinator import (
     lane_neighbours,
     nearest_lane,
 )
-from controllers.formation import Head, Lone, Merge, Tail, capable, plan_joins, plan_merges
+from controllers.formation import (
+    Head,
+    Join,
+    Lone,
+    Merge,
+    Tail,
+    capable,
+    plan_joins,
+    plan_merges,
+)
 from controllers.plant import FaultInjector, TruckPlant
 from controllers.speed_limits import APPROACH_MARGIN_S, SpeedLimits
 from platoon_cosim.errors import SimulationError
@@ -119,6 +128,8 @@ class LoopPlatoon:
     dissolved: bool = False  # its leader left without members to lead on (controller gone)
     # the cut-outs of its members that joined from traffic and leave the road by a ramp
     exits: list[Manoeuvre] = field(default_factory=list)
+    # requests of the formation layer for its next step (a cut-in join)
+    pending: list[fsm.Request] = field(default_factory=list)
 
     @property
     def ended(self) -> bool:
@@ -355,7 +366,7 @@ def drive(
                 continue
             obs = observe(step, st, platoon, r, road, k, dt, truck_states)
             seen.update(obs.states, obs.others)
-            requests = []
+            requests, r.pending = r.pending, []
             for i, m in enumerate((*spec.manoeuvres, *r.exits)):
                 if i not in r.fired and (req := m.trigger.fires(obs, m.request)) is not None:
                     r.fired.add(i)
@@ -452,6 +463,8 @@ class _Former:
         self.approaching: set[str] = set()  # formed leaders whose speed _lead sets
         # the fleet's figures (summary.json "formation"): joins, and distances and sizes
         self.joins = 0
+        self.joins_cut_in = 0
+        self.cut_ins: set[str] = set()  # trucks that joined (or tried) by a cut-in
         self.merges = 0
         self.aborted = 0  # joins whose truck was gone (or handed back) before it completed
         self.join_times: list[float] = []  # of the completed joins [s]
@@ -490,6 +503,7 @@ class _Former:
         self._count(step, runs)
         if k % self.ratio != 0:
             return
+        self._abandoned(step, world, st, owner, rec)
         for each in runs:
             self._hand_over(each, step, world, st, owner, rec)
         tails = [t for r in runs if (t := self._tail(r, step)) is not None]
@@ -518,6 +532,9 @@ class _Former:
                 by_leader[j.leader] = run
             ctrl = run.controller
             assert ctrl is not None
+            if j.behind is not None:  # a cut-in join: the paper's cut-in, from its lane
+                self._cut_in(j, run, step, world, st, owner, rec, plant)
+                continue
             behind = ctrl.state.members[-1] if ctrl.state.members else run.spec.leader
             self._take(j.truck, run, step, world, st, owner, rec, plant)
             self.lone.discard(j.truck)
@@ -551,6 +568,72 @@ class _Former:
         self.joining[vid] = (run.spec.name, step.time)
         rec.add_platoon_vehicle(vid)
         self._exit(vid, run, step)
+
+    def _cut_in(
+        self,
+        j: Join,
+        run: LoopPlatoon,
+        step: WorldStep,
+        world: World,
+        st: LoopState,
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+        plant: TruckPlant,
+    ) -> None:
+        """Take lone truck ``j.truck`` over as a cut-in candidate of ``run`` and request it."""
+        assert j.behind is not None
+        ctrl = run.controller
+        assert ctrl is not None
+        vid = j.truck
+        v = step.vehicles[vid]
+        world.take_over(vid)
+        st.lengths[vid], st.widths[vid] = v.length, v.width
+        st.max_speeds[vid] = world.max_speed(vid)
+        _sync_plant(st, self.road, plant, self.run, step, vid)
+        ctrl.add_candidate(vid, j.behind)
+        owner[vid] = run
+        self.lone.discard(vid)
+        self.joining[vid] = (run.spec.name, step.time)
+        self.cut_ins.add(vid)
+        self.joins_cut_in += 1
+        rec.add_platoon_vehicle(vid)
+        why = (f"join requested: {vid} cuts into {run.spec.name} behind {j.behind} from the "
+               f"next lane ({j.gap:.1f} m behind it)")  # fmt: skip
+        run.pending.append(fsm.Request(fsm.Kind.CUT_IN, vid, j.behind, cause=f"formation: {why}"))
+        rec.event(fsm.Event(step.time, vid, "", "", why), platoon=run.spec.name)
+        self._exit(vid, run, step)
+
+    def _abandoned(
+        self,
+        step: WorldStep,
+        world: World,
+        st: LoopState,
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+    ) -> None:
+        """Cut-in joins that ended without the truck in the platoon: it goes back to SUMO."""
+        for vid in [v for v in self.cut_ins if v in self.joining]:
+            run = owner.get(vid)
+            ctrl = run.controller if run is not None else None
+            if run is None or ctrl is None:
+                continue
+            state = ctrl.state
+            if vid in state.members:
+                continue
+            busy = [*([state.active] if state.active else []), *state.queue, *run.pending]
+            if any(r.vehicle == vid for r in busy):
+                continue  # requested, queued or under way
+            ctrl.remove_truck(vid)
+            world.release(vid)
+            st.plants.pop(vid, None)
+            owner.pop(vid, None)
+            del self.joining[vid]
+            self.aborted += 1
+            self.lone.add(vid)  # it may try again
+            rec.event(fsm.Event(step.time, vid, "", "",
+                                f"join aborted: {vid} is not in {run.spec.name} (its cut-in "
+                                "ended without it): SUMO's driver takes it back"),
+                      platoon=run.spec.name)  # fmt: skip
 
     def _exit(self, vid: str, run: LoopPlatoon, step: WorldStep) -> None:
         """Member ``vid``'s cut-out where its route leaves the road by a ramp, if it does."""
@@ -707,7 +790,8 @@ class _Former:
             return None
         me = _reading_state(self.road, v, {})
         lane = nearest_lane(me.d, self.road.lane_offsets())
-        return Lone(vid, lane, v.speed, step.leaders.get(vid), self._route_left(vid, me.s, step))
+        left = self._route_left(vid, me.s, step)
+        return Lone(vid, lane, v.speed, me.s, step.leaders.get(vid), left)
 
     def _tail(self, run: LoopPlatoon, step: WorldStep) -> Tail | None:
         """A platoon's rear end; None before its controller runs or without its leader."""
@@ -718,10 +802,12 @@ class _Former:
         st = ctrl.state
         last = st.members[-1] if st.members else leader
         what = self._busy(run)
-        v = step.vehicles.get(last)
-        s_last = _reading_state(self.road, v, {}).s if v is not None else math.nan
+        chain = tuple((vid, _reading_state(self.road, v, {}).s) for vid in (leader, *st.members)
+                      if (v := step.vehicles.get(vid)) is not None)  # fmt: skip
+        s_last = chain[-1][1] if chain and chain[-1][0] == last else math.nan
         left = self._route_left(leader, s_last, step)
-        return Tail(run.spec.name, leader, last, run.spec.lane, 1 + len(st.members), what, left)
+        return Tail(run.spec.name, leader, last, run.spec.lane, 1 + len(st.members), what, left,
+                    chain)  # fmt: skip
 
     def _route_left(self, vid: str, s: float, step: WorldStep) -> float:
         """Road ``vid``'s route has ahead of ``s`` before it leaves the road [m]."""
@@ -771,6 +857,7 @@ class _Former:
             "platoons_formed": len(self.formed),
             "platoons_at_once_max": self.peak,
             "joins": self.joins,
+            "joins_cut_in": self.joins_cut_in,
             "joins_completed": len(self.join_times),
             "joins_aborted": self.aborted,
             "join_time_s": {
@@ -803,7 +890,8 @@ class _Former:
                 self.aborted += 1
                 continue
             e = out.errors.get(vid)
-            if e is not None and not ctrl.forming(vid) and abs(float(e[0])) <= e_x_s:
+            placed = vid in ctrl.state.members and not ctrl.forming(vid)
+            if placed and ctrl.state.active is None and e is not None and abs(e[0]) <= e_x_s:
                 del self.joining[vid]
                 self.join_times.append(t - t0)
                 rec.event(fsm.Event(t, vid, "", "", f"join complete: {vid} in {name} after "

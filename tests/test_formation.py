@@ -23,12 +23,15 @@ RULES = FormationParams()
 FAR = math.inf  # a route to the road's end
 
 
-def tail(name="P0", last="V3", lane=0, size=3, busy="", route_left=FAR, leader="V0"):
-    return Tail(name, leader, last, lane, size, busy, route_left)
+CHAIN = (("V0", 500.0), ("V1", 475.0), ("V3", 450.0))
 
 
-def lone(vid, ahead=None, lane=0, route_left=FAR):
-    return Lone(vid, lane, 22.0, ahead, route_left)
+def tail(name="P0", last="V3", lane=0, size=3, busy="", route_left=FAR, leader="V0", chain=CHAIN):
+    return Tail(name, leader, last, lane, size, busy, route_left, chain)
+
+
+def lone(vid, ahead=None, lane=0, route_left=FAR, s=300.0):
+    return Lone(vid, lane, 22.0, s, ahead, route_left)
 
 
 def test_a_truck_right_behind_a_platoon_joins_its_rear():
@@ -75,6 +78,29 @@ def test_two_lone_trucks_form_a_platoon_and_a_third_joins_it():
 def test_a_platoon_in_another_lane_is_no_rear_join():
     joins, refusals = plan_joins([lone("T1", ("V3", 50.0), lane=1)], [tail()], RULES)
     assert joins == [] and refusals[0].reason == "in lane 1, the platoon in lane 0"
+
+
+@pytest.mark.parametrize(("s", "behind", "dist"), [(460.0, "V1", 15.0), (300.0, "V3", 150.0),
+                                                    (470.0, "V1", 5.0), (490.0, "V0", 10.0)])  # fmt: skip
+def test_a_truck_beside_a_platoon_cuts_in_behind_the_vehicle_nearest_ahead(s, behind, dist):
+    joins, refusals = plan_joins([lone("T1", lane=1, s=s)], [tail()], RULES)
+    assert joins == [Join("T1", "V0", dist, platoon="P0", behind=behind)] and refusals == []
+    # one cut-in at a time: a second truck beside it waits (Remark 2)
+    two = [lone("T1", lane=1, s=s), lone("T2", lane=1, s=s - 1.0)]
+    joins, refusals = plan_joins(two, [tail()], RULES)
+    assert [j.truck for j in joins] == ["T1"]
+    assert [(r.truck, r.kind) for r in refusals] == [("T2", "busy")]
+
+
+@pytest.mark.parametrize(("lane", "s"), [(1, 510.0), (1, 240.0), (2, 460.0)])
+def test_no_cut_in_ahead_of_the_leader_far_behind_or_two_lanes_away(lane, s):
+    assert plan_joins([lone("T1", lane=lane, s=s)], [tail()], RULES) == ([], [])
+
+
+def test_a_cut_in_waits_for_a_busy_platoon():
+    joins, refusals = plan_joins([lone("T1", lane=1, s=460.0)], [tail(busy="cut-out of V1")],
+                                 RULES)  # fmt: skip
+    assert joins == [] and [(r.target, r.kind) for r in refusals] == [("P0", "busy")]
 
 
 def test_a_vehicle_between_is_no_join():

@@ -11,6 +11,8 @@ the straight highway and on the 600 m curve drawn every 20 m, with background tr
   up.
 * ``join-merge-curve``: the same on the curve, with everything on the arc from 20 s on.
 * ``max-size``: the same with ``max_size = 3``: T1 fills P0, P1 may not merge.
+* ``cut-in-join``: T1, beside P0 (V0, V1, V3) in the next lane, joins by the paper's cut-in
+  behind V1.
 * ``penetration``: six trucks behind P0, a share of 0.5 of the type platoon-capable: exactly
   those that :func:`controllers.formation.capable` draws with the run's seed join.
 
@@ -55,6 +57,9 @@ CASES: dict[str, dict[str, Any]] = {
                              formation={"vtypes": '["platoon_truck"]'}),
     "max-size": dict(road="straight", lone=TRUCKS,
                      formation={"vtypes": '["platoon_truck"]', "max_size": 3}),
+    # T1 beside P0 in the next lane, between V1 and V3: it cuts in behind V1
+    "cut-in-join": dict(road="straight", lone=(("T1", 972.0, 1),), members=("V1", "V3"),
+                        formation={"vtypes": '["platoon_truck"]'}),
     "penetration": dict(road="straight", lone=SIX,
                         formation={"vtypes": '["platoon_truck"]', "penetration": 0.5}),
 }  # fmt: skip
@@ -75,7 +80,8 @@ class Runs:
         shift = 0.0
         if network.arc is not None:  # the leader 10 m before the arc: all depart on the approach
             shift = network.arc[0] - 10.0 - P0.head
-        p0 = PlatoonLayout(**{**P0.__dict__, "head": P0.head + shift})
+        p0 = PlatoonLayout(**{**P0.__dict__, "head": P0.head + shift,
+                              "members": case.get("members", P0.members)})  # fmt: skip
         lone = tuple((vid, pos + shift, lane) for vid, pos, lane in case["lone"])
         folder = make_platoons(self.root / name, network, [p0], speed=SPEED, end=END,
                                lone=lone, formation=case["formation"])  # fmt: skip
@@ -280,3 +286,21 @@ def test_a_leader_that_exits_hands_its_platoon_to_its_first_member(exits):
     assert np.abs(a).max() < 1.0, a
     # and V0 took its exit as SUMO drives it
     assert "offramp" in set(read_fcd(run.out, ("id", "lane")).query("id == 'V0'")["lane"].str[:7])
+
+
+def test_a_truck_beside_a_platoon_joins_by_a_cut_in(runs):
+    run = runs.get("cut-in-join")
+    (asked,) = reasons(run, "join requested:")
+    assert asked[0] == "T1" and asked[1].startswith("join requested: T1 cuts into P0 behind V1")
+    ev = run.events
+    phases = ev[(ev["vehicle"] == "T1") & (ev["from_phase"] != ev["to_phase"])]
+    assert list(phases["to_phase"]) == ["gap-generation", "lane-changing", "vehicle-following"]
+    assert "formation: join requested" in phases["reason"].iloc[0]
+    (done,) = reasons(run, "join complete:")
+    assert done[0] == "T1"
+    ts = run.ts
+    last = ts[ts["t"] >= END - 1.0]
+    assert set(last.loc[last["vehicle"] == "V3", "predecessor"]) == {"T1"}
+    assert set(last.loc[last["vehicle"] == "T1", "predecessor"]) == {"V1"}
+    f = run.summary["formation"]
+    assert f["joins_cut_in"] == 1 and f["joins_aborted"] == 0
