@@ -17,9 +17,9 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
   under the same conditions, forms a platoon with it: the truck ahead leads (SUMO's driver keeps
   driving it), the truck behind is its first member.
 * **Cut-in join.** A lone truck in a lane next to a platoon's, beside it (behind its leader,
-  at most ``look_ahead`` behind its last vehicle), under the same rules, joins by the paper's
-  cut-in (gap generation, then the lane change) behind the platoon vehicle nearest ahead of
-  it.
+  at most :data:`CUT_IN_REACH_M` behind its last vehicle), under the same rules, joins by the
+  paper's cut-in (gap generation, then the lane change) behind the platoon vehicle nearest
+  ahead of it.
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
   neither busy), joins that platoon's rear: its leader is taken over and its members follow it
@@ -252,6 +252,10 @@ def plan_joins(
     return joins, refusals
 
 
+#: How far behind a platoon's last vehicle a truck in the next lane may be to join it by a
+#: cut-in [m]: beside the platoon, or about one spacing behind it (one further back joins at
+#: the rear, once behind it in its lane).
+CUT_IN_REACH_M = 50.0
 #: What a platoon is busy with once a truck cuts into it at this instant.
 CUTTING_IN = "cut-in join"
 
@@ -265,8 +269,8 @@ def _cut_in(
         if abs(x.lane - t.lane) != 1 or len(t.chain) < 1 or not t.platoon:
             continue
         front, rear = t.chain[0][1], t.chain[-1][1]
-        if not rear - params.look_ahead <= x.s < front:
-            continue  # beyond its leader, or too far behind it
+        if not rear - CUT_IN_REACH_M <= x.s < front:
+            continue  # beyond its leader, or not beside the platoon
         ahead = min((s - x.s, vid) for vid, s in t.chain if s > x.s)
         if best is None or ahead[0] < best[0]:
             best = (ahead[0], t, ahead[1], ahead[0])

@@ -201,8 +201,13 @@ def cmd_scenarios(args: argparse.Namespace) -> int:
         kinds = ", ".join(f"{m.request.kind.value} of {m.request.vehicle} {m.trigger.describe()}"
                           for m in s.manoeuvres) or "vehicle-following"  # fmt: skip
         default = "  (default)" if folder.name == DEFAULT_SCENARIO else ""
-        print(f"{folder.name:24s} {len(s.members)} trucks behind {s.leader}, {kinds}; "
-              f"{s.sumocfg}{default}")  # fmt: skip
+        what = f"{len(s.members)} trucks behind {s.leader}, {kinds}"
+        if s.formation is not None:
+            f = s.formation
+            formed = (f"platoons from traffic: {', '.join(sorted(f.types))} at penetration "
+                      f"{f.penetration:g}")  # fmt: skip
+            what = f"{what}; {formed}" if s.leader else formed
+        print(f"{folder.name:24s} {what}; {s.sumocfg}{default}")
     return 0
 
 

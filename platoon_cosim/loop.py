@@ -93,6 +93,13 @@ APPROACH_DECELERATION = 1.0
 #: The gap [m] at which a formed leader approaching a platoon ahead is down to its speed plus
 #: ``catch_up_margin`` (then its merge's ramp takes over, or SUMO's car following).
 APPROACH_GAP_M = 30.0
+#: A lone truck is taken over only with its front this close to its lane's centre [m] (not in
+#: the middle of a lane change of SUMO's sublane model).
+TAKE_OVER_LATERAL_M = 0.3
+#: A joining truck has joined once its spacing error is within this [m] (``_Former.completed``).
+JOINED_M = 1.0
+#: How long a truck whose join was aborted waits before it may try again [s].
+JOIN_RETRY_S = 30.0
 #: What a platoon whose member is still catching up is busy with (``_Former``).
 JOINING = "join in progress"
 #: How far ahead of a truck the world looks for the vehicle ahead of it in its lane, and how far
@@ -465,6 +472,7 @@ class _Former:
         self.joins = 0
         self.joins_cut_in = 0
         self.cut_ins: set[str] = set()  # trucks that joined (or tried) by a cut-in
+        self.retry: dict[str, float] = {}  # a truck whose join was aborted -> when it may retry
         self.merges = 0
         self.aborted = 0  # joins whose truck was gone (or handed back) before it completed
         self.join_times: list[float] = []  # of the completed joins [s]
@@ -505,6 +513,8 @@ class _Former:
             return
         self._abandoned(step, world, st, owner, rec)
         for each in runs:
+            self._missed_exits(each, step, world, st, owner, rec)
+        for each in runs:
             self._hand_over(each, step, world, st, owner, rec)
         tails = [t for r in runs if (t := self._tail(r, step)) is not None]
         heads = [h for r in runs if (h := self._head(r, step)) is not None]
@@ -513,7 +523,8 @@ class _Former:
             self._merge(m, step, world, st, runs, owner, rec, plant)
         if merges:
             tails = [t for r in runs if (t := self._tail(r, step)) is not None]
-        lone = [x for vid in sorted(self.lone) if (x := self._lone(vid, step)) is not None]
+        lone = [x for vid in sorted(self.lone) if self.retry.get(vid, -math.inf) <= step.time
+                and (x := self._lone(vid, step)) is not None]  # fmt: skip
         joins, more = plan_joins(lone, tails, f.rules)
         for r in [*refusals, *more]:
             key = (r.truck, r.target, r.kind)
@@ -542,7 +553,7 @@ class _Former:
             why = (f"joined: {j.truck} joins {run.spec.name} at its rear behind {behind} "
                    f"({j.gap:.1f} m ahead)")  # fmt: skip
             rec.event(fsm.Event(step.time, j.truck, "", "", why), platoon=run.spec.name)
-        self._lead(step, world, runs)  # the formed platoons' leaders, new ones included
+        self._lead(step, world, st, runs)  # the formed platoons' leaders, new ones included
 
     def _take(
         self,
@@ -629,11 +640,52 @@ class _Former:
             owner.pop(vid, None)
             del self.joining[vid]
             self.aborted += 1
-            self.lone.add(vid)  # it may try again
+            self.lone.add(vid)  # it may try again, later
+            self.retry[vid] = step.time + JOIN_RETRY_S
             rec.event(fsm.Event(step.time, vid, "", "",
                                 f"join aborted: {vid} is not in {run.spec.name} (its cut-in "
                                 "ended without it): SUMO's driver takes it back"),
                       platoon=run.spec.name)  # fmt: skip
+
+    def _missed_exits(
+        self,
+        run: LoopPlatoon,
+        step: WorldStep,
+        world: World,
+        st: LoopState,
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+    ) -> None:
+        """A member whose exit cut-out ended without it leaving goes back to SUMO's driver.
+
+        Its cut-out to its ramp's side (requested by its exit trigger) was aborted (no safe
+        gap in the target lane within ``manoeuvre_timeout``, in dense traffic) or refused: it
+        leaves the platoon where it is, and SUMO's driver, whose lane changes negotiate a gap,
+        takes it to its exit. The platoon closes up behind it.
+        """
+        ctrl = run.controller
+        if ctrl is None:
+            return
+        state = ctrl.state
+        n = len(run.spec.manoeuvres)
+        for i, m in enumerate(run.exits):
+            vid = m.request.vehicle
+            if n + i not in run.fired or vid not in state.members or vid not in st.plants:
+                continue
+            busy = [*([state.active] if state.active else []), *state.queue, *run.pending]
+            if any(r.vehicle == vid for r in busy):
+                continue
+            ctrl.remove_truck(vid)
+            world.release(vid)
+            st.plants.pop(vid, None)
+            st.removed.add(vid)
+            owner.pop(vid, None)
+            self.joining.pop(vid, None)
+            rec.event(fsm.Event(step.time, vid, "", "",
+                                f"left: {vid} leaves {run.spec.name} where it is: its cut-out "
+                                f"for {m.trigger.describe()} ended without it (SUMO's driver "
+                                "takes it to its exit)"), platoon=run.spec.name)  # fmt: skip
+            state = ctrl.state
 
     def _exit(self, vid: str, run: LoopPlatoon, step: WorldStep) -> None:
         """Member ``vid``'s cut-out where its route leaves the road by a ramp, if it does."""
@@ -641,7 +693,7 @@ class _Former:
         if not route:
             return
         lc = self.run.safety.lane_change_timeout
-        trigger = exit_trigger(vid, route, self.road, self.connections, lc)
+        trigger = exit_trigger(vid, route, self.road, self.connections, lc, run.spec.lane)
         if trigger is not None:
             run.exits.append(Manoeuvre(fsm.Request(fsm.Kind.CUT_OUT, vid), trigger))
 
@@ -757,7 +809,10 @@ class _Former:
         busy = [*([st.active] if st.active else []), *st.queue]
         if busy:
             return f"{busy[0].kind.value} of {busy[0].vehicle}"
-        if any(self.joining.get(m, ("",))[0] == run.spec.name for m in st.members):
+        if ctrl.faults:
+            return f"fault of {', '.join(sorted(ctrl.faults))}"
+        joining = [v for v, (name, _) in self.joining.items() if name == run.spec.name]
+        if joining:
             return JOINING
         return ""
 
@@ -788,6 +843,8 @@ class _Former:
         v = step.vehicles.get(vid)
         if v is None or v.edge_id not in self.edges or v.lane_position < v.length:
             return None
+        if abs(v.lateral_offset) > TAKE_OVER_LATERAL_M or abs(v.lateral_speed) > 0.1:
+            return None  # changing lanes (SUMO's sublane model): taken over once in its lane
         me = _reading_state(self.road, v, {})
         lane = nearest_lane(me.d, self.road.lane_offsets())
         left = self._route_left(vid, me.s, step)
@@ -877,11 +934,12 @@ class _Former:
     def completed(self, t: float, run: LoopPlatoon, out: StepOutput, rec: Recorder) -> None:
         """``join complete:`` for each of ``run``'s joining trucks whose gap has closed.
 
-        Its formation ramp ended and its spacing error is within e_x^s (Table III).
+        It is a member, its formation ramp ended and its spacing error is within
+        :data:`JOINED_M` (behind a SUMO-driven leader in traffic the members' errors rarely
+        stay within e_x^s, 0.5 m).
         """
         ctrl = run.controller
         assert ctrl is not None
-        e_x_s = ctrl.params.outer.e_x_s
         for vid, (name, t0) in list(self.joining.items()):
             if name != run.spec.name:
                 continue
@@ -891,13 +949,13 @@ class _Former:
                 continue
             e = out.errors.get(vid)
             placed = vid in ctrl.state.members and not ctrl.forming(vid)
-            if placed and ctrl.state.active is None and e is not None and abs(e[0]) <= e_x_s:
+            if placed and ctrl.state.active is None and e is not None and abs(e[0]) <= JOINED_M:
                 del self.joining[vid]
                 self.join_times.append(t - t0)
                 rec.event(fsm.Event(t, vid, "", "", f"join complete: {vid} in {name} after "
                                     f"{t - t0:.1f} s"), platoon=name)  # fmt: skip
 
-    def _lead(self, step: WorldStep, world: World, runs: list[LoopPlatoon]) -> None:
+    def _lead(self, step: WorldStep, world: World, st: LoopState, runs: list[LoopPlatoon]) -> None:
         """Hold each formed platoon's leader to an acceleration its members can follow.
 
         SUMO's driver of a lone truck accelerates at its vType's ``accel`` at any speed; the
@@ -905,9 +963,10 @@ class _Former:
         25 m/s for the default truck). As its platoon's leader, its acceleration is held to
         :data:`LEADER_ACCEL_SHARE` of what a truck delivers at its speed, so that the members
         keep the rest to close their spacing errors (simpla likewise gives a leader its own
-        vType); while a member joins, to :data:`LEADER_ACCEL_MIN`, so that the member can catch
-        up at ``catch_up_margin``. Behind another platoon, within the look-ahead, its speed is
-        held to that platoon's last vehicle's plus what braking at
+        vType); while a member joins, to :data:`LEADER_ACCEL_MIN`, and its speed to the slowest
+        member's speed limiter (its vType's ``maxSpeed``) less ``catch_up_margin``, so that the
+        member can catch up at ``catch_up_margin``. Behind another platoon, within the
+        look-ahead, its speed is held to that platoon's last vehicle's plus what braking at
         :data:`APPROACH_DECELERATION` takes away by :data:`APPROACH_GAP_M`, and at least plus
         ``catch_up_margin``; it slows at that deceleration at most.
         """
@@ -921,9 +980,19 @@ class _Former:
             a = LEADER_ACCEL_SHARE * max(
                 (veh.drive_force_limit(v.speed) - veh.resistance(v.speed)) / veh.m, 0.0
             )
-            if self._busy(run) == JOINING:  # a member catches up: the leader holds its speed
+            joining = self._busy(run) == JOINING
+            if joining:  # a member catches up: the leader holds its speed
                 a = 0.0
             world.set_accel(run.spec.leader, max(a, LEADER_ACCEL_MIN))
+            # and stays catch_up_margin below the slowest member's speed limiter, so that the
+            # member can catch up at all (at its limiter it could not)
+            members = run.controller.state.members
+            limiter = min((st.max_speeds.get(m, math.inf) for m in members), default=math.inf)
+            hold = limiter - self.formation.rules.catch_up_margin
+            if joining and math.isfinite(hold):
+                world.set_speed(run.spec.leader, min(v.speed, max(hold, 0.0)))
+                self.approaching.add(run.spec.leader)
+                continue
             # behind another platoon within the look-ahead: approach it at catch_up_margin, so
             # that a merge starts as gently as a join (SUMO's driver would close in at its own
             # speed and brake late)

@@ -263,8 +263,11 @@ class Platoon:
 
     @property
     def platoons(self) -> tuple[PlatoonSpec, ...]:
-        """Every platoon of the run, the first first."""
-        return (self.first, *self.more_platoons)
+        """Every configured platoon of the run, the first first.
+
+        None if ``leader`` is "": a run whose platoons all form from traffic.
+        """
+        return (self.first, *self.more_platoons) if self.leader else self.more_platoons
 
     @property
     def leaders(self) -> tuple[str, ...]:
@@ -477,28 +480,32 @@ def load_scenario(sumocfg: Path) -> Scenario:
         )  # fmt: skip
 
     entries = _platoon_entries(data, toml_path)
-    first_leader = _string(entries[0][1], "leader", toml_path, entries[0][0], required=True)
-    _check_defined(toml_path, f"{entries[0][0]}.leader", first_leader, ids, route_files)
-    if not routes[first_leader]:
-        raise ScenarioError(
-            toml_path, f"{entries[0][0]}.leader",
-            f"vehicle {first_leader!r} has no route (the road follows it)",
-        )  # fmt: skip
-    spine = entries[0][1].get("lane", 0)
-    if isinstance(spine, bool) or not isinstance(spine, int) or spine < 0:
-        raise ScenarioError(
-            toml_path, f"{entries[0][0]}.lane", f"expected a lane index >= 0, got {spine!r}"
-        )
-    road_edges = routes[first_leader]
     road_route = _formation_road(data, toml_path, parsed, route_files)
-    if road_route is not None:
-        road_edges = parsed.named[road_route]
-    try:  # the road follows the first leader's route, its reference line along its lane
-        road = Road.from_net(net_file, road_edges, spine_lane=spine)
+    first_leader, spine, where = "", 0, "formation.road"
+    if entries:
+        where = f"{entries[0][0]}.lane"
+        first_leader = _string(entries[0][1], "leader", toml_path, entries[0][0], required=True)
+        _check_defined(toml_path, f"{entries[0][0]}.leader", first_leader, ids, route_files)
+        if not routes[first_leader] and road_route is None:
+            raise ScenarioError(
+                toml_path, f"{entries[0][0]}.leader",
+                f"vehicle {first_leader!r} has no route (the road follows it)",
+            )  # fmt: skip
+        spine = entries[0][1].get("lane", 0)
+        if isinstance(spine, bool) or not isinstance(spine, int) or spine < 0:
+            raise ScenarioError(toml_path, where, f"expected a lane index >= 0, got {spine!r}")
+    elif road_route is None:
+        raise ScenarioError(
+            toml_path, "formation.road",
+            "required without a [platoon] table: the id of the <route> whose edges are the road "
+            "the platoons form on",
+        )  # fmt: skip
+    road_edges = parsed.named[road_route] if road_route is not None else routes[first_leader]
+    try:  # the road: the formation's route, else the first leader's; its reference line along
+        road = Road.from_net(net_file, road_edges, spine_lane=spine)  # the first platoon's lane
     except ScenarioError as e:
         if e.key != "spine_lane":
             raise
-        where = f"{entries[0][0]}.lane"
         raise ScenarioError(toml_path, where, f"{e.path.name}: {e.message}") from e
 
     spacing_t = _table(data, "spacing", toml_path)
@@ -562,7 +569,9 @@ def load_scenario(sumocfg: Path) -> Scenario:
                 )  # fmt: skip
         owned[j].append(man)
     specs = [replace(p, manoeuvres=tuple(owned[j])) for j, p in enumerate(specs)]
-    first = specs[0]
+    # without a configured platoon, the run-level defaults (the formed platoons take them)
+    first = specs[0] if specs else PlatoonSpec(name="", leader="", members=(),
+                                               spacing=default_spacing)  # fmt: skip
     truck = from_table(TruckGeometry, _table(data, "truck", toml_path), toml_path, "truck")
     scenario = Scenario(
         sumocfg=sumocfg, net_file=net_file, route_files=route_files, step_length=step_length,
@@ -676,6 +685,8 @@ def _platoon_entries(data: Mapping[str, Any], path: Path) -> list[tuple[str, Map
     """``[platoon]`` (one platoon) or ``[[platoon]]`` entries (several): ``(key, table)`` each."""
     raw = data.get("platoon")
     if raw is None:
+        if "formation" in data:  # every platoon forms from traffic
+            return []
         raise ScenarioError(path, "platoon", "missing table [platoon] (or [[platoon]] entries)")
     if isinstance(raw, Mapping):
         check_keys(raw, PLATOON_KEYS, path, "platoon")

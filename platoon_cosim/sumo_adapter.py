@@ -945,11 +945,14 @@ class SumoAdapter:
 
         Lane-change mode :data:`LEADER_LANE_CHANGE_MODE`: strategic changes only (its route's),
         no cooperative, speed-gain or keep-right changes. A leader that overtakes leaves its
-        followers behind (Plexe's whole-platoon lane changes collided, plexe#32).
+        followers behind (Plexe's whole-platoon lane changes collided, plexe#32). Its driver's
+        imperfection (``sigma``, dawdling) is set to 0: a leader drives as on cruise control,
+        and its members' errors do not follow a random speed.
         """
         api = self._require()
         try:
             api.vehicle.setLaneChangeMode(vid, LEADER_LANE_CHANGE_MODE)
+            api.vehicle.setImperfection(vid, 0.0)  # no dawdling: a leader on cruise control
         except Exception as e:
             raise SimulationError(f"cannot hold vehicle {vid!r} in its lane: {e}") from e
 

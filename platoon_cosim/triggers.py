@@ -321,6 +321,7 @@ def exit_trigger(
     road: Road,
     connections: Callable[[str, str], tuple[int, ...]],
     lane_change_time: float,
+    from_lane: int | None = None,
 ) -> OffRampTrigger | None:
     """The cut-out of truck ``vid`` whose route leaves ``road`` by a ramp, else None.
 
@@ -328,7 +329,9 @@ def exit_trigger(
     (the one nearest the reference line, if several), from where that lane begins on the road;
     the request comes once its end is within ``lane_change_time`` + :data:`RAMP_MARGIN_S` at the
     truck's speed (:class:`OffRampTrigger`). Also the formation layer's, for a truck that joins
-    a platoon from traffic.
+    a platoon from traffic: with its platoon's lane ``from_lane`` more than one lane from that
+    lane, the cut-out goes to the lane next to the platoon's on the ramp's side, that much
+    earlier for each lane more (SUMO's driver, which takes the truck there, changes on).
     """
     on = [e in road.edges for e in route]
     exits = [i for i in range(len(route) - 1) if on[i] and not on[i + 1]]
@@ -345,7 +348,12 @@ def exit_trigger(
     while first > 0 and lane in _road_lanes(road, road.edges[first - 1]):
         first -= 1
     start, end = road.edge_span(road.edges[first])[0], road.edge_span(last)[1]
-    return OffRampTrigger(vid, ramp, lane, start, end, lane_change_time + RAMP_MARGIN_S)
+    lead = lane_change_time + RAMP_MARGIN_S
+    if from_lane is not None and abs(lane - from_lane) > 1:
+        more = abs(lane - from_lane) - 1
+        step = 1 if lane > from_lane else -1
+        return OffRampTrigger(vid, ramp, from_lane + step, 0.0, end, lead * (1 + more))
+    return OffRampTrigger(vid, ramp, lane, start, end, lead)
 
 
 def _road_lanes(road: Road, edge: str) -> set[int]:

@@ -142,7 +142,8 @@ class World(Protocol):
         """Have the world's driver of ``vid`` (a platoon's leader) keep its lane.
 
         It changes lanes only where its route needs another lane; never to overtake, to keep
-        right or to make room. Called once, when the leader is first seen.
+        right or to make room; and it does not dawdle. Called once, when the leader is first
+        seen.
         """
         ...
 

@@ -149,7 +149,9 @@ def test_run_refuses_a_bad_scenario_without_traceback(tmp_path, capsys):
 def test_scenarios_lists_the_bundled_ones(capsys):
     assert main(["scenarios"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()
-    assert len(lines) == 9 and any("(default)" in line for line in lines)
+    assert len(lines) == 10 and any("(default)" in line for line in lines)
+    (corridor,) = [line for line in lines if line.startswith("corridor")]
+    assert "platoons from traffic: hgv at penetration 0.5" in corridor
     assert any("detector_cut_in" in line and '{ detector = "det_cut_in"' in line for line in lines)
 
 

@@ -102,7 +102,8 @@ def run(request, tmp_path_factory):
 def test_every_bundled_scenario_is_a_case():
     from platoon_cosim.cli import bundled_scenarios
 
-    assert sorted(p.name for p in bundled_scenarios()) == sorted(CASES)
+    # and the corridor, whose platoons form from traffic: tests/test_corridor.py
+    assert sorted(p.name for p in bundled_scenarios()) == sorted([*CASES, "corridor"])
 
 
 def test_outputs(run):

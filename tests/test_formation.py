@@ -80,7 +80,7 @@ def test_a_platoon_in_another_lane_is_no_rear_join():
     assert joins == [] and refusals[0].reason == "in lane 1, the platoon in lane 0"
 
 
-@pytest.mark.parametrize(("s", "behind", "dist"), [(460.0, "V1", 15.0), (300.0, "V3", 150.0),
+@pytest.mark.parametrize(("s", "behind", "dist"), [(460.0, "V1", 15.0), (410.0, "V3", 40.0),
                                                     (470.0, "V1", 5.0), (490.0, "V0", 10.0)])  # fmt: skip
 def test_a_truck_beside_a_platoon_cuts_in_behind_the_vehicle_nearest_ahead(s, behind, dist):
     joins, refusals = plan_joins([lone("T1", lane=1, s=s)], [tail()], RULES)
@@ -92,7 +92,7 @@ def test_a_truck_beside_a_platoon_cuts_in_behind_the_vehicle_nearest_ahead(s, be
     assert [(r.truck, r.kind) for r in refusals] == [("T2", "busy")]
 
 
-@pytest.mark.parametrize(("lane", "s"), [(1, 510.0), (1, 240.0), (2, 460.0)])
+@pytest.mark.parametrize(("lane", "s"), [(1, 510.0), (1, 390.0), (2, 460.0)])
 def test_no_cut_in_ahead_of_the_leader_far_behind_or_two_lanes_away(lane, s):
     assert plan_joins([lone("T1", lane=lane, s=s)], [tail()], RULES) == ([], [])
 

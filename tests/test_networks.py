@@ -147,12 +147,14 @@ def test_ramp_arc_is_gentle(ramp: sumolib.net.Net) -> None:
 _DECIMAL = re.compile(r"-?\d+\.\d+")
 
 
-def test_ramp_sources_match_the_generator() -> None:
+@pytest.mark.parametrize("name", ["ramp_highway", "corridor"])
+def test_ramp_sources_match_the_generator(name: str) -> None:
     """The committed sources are the generator's text; its coordinates, printed to 1 mm from
     this machine's libm (sin, cos), within 2 mm (a rounding the other way)."""
     build = _load_build()
-    for kind, text in zip(("nod", "edg", "con"), build.ramp_sources(), strict=True):
-        committed = (NETS / f"ramp_highway.{kind}.xml").read_text()
+    sources = build.ramp_sources() if name == "ramp_highway" else build.corridor_sources()
+    for kind, text in zip(("nod", "edg", "con"), sources, strict=True):
+        committed = (NETS / f"{name}.{kind}.xml").read_text()
         assert _DECIMAL.sub("#", committed) == _DECIMAL.sub("#", text), kind
         ours = np.array([float(v) for v in _DECIMAL.findall(text)])
         theirs = np.array([float(v) for v in _DECIMAL.findall(committed)])
@@ -251,7 +253,7 @@ def test_rebuild_gives_the_committed_networks(
     pytest.importorskip("sumo")  # the eclipse-sumo wheel (netconvert)
     build = _load_build()
     monkeypatch.setattr(build, "HERE", tmp_path)
-    for name in ("ramp_highway", "straight_highway", "curved_highway"):
+    for name in ("ramp_highway", "straight_highway", "curved_highway", "corridor"):
         for src in NETS.glob(f"{name}.???.xml"):
             if not src.name.endswith(".net.xml"):
                 shutil.copyfile(src, tmp_path / src.name)

@@ -17,9 +17,10 @@ ROOT = Path(__file__).resolve().parent.parent / "sumo_scenarios"
 BUNDLED = sorted(p for p in ROOT.iterdir() if (p / "platoon.toml").exists())
 
 
-def test_nine_bundled_scenarios():
+def test_ten_bundled_scenarios():
+    """The nine of one platoon each, and the corridor (platoons from traffic)."""
     assert [p.name for p in BUNDLED] == [
-        "aggressive_traffic", "cut_in_constant_speed", "cut_in_varying_speed",
+        "aggressive_traffic", "corridor", "cut_in_constant_speed", "cut_in_varying_speed",
         "cut_out_constant_speed", "cut_out_varying_speed", "detector_cut_in", "following_curved",
         "off_ramp_cut_out", "on_ramp_cut_in",
     ]  # fmt: skip
@@ -29,6 +30,9 @@ def test_nine_bundled_scenarios():
 def test_bundled_scenario_loads(folder):
     s = load_scenario(folder / "scenario.sumocfg")
     assert s.step_length == s.controller.inner_loop.tau2 == 0.05
+    if folder.name == "corridor":  # tests/test_corridor.py
+        assert s.formation is not None and s.platoons == ()
+        return
     assert s.leader == "V0" and s.members
     assert set(s.controlled) <= s.vehicle_ids
     # network sources beside the network (DESIGN.md §4)

@@ -8,7 +8,8 @@ a rebuild from unchanged sources gives byte-identical files.
 
 ``python build.py --write-curved-sources`` first rewrites ``curved_highway.nod.xml`` and
 ``curved_highway.edg.xml`` from the geometry constants below (the arc's shape points), then builds;
-``--write-ramp-sources`` likewise rewrites the three sources of ``ramp_highway``.
+``--write-ramp-sources`` likewise rewrites the three sources of ``ramp_highway``, and
+``--write-corridor-sources`` those of ``corridor``.
 
 Networks
 --------
@@ -46,6 +47,16 @@ ramp_highway
     without a lateral step. SUMO's lane lengths are shorter by the junctions (1.5 m at the
     ramps' junctions, 4 m each side of merge_end and diverge_begin).
 
+corridor
+    The same cross-section, 11 km of motorway with two on-ramps and two off-ramps (the
+    junctions as in ``ramp_highway``) and two arcs drawn with a shape point every 20 m, for
+    platoons formed from traffic (issue #20): edges ``main_0`` (s = 0 - 1500), ``merge_1``
+    (1500 - 1800, on-ramp ``onramp_1``), ``main_1`` (1800 - 4500, a left arc of R = 1500 m at
+    s = 2500 - 3700), ``diverge_1`` (4500 - 4750, off-ramp ``offramp_1``), ``main_2``
+    (4750 - 6000), ``merge_2`` (6000 - 6300, ``onramp_2``), ``main_3`` (6300 - 9300, a right arc
+    of R = 1200 m at s = 7000 - 8200), ``diverge_2`` (9300 - 9550, ``offramp_2``), ``main_4``
+    (9550 - 11000).
+
 The 3-lane edges use ``spreadType="center"``: the node/shape line is the middle of the carriageway
 (lane 1's centreline), lane 0 is the rightmost lane, 3.75 m to the right of it.
 
@@ -56,6 +67,7 @@ null device on every platform (SUMO requires the ``file`` attribute).
 
 from __future__ import annotations
 
+import itertools
 import math
 import subprocess
 import sys
@@ -357,12 +369,143 @@ def build(name: str) -> Path:
     return out
 
 
+# corridor geometry (s along the carriageway's centre, as for ramp_highway)
+CORRIDOR_END = 11000.0  # [m]
+CORRIDOR_MERGES = ((1500.0, 1800.0), (6000.0, 6300.0))  # s ranges of the acceleration lanes
+CORRIDOR_DIVERGES = ((4500.0, 4750.0), (9300.0, 9550.0))  # s ranges of the deceleration lanes
+#: The arcs: (start, end, signed radius: + left, - right) [m]
+CORRIDOR_ARCS = ((2500.0, 3700.0, 1500.0), (7000.0, 8200.0, -1200.0))
+ONRAMP_LENGTH = 700.0  # the on-ramp's length beside the road before its merge [m]
+
+
+def _corridor_frame(s: float) -> tuple[float, float, float]:
+    """``(x, y, heading)`` of the corridor's centre line at ``s``: straights and arcs."""
+    x = y = h = 0.0
+    at = 0.0
+    for a0, a1, radius in CORRIDOR_ARCS:
+        if s <= a0:
+            break
+        x, y = x + (a0 - at) * math.cos(h), y + (a0 - at) * math.sin(h)  # the straight before
+        end = min(s, a1)
+        phi = (end - a0) / radius  # signed turn
+        x += radius * (math.sin(h + phi) - math.sin(h))
+        y += -radius * (math.cos(h + phi) - math.cos(h))
+        h += phi
+        at = end
+        if s <= a1:
+            return x, y, h
+    return x + (s - at) * math.cos(h), y + (s - at) * math.sin(h), h
+
+
+def _corridor_point(s: float, d: float) -> tuple[float, float]:
+    """The point ``d`` to the left (right if negative) of the corridor's centre line at ``s``."""
+    x, y, h = _corridor_frame(s)
+    return x - d * math.sin(h), y + d * math.cos(h)
+
+
+def _corridor_stations(s0: float, s1: float) -> list[float]:
+    """``s0``, ``s1``, every multiple of ``RAMP_STEP`` between them and the arcs' ends."""
+    inner = {
+        k * RAMP_STEP
+        for k in range(math.ceil(s0 / RAMP_STEP), math.floor(s1 / RAMP_STEP) + 1)
+        if s0 < k * RAMP_STEP < s1
+    }
+    inner |= {a for a0, a1, _ in CORRIDOR_ARCS for a in (a0, a1) if s0 < a < s1}
+    return [s0, *sorted(inner), s1]
+
+
+def corridor_sources() -> tuple[str, str, str]:
+    """The plain-XML sources of ``corridor``: node, edge and connection files (as text)."""
+    half = 0.5 * LANE_WIDTH
+    lane0_4 = -2.0 * LANE_WIDTH
+    (m10, m11), (m20, m21) = CORRIDOR_MERGES
+    (d10, d11), (d20, d21) = CORRIDOR_DIVERGES
+    cuts = [0.0, m10, m11, d10, d11, m20, m21, d20, d21, CORRIDOR_END]
+    names = ["main_0", "merge_1", "main_1", "diverge_1", "main_2", "merge_2", "main_3",
+             "diverge_2", "main_4"]  # fmt: skip
+    nodes = {f"n{i}": _corridor_point(c, 0.0) for i, c in enumerate(cuts)}
+
+    def shape(s0: float, s1: float, d_of_s: Callable[[float], float]) -> list[tuple[float, float]]:
+        return [_corridor_point(x, d_of_s(x)) for x in _corridor_stations(s0, s1)]
+
+    edges = []
+    for i, name in enumerate(names):
+        four = name.startswith(("merge", "diverge"))
+        lanes = LANES + 1 if four else LANES
+        d = -half if four else 0.0
+        edges.append((name, f"n{i}", f"n{i + 1}", lanes, shape(cuts[i], cuts[i + 1],
+                                                                lambda _, d=d: d)))  # fmt: skip
+    for k, (m0, _m1) in enumerate(CORRIDOR_MERGES, start=1):
+        start = m0 - ONRAMP_LENGTH
+        bend = m0 - (ONRAMP_CURVE - ONRAMP_START) * (ONRAMP_LENGTH / (RAMP_MERGE[0] - ONRAMP_START))
+
+        def on_d(x: float, m0: float = m0, bend: float = bend) -> float:
+            if x <= bend:
+                return -RAMP_OFFSET
+            return -RAMP_OFFSET + (lane0_4 + RAMP_OFFSET) * _smoothstep((x - bend) / (m0 - bend))
+
+        nodes[f"onramp_{k}_start"] = _corridor_point(start, -RAMP_OFFSET)
+        edges.append((f"onramp_{k}", f"onramp_{k}_start", f"n{cuts.index(m0)}", 1,
+                      shape(start, m0, on_d)))  # fmt: skip
+    for k, (_d0, d1) in enumerate(CORRIDOR_DIVERGES, start=1):
+        stop = d1 + OFFRAMP_CURVE + OFFRAMP_STRAIGHT
+
+        def off_d(x: float, d1: float = d1) -> float:
+            u = min(1.0, (x - d1) / OFFRAMP_CURVE)
+            return lane0_4 + (-RAMP_OFFSET - lane0_4) * _smoothstep(u)
+
+        nodes[f"offramp_{k}_end"] = _corridor_point(stop, -RAMP_OFFSET)
+        edges.append((f"offramp_{k}", f"n{cuts.index(d1)}", f"offramp_{k}_end", 1,
+                      shape(d1, stop, off_d)))  # fmt: skip
+    header = '<?xml version="1.0" encoding="UTF-8"?>\n'
+    xsd = 'xmlns:xsi="http://www.w3.org/2001/XMLSchema-instance" xsi:noNamespaceSchemaLocation='
+    note = ("<!-- Generated by build.py (option write-corridor-sources): an 11 km 3-lane "
+            "motorway with two on-ramps,\n     two off-ramps and two arcs; see build.py's "
+            "docstring. -->\n")  # fmt: skip
+    nod = [header, note, f'<nodes {xsd}"http://sumo.dlr.de/xsd/nodes_file.xsd">\n']
+    for nid, (x, y) in nodes.items():
+        nod.append(f'    <node id="{nid}" x="{_fmt(x)}" y="{_fmt(y)}" type="priority"/>\n')
+    nod.append("</nodes>\n")
+    edg = [header, note, f'<edges {xsd}"http://sumo.dlr.de/xsd/edges_file.xsd">\n']
+    for eid, frm, to, lanes, pts in edges:
+        txt = " ".join(f"{_fmt(x)},{_fmt(y)}" for x, y in pts)
+        prio = 10 if lanes >= LANES else 5
+        edg.append(
+            f'    <edge id="{eid}" from="{frm}" to="{to}" priority="{prio}" numLanes="{lanes}" '
+            f'speed="{SPEED:.2f}" width="{LANE_WIDTH:.2f}" spreadType="center" '
+            f'disallow="pedestrian bicycle"\n          shape="{txt}"/>\n'
+        )
+    edg.append("</edges>\n")
+    through = [(i, i + 1) for i in range(LANES)]
+    cons: list[tuple[str, str, int, int]] = []
+    for a, b in itertools.pairwise(names):
+        if b.startswith(("merge", "diverge")):
+            cons += [(a, b, x, y) for x, y in through]
+        else:
+            cons += [(a, b, y, x) for x, y in through]
+    cons += [("onramp_1", "merge_1", 0, 0), ("onramp_2", "merge_2", 0, 0)]
+    cons += [("diverge_1", "offramp_1", 0, 0), ("diverge_2", "offramp_2", 0, 0)]
+    con = [header, note, f'<connections {xsd}"http://sumo.dlr.de/xsd/connections_file.xsd">\n']
+    for frm, to, a, b in cons:
+        con.append(f'    <connection from="{frm}" to="{to}" fromLane="{a}" toLane="{b}"/>\n')
+    con.append("</connections>\n")
+    return "".join(nod), "".join(edg), "".join(con)
+
+
+def write_corridor_sources() -> None:
+    """Write ``corridor.nod.xml``, ``.edg.xml`` and ``.con.xml`` from the constants."""
+    for kind, text in zip(("nod", "edg", "con"), corridor_sources(), strict=True):
+        (HERE / f"corridor.{kind}.xml").write_text(text)
+
+
 def main(argv: list[str]) -> int:
     """Build every network of this folder; see the module docstring."""
     if "--write-curved-sources" in argv:
         write_curved_sources()
     if "--write-ramp-sources" in argv:
         write_ramp_sources()
+    if "--write-corridor-sources" in argv:
+        write_corridor_sources()
     names = sorted(p.name.removesuffix(".nod.xml") for p in HERE.glob("*.nod.xml"))
     for name in names:
         print(f"built {build(name).relative_to(HERE.parent.parent)}")

@@ -1,0 +1,86 @@
+"""The bundled ``corridor`` (issue #20), shortened: platoons form from traffic in SUMO.
+
+An 11 km motorway with two on- and two off-ramps and two arcs drawn every 20 m
+(``sumo_scenarios/_networks/build.py``), 1500 veh/h per lane, 15 % trucks of the vType
+``hgv``, half of them platoon-capable (``[formation]``, no vehicle id in ``platoon.toml``). The
+test runs its first 300 s (the whole run is 600 s) with the suite's seed 1 and checks what a
+traffic engineer would look at first: platoons formed, joins at the rear and from the next
+lane, a member leaving at its exit, manoeuvres of different platoons at the same time, and the
+platoon trucks' safety and envelope.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from test_cosim import run_cli
+from variants import Run, envelope_problems
+
+from platoon_cosim.scenario import load_scenario
+
+CORRIDOR = Path(__file__).resolve().parent.parent / "sumo_scenarios" / "corridor"
+END = 300.0  # [s]
+
+
+@pytest.fixture(scope="module")
+def corridor(tmp_path_factory: pytest.TempPathFactory) -> Run:
+    out = tmp_path_factory.mktemp("corridor") / "out"
+    return Run(None, out, run_cli(CORRIDOR, out, END))
+
+
+def reasons(run: Run, prefix: str) -> list[tuple[float, str, str, str]]:
+    ev = run.events
+    hits = ev[ev["reason"].str.startswith(prefix)]
+    return list(zip(hits["t"], hits["vehicle"], hits["reason"], hits["platoon"], strict=True))
+
+
+def test_the_corridor_is_platoons_from_traffic():
+    s = load_scenario(CORRIDOR)
+    assert s.platoons == () and s.formation is not None
+    assert s.formation.types == {"hgv"} and s.formation.penetration == 0.5
+    assert "leader" not in (CORRIDOR / "platoon.toml").read_text()  # no vehicle ids
+    assert s.road is not None and s.road.length > 10_000.0
+    net = (CORRIDOR / "highway.net.xml").read_text()
+    for edge in ("onramp_1", "onramp_2", "offramp_1", "offramp_2"):
+        assert f'<edge id="{edge}"' in net
+
+
+def test_platoons_form_join_and_leave(corridor):
+    f = corridor.summary["formation"]
+    assert f["capable_trucks"] >= 30  # about 7 per minute
+    assert f["platoons_formed"] >= 3, f
+    assert f["joins_completed"] >= 3, f  # rear joins, each within seconds
+    assert f["join_time_s"]["max"] < 30.0, f
+    # cut-in joins from the next lane are requested; each ends completed or handed back
+    asked = reasons(corridor, "join requested:")
+    assert len(asked) >= 1
+    ended = {v for _, v, _, _ in reasons(corridor, "join aborted:")}
+    ended |= {v for _, v, _, _ in reasons(corridor, "join complete:")}
+    assert {v for _, v, _, _ in asked} <= ended
+    # a member whose exit comes leaves its platoon for it (by a cut-out, or handed to SUMO)
+    left = reasons(corridor, "left:") + [
+        r for r in reasons(corridor, "cut-out complete:") if "offramp" in r[2]
+    ]
+    assert left, corridor.events.to_string()
+    assert 0.1 < f["share_km_in_platoon"] < 1.0
+
+
+def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
+    ts = corridor.ts
+    busy = ts[ts["phase"] != "vehicle-following"].groupby("platoon")["t"].agg(["min", "max"])
+    spans = sorted(busy.itertuples())
+    overlap = any(a.max > b.min and b.max > a.min for i, a in enumerate(spans)
+                  for b in spans[i + 1:])  # fmt: skip
+    assert overlap, busy
+
+
+def test_no_collision_and_the_envelope(corridor):
+    s = corridor.summary
+    assert s["collisions_platoon"] == 0, s["collisions"]
+    assert s["min_gap_m"] >= 1.0
+    # collision avoidance may brake beyond the normal envelope (cars squeeze into the gaps of
+    # dense traffic): allowed, as events; the rest of the envelope holds
+    assert not envelope_problems(s, emergency_braking=True), envelope_problems(s)
+    assert s["envelope"]["events"]["emergency_braking"] <= 5
+    assert s["fallbacks"] == 0
