@@ -322,7 +322,7 @@ def drive(
     road_edges = set(road.edges)
     former = None
     if platoon.formation is not None:
-        former = _Former(platoon, platoon.formation, road, world.seed_used or 0)
+        former = _Former(platoon, platoon.formation, road, world, st, runs, owner, rec, plant)
     k = 0
     t = 0.0
     while True:
@@ -338,15 +338,13 @@ def drive(
         for vid in sorted(owner.keys() - st.plants.keys() - st.removed):
             v = step.vehicles.get(vid)
             if v is not None and v.edge_id in road_edges and v.lane_position >= v.length:
-                world.take_over(vid)  # on the platoons' road: from now on the plant drives it
-                st.lengths[vid], st.widths[vid] = v.length, v.width
-                st.max_speeds[vid] = world.max_speed(vid)
-                _sync_plant(st, road, plant, platoon, step, vid)
+                # on the platoons' road: from now on the plant drives it
+                _take_over(world, st, road, plant, platoon, step, vid)
                 ctrl = owner[vid].controller
                 if ctrl is not None and vid not in ctrl.trucks:
                     ctrl.add_truck(vid)
         if former is not None:  # platoons from traffic: joins at the outer instants
-            former.step(step, k, world, st, runs, owner, rec, plant)
+            former.step(step, k)
         t_ctrl0 = time.perf_counter()
         outs: list[tuple[LoopPlatoon, StepOutput, Observation]] = []
         truck_states: dict[str, RoadState] = {}  # every driven truck's, this step (observe)
@@ -381,7 +379,7 @@ def drive(
             out = decide(r.controller, obs, road, spec.lane, requests)
             rec.record(t, out, obs.states, st.plants, step, platoon=spec.name)  # the states at t
             if former is not None:
-                former.completed(t, r, out, rec)
+                former.completed(t, r, out)
             outs.append((r, out, obs))
         if outs:  # forget the road position of the vehicles no platoon sees any more
             for vid in [v for v in st.s_hints if v not in seen]:
@@ -433,7 +431,7 @@ def drive(
         if step.finished:
             break
     if former is not None:
-        rec.formation = former.summary(rec)
+        rec.formation = former.summary()
     for r in runs:  # never silent: a request that never came
         for i, m in enumerate(r.spec.manoeuvres):
             if i not in r.fired:
@@ -459,8 +457,24 @@ class _Former:
     per truck, platoon and reason).
     """
 
-    def __init__(self, run: Platoon, formation: Formation, road: Road, seed: int) -> None:
-        self.run, self.formation, self.road, self.seed = run, formation, road, seed
+    def __init__(
+        self,
+        run: Platoon,
+        formation: Formation,
+        road: Road,
+        world: World,
+        st: LoopState,
+        runs: list[LoopPlatoon],
+        owner: dict[str, LoopPlatoon],
+        rec: Recorder,
+        plant: TruckPlant,
+    ) -> None:
+        self.run, self.formation, self.road = run, formation, road
+        # the loop's own objects, the same for the whole run
+        self.world, self.st, self.runs, self.owner, self.rec, self.plant = (
+            world, st, runs, owner, rec, plant
+        )  # fmt: skip
+        self.seed = world.seed_used or 0
         self.capable: dict[str, bool] = {}  # every vehicle seen -> platoon-capable
         self.lone: set[str] = set()  # capable trucks SUMO's drivers drive
         self.route_end: dict[str, float] = {}  # where each capable truck's route leaves the road
@@ -484,17 +498,7 @@ class _Former:
         # the network's lane connections (a Scenario's; none in the plant world)
         self.connections = getattr(run, "connections", lambda a, b: ())
 
-    def step(
-        self,
-        step: WorldStep,
-        k: int,
-        world: World,
-        st: LoopState,
-        runs: list[LoopPlatoon],
-        owner: dict[str, LoopPlatoon],
-        rec: Recorder,
-        plant: TruckPlant,
-    ) -> None:
+    def step(self, step: WorldStep, k: int) -> None:
         """Draw the new vehicles, finish joins, and plan new ones at the outer instants."""
         f = self.formation
         for vid in step.departed:
@@ -503,26 +507,26 @@ class _Former:
                 continue
             ok = capable(vid, v.type_id, f.types, f.penetration, self.seed)
             self.capable[vid] = ok
-            if ok and vid not in owner and vid not in {r.spec.leader for r in runs}:
+            if ok and vid not in self.owner and vid not in {r.spec.leader for r in self.runs}:
                 self.lone.add(vid)
-                world.watch_vehicle(vid)
+                self.world.watch_vehicle(vid)
         for vid in [v for v in self.lone if v not in step.vehicles]:
             self.lone.discard(vid)  # arrived or teleported
-        self._count(step, runs)
+        self._count(step)
         if k % self.ratio != 0:
             return
-        self._abandoned(step, world, st, owner, rec)
-        for each in runs:
-            self._missed_exits(each, step, world, st, owner, rec)
-        for each in runs:
-            self._hand_over(each, step, world, st, owner, rec)
-        tails = [t for r in runs if (t := self._tail(r, step)) is not None]
-        heads = [h for r in runs if (h := self._head(r, step)) is not None]
+        self._abandoned(step)
+        for each in self.runs:
+            self._missed_exits(each, step)
+        for each in self.runs:
+            self._hand_over(each, step)
+        tails = [t for r in self.runs if (t := self._tail(r, step)) is not None]
+        heads = [h for r in self.runs if (h := self._head(r, step)) is not None]
         merges, refusals = plan_merges(heads, tails, f.rules)
         for m in merges:
-            self._merge(m, step, world, st, runs, owner, rec, plant)
+            self._merge(m, step)
         if merges:
-            tails = [t for r in runs if (t := self._tail(r, step)) is not None]
+            tails = [t for r in self.runs if (t := self._tail(r, step)) is not None]
         lone = [x for vid in sorted(self.lone) if self.retry.get(vid, -math.inf) <= step.time
                 and (x := self._lone(vid, step)) is not None]  # fmt: skip
         joins, more = plan_joins(lone, tails, f.rules)
@@ -531,100 +535,65 @@ class _Former:
             if key not in self.refused:
                 self.refused.add(key)
                 why = f"refused: {r.truck} does not join {r.target}: {r.reason}"
-                rec.event(fsm.Event(step.time, r.truck, "", "", why))
-        by_leader = {r.spec.leader: r for r in runs if not r.ended}
+                self.rec.event(fsm.Event(step.time, r.truck, "", "", why))
+        by_leader = {r.spec.leader: r for r in self.runs if not r.ended}
         for j in joins:
             v = step.vehicles.get(j.truck)
             if v is None:
                 continue
             run = by_leader.get(j.leader)
             if run is None:  # two lone trucks: a new platoon, the front one its leader
-                run = self._new_platoon(j.leader, step, world, runs, rec)
+                run = self._new_platoon(j.leader, step)
                 by_leader[j.leader] = run
             ctrl = run.controller
             assert ctrl is not None
             if j.behind is not None:  # a cut-in join: the paper's cut-in, from its lane
-                self._cut_in(j, run, step, world, st, owner, rec, plant)
+                self._cut_in(j, run, step)
                 continue
             behind = ctrl.state.members[-1] if ctrl.state.members else run.spec.leader
-            self._take(j.truck, run, step, world, st, owner, rec, plant)
+            self._take(j.truck, run, step)
             self.lone.discard(j.truck)
             self.joins += 1
             why = (f"joined: {j.truck} joins {run.spec.name} at its rear behind {behind} "
                    f"({j.gap:.1f} m ahead)")  # fmt: skip
-            rec.event(fsm.Event(step.time, j.truck, "", "", why), platoon=run.spec.name)
-        self._lead(step, world, st, runs)  # the formed platoons' leaders, new ones included
+            self.rec.event(fsm.Event(step.time, j.truck, "", "", why), platoon=run.spec.name)
+        self._lead(step)  # the formed platoons' leaders, new ones included
 
-    def _take(
-        self,
-        vid: str,
-        run: LoopPlatoon,
-        step: WorldStep,
-        world: World,
-        st: LoopState,
-        owner: dict[str, LoopPlatoon],
-        rec: Recorder,
-        plant: TruckPlant,
-    ) -> None:
+    def _take(self, vid: str, run: LoopPlatoon, step: WorldStep) -> None:
         """Take SUMO-driven truck ``vid`` over into the rear of ``run``."""
-        v = step.vehicles[vid]
         ctrl = run.controller
         assert ctrl is not None
-        world.take_over(vid)
-        st.lengths[vid], st.widths[vid] = v.length, v.width
-        st.max_speeds[vid] = world.max_speed(vid)
-        _sync_plant(st, self.road, plant, self.run, step, vid)
+        _take_over(self.world, self.st, self.road, self.plant, self.run, step, vid)
         ctrl.join_rear(vid)
-        owner[vid] = run
+        self.owner[vid] = run
         self.joining[vid] = (run.spec.name, step.time)
-        rec.add_platoon_vehicle(vid)
+        self.rec.add_platoon_vehicle(vid)
         self._exit(vid, run, step)
 
-    def _cut_in(
-        self,
-        j: Join,
-        run: LoopPlatoon,
-        step: WorldStep,
-        world: World,
-        st: LoopState,
-        owner: dict[str, LoopPlatoon],
-        rec: Recorder,
-        plant: TruckPlant,
-    ) -> None:
+    def _cut_in(self, j: Join, run: LoopPlatoon, step: WorldStep) -> None:
         """Take lone truck ``j.truck`` over as a cut-in candidate of ``run`` and request it."""
         assert j.behind is not None
         ctrl = run.controller
         assert ctrl is not None
         vid = j.truck
-        v = step.vehicles[vid]
-        world.take_over(vid)
-        st.lengths[vid], st.widths[vid] = v.length, v.width
-        st.max_speeds[vid] = world.max_speed(vid)
-        _sync_plant(st, self.road, plant, self.run, step, vid)
+        _take_over(self.world, self.st, self.road, self.plant, self.run, step, vid)
         ctrl.add_candidate(vid, j.behind)
-        owner[vid] = run
+        self.owner[vid] = run
         self.lone.discard(vid)
         self.joining[vid] = (run.spec.name, step.time)
         self.cut_ins.add(vid)
         self.joins_cut_in += 1
-        rec.add_platoon_vehicle(vid)
+        self.rec.add_platoon_vehicle(vid)
         why = (f"join requested: {vid} cuts into {run.spec.name} behind {j.behind} from the "
                f"next lane ({j.gap:.1f} m behind it)")  # fmt: skip
         run.pending.append(fsm.Request(fsm.Kind.CUT_IN, vid, j.behind, cause=f"formation: {why}"))
-        rec.event(fsm.Event(step.time, vid, "", "", why), platoon=run.spec.name)
+        self.rec.event(fsm.Event(step.time, vid, "", "", why), platoon=run.spec.name)
         self._exit(vid, run, step)
 
-    def _abandoned(
-        self,
-        step: WorldStep,
-        world: World,
-        st: LoopState,
-        owner: dict[str, LoopPlatoon],
-        rec: Recorder,
-    ) -> None:
+    def _abandoned(self, step: WorldStep) -> None:
         """Cut-in joins that ended without the truck in the platoon: it goes back to SUMO."""
         for vid in [v for v in self.cut_ins if v in self.joining]:
-            run = owner.get(vid)
+            run = self.owner.get(vid)
             ctrl = run.controller if run is not None else None
             if run is None or ctrl is None:
                 continue
@@ -635,27 +604,19 @@ class _Former:
             if any(r.vehicle == vid for r in busy):
                 continue  # requested, queued or under way
             ctrl.remove_truck(vid)
-            world.release(vid)
-            st.plants.pop(vid, None)
-            owner.pop(vid, None)
+            self.world.release(vid)
+            self.st.plants.pop(vid, None)
+            self.owner.pop(vid, None)
             del self.joining[vid]
             self.aborted += 1
             self.lone.add(vid)  # it may try again, later
             self.retry[vid] = step.time + JOIN_RETRY_S
-            rec.event(fsm.Event(step.time, vid, "", "",
+            self.rec.event(fsm.Event(step.time, vid, "", "",
                                 f"join aborted: {vid} is not in {run.spec.name} (its cut-in "
                                 "ended without it): SUMO's driver takes it back"),
                       platoon=run.spec.name)  # fmt: skip
 
-    def _missed_exits(
-        self,
-        run: LoopPlatoon,
-        step: WorldStep,
-        world: World,
-        st: LoopState,
-        owner: dict[str, LoopPlatoon],
-        rec: Recorder,
-    ) -> None:
+    def _missed_exits(self, run: LoopPlatoon, step: WorldStep) -> None:
         """A member whose exit cut-out ended without it leaving goes back to SUMO's driver.
 
         Its cut-out to its ramp's side (requested by its exit trigger) was aborted (no safe
@@ -670,18 +631,18 @@ class _Former:
         n = len(run.spec.manoeuvres)
         for i, m in enumerate(run.exits):
             vid = m.request.vehicle
-            if n + i not in run.fired or vid not in state.members or vid not in st.plants:
+            if n + i not in run.fired or vid not in state.members or vid not in self.st.plants:
                 continue
             busy = [*([state.active] if state.active else []), *state.queue, *run.pending]
             if any(r.vehicle == vid for r in busy):
                 continue
             ctrl.remove_truck(vid)
-            world.release(vid)
-            st.plants.pop(vid, None)
-            st.removed.add(vid)
-            owner.pop(vid, None)
+            self.world.release(vid)
+            self.st.plants.pop(vid, None)
+            self.st.removed.add(vid)
+            self.owner.pop(vid, None)
             self.joining.pop(vid, None)
-            rec.event(fsm.Event(step.time, vid, "", "",
+            self.rec.event(fsm.Event(step.time, vid, "", "",
                                 f"left: {vid} leaves {run.spec.name} where it is: its cut-out "
                                 f"for {m.trigger.describe()} ended without it (SUMO's driver "
                                 "takes it to its exit)"), platoon=run.spec.name)  # fmt: skip
@@ -697,21 +658,13 @@ class _Former:
         if trigger is not None:
             run.exits.append(Manoeuvre(fsm.Request(fsm.Kind.CUT_OUT, vid), trigger))
 
-    def _hand_over(
-        self,
-        run: LoopPlatoon,
-        step: WorldStep,
-        world: World,
-        st: LoopState,
-        owner: dict[str, LoopPlatoon],
-        rec: Recorder,
-    ) -> None:
+    def _hand_over(self, run: LoopPlatoon, step: WorldStep) -> None:
         """A leader that leaves the road: its first member leads on, handed to SUMO's driver.
 
         The leader leaves when it is on an edge off the road (its exit; a junction's internal
-        edge still counts as the road) or gone from the world. Up to there its platoon follows
+        edge still counts as the road) or gone from the self.world. Up to there its platoon follows
         it, in its own lane. The first member is then released to SUMO's driver (from its
-        plant's speed), with the old leader no longer ahead of it in its lane (SUMO's driver
+        self.plant's speed), with the old leader no longer ahead of it in its lane (SUMO's driver
         would brake hard to open its own time gap behind it), and keeps its lane as a leader;
         the others follow it as before. A leader without members leaves its platoon dissolved.
         """
@@ -729,53 +682,43 @@ class _Former:
         members = ctrl.state.members
         if not members:
             run.controller, run.dissolved = None, True
-            rec.event(fsm.Event(step.time, leader, "", "",
+            self.rec.event(fsm.Event(step.time, leader, "", "",
                                 f"dissolved: {run.spec.name}: {leader} leaves ({why})"),
                       platoon=run.spec.name)  # fmt: skip
             return
         first, rest = members[0], members[1:]
-        speed = float(st.plants[first][3]) if first in st.plants else math.nan
-        world.release(first)  # SUMO drives it on from the plant's pose and speed
-        st.plants.pop(first, None)
-        owner.pop(first, None)
+        speed = float(self.st.plants[first][3]) if first in self.st.plants else math.nan
+        self.world.release(first)  # SUMO drives it on from the self.plant's pose and speed
+        self.st.plants.pop(first, None)
+        self.owner.pop(first, None)
         self.joining.pop(first, None)
         new = PlatoonController(run.params, first, [])
         for vid in rest:
             new.join_rear(vid, formed=vid not in self.joining)
         run.controller = new
         run.spec = replace(run.spec, leader=first, members=tuple(rest))
-        world.hold_lane(first)
+        self.world.hold_lane(first)
         run.held = True
         self.formed.add(run.spec.name)  # its leader drives as a formed platoon's
-        rec.event(fsm.Event(step.time, leader, "", "",
+        self.rec.event(fsm.Event(step.time, leader, "", "",
                             f"handed over: {leader} leaves {run.spec.name} ({why}); {first} "
                             f"leads it, handed to SUMO's driver at {speed:.1f} m/s"),
                   platoon=run.spec.name)  # fmt: skip
 
-    def _merge(
-        self,
-        m: Merge,
-        step: WorldStep,
-        world: World,
-        st: LoopState,
-        runs: list[LoopPlatoon],
-        owner: dict[str, LoopPlatoon],
-        rec: Recorder,
-        plant: TruckPlant,
-    ) -> None:
+    def _merge(self, m: Merge, step: WorldStep) -> None:
         """Platoon ``m.platoon`` joins the rear of ``m.into``: its leader is taken over."""
-        by_name = {r.spec.name: r for r in runs}
+        by_name = {r.spec.name: r for r in self.runs}
         back, front = by_name[m.platoon], by_name[m.into]
         assert back.controller is not None and front.controller is not None
         members = back.controller.state.members
         ahead = front.controller.state.members
         behind = ahead[-1] if ahead else front.spec.leader
         leader = back.spec.leader
-        self._take(leader, front, step, world, st, owner, rec, plant)
+        self._take(leader, front, step)
         for vid in members:  # they keep their plants, places and predecessors
             front.controller.join_rear(vid, formed=vid not in self.joining)
             self._exit(vid, front, step)
-            owner[vid] = front
+            self.owner[vid] = front
             if vid in self.joining:
                 self.joining[vid] = (front.spec.name, self.joining[vid][1])
         back.controller, back.merged_into = None, front.spec.name
@@ -784,10 +727,10 @@ class _Former:
         why = (f"merged: {back.spec.name} ({', '.join([leader, *members])}) joins "
                f"{front.spec.name} at its rear behind {behind} ({m.gap:.1f} m ahead); "
                f"{front.spec.name} has {size} vehicles")  # fmt: skip
-        rec.event(fsm.Event(step.time, leader, "", "", why), platoon=front.spec.name)
+        self.rec.event(fsm.Event(step.time, leader, "", "", why), platoon=front.spec.name)
 
     def _head(self, run: LoopPlatoon, step: WorldStep) -> Head | None:
-        """A platoon's front; None before its controller runs or without its leader."""
+        """A platoon's front; None before its controller self.runs or without its leader."""
         ctrl = run.controller
         leader = run.spec.leader
         v = step.vehicles.get(leader)
@@ -805,8 +748,8 @@ class _Former:
         """The platoon's manoeuvre in progress or queued, or a join in progress ("" if none)."""
         ctrl = run.controller
         assert ctrl is not None
-        st = ctrl.state
-        busy = [*([st.active] if st.active else []), *st.queue]
+        state = ctrl.state
+        busy = [*([state.active] if state.active else []), *state.queue]
         if busy:
             return f"{busy[0].kind.value} of {busy[0].vehicle}"
         if ctrl.faults:
@@ -816,24 +759,22 @@ class _Former:
             return JOINING
         return ""
 
-    def _new_platoon(
-        self, leader: str, step: WorldStep, world: World, runs: list[LoopPlatoon], rec: Recorder
-    ) -> LoopPlatoon:
+    def _new_platoon(self, leader: str, step: WorldStep) -> LoopPlatoon:
         """A platoon led by lone truck ``leader`` (its members join it next)."""
         first = self.run.first
         me = _reading_state(self.road, step.vehicles[leader], {})
         lane = nearest_lane(me.d, self.road.lane_offsets())
-        spec = PlatoonSpec(name=f"P{len(runs)}", leader=leader, members=(),
+        spec = PlatoonSpec(name=f"P{len(self.runs)}", leader=leader, members=(),
                            topology=first.topology, lane=lane, spacing=first.spacing,
                            truck_speed_limit=first.truck_speed_limit)  # fmt: skip
         params = self.run.coordinator_params(spec)
         run = LoopPlatoon(spec, params, PlatoonController(params, leader, []), held=True)
         self.formed.add(spec.name)
-        world.hold_lane(leader)
-        runs.append(run)
+        self.world.hold_lane(leader)
+        self.runs.append(run)
         self.lone.discard(leader)
-        rec.add_platoon(spec)
-        rec.event(fsm.Event(step.time, leader, "", "",
+        self.rec.add_platoon(spec)
+        self.rec.event(fsm.Event(step.time, leader, "", "",
                             f"formed: {spec.name} led by {leader} in lane {lane}"),
                   platoon=spec.name)  # fmt: skip
         return run
@@ -851,19 +792,19 @@ class _Former:
         return Lone(vid, lane, v.speed, me.s, step.leaders.get(vid), left)
 
     def _tail(self, run: LoopPlatoon, step: WorldStep) -> Tail | None:
-        """A platoon's rear end; None before its controller runs or without its leader."""
+        """A platoon's rear end; None before its controller self.runs or without its leader."""
         ctrl = run.controller
         leader = run.spec.leader
         if ctrl is None or leader not in step.vehicles:
             return None
-        st = ctrl.state
-        last = st.members[-1] if st.members else leader
+        state = ctrl.state
+        last = state.members[-1] if state.members else leader
         what = self._busy(run)
-        chain = tuple((vid, _reading_state(self.road, v, {}).s) for vid in (leader, *st.members)
+        chain = tuple((vid, _reading_state(self.road, v, {}).s) for vid in (leader, *state.members)
                       if (v := step.vehicles.get(vid)) is not None)  # fmt: skip
         s_last = chain[-1][1] if chain and chain[-1][0] == last else math.nan
         left = self._route_left(leader, s_last, step)
-        return Tail(run.spec.name, leader, last, run.spec.lane, 1 + len(st.members), what, left,
+        return Tail(run.spec.name, leader, last, run.spec.lane, 1 + len(state.members), what, left,
                     chain)  # fmt: skip
 
     def _route_left(self, vid: str, s: float, step: WorldStep) -> float:
@@ -883,12 +824,12 @@ class _Former:
             end = self.route_end[vid] = self.road.edge_span(last)[1]
         return end - s
 
-    def _count(self, step: WorldStep, runs: list[LoopPlatoon]) -> None:
+    def _count(self, step: WorldStep) -> None:
         """Each step: the capable trucks' distance (in a platoon or not) and platoon sizes."""
         dt = self.run.step_length
         grouped: set[str] = set()
         active = 0
-        for r in runs:
+        for r in self.runs:
             if r.controller is None or not r.controller.state.members:
                 continue
             members = r.controller.state.members
@@ -905,10 +846,10 @@ class _Former:
                 if vid in grouped:
                     self.km[1] += v.speed * dt
 
-    def summary(self, rec: Recorder) -> dict[str, Any]:
+    def summary(self) -> dict[str, Any]:
         """The fleet's formation figures for ``summary.json`` (README, "Outputs")."""
         times = np.asarray(self.join_times, dtype=float)
-        waits = [w for p in rec.queue_waits().values() for w in p]
+        waits = [w for p in self.rec.queue_waits().values() for w in p]
         return {
             "capable_trucks": sum(self.capable.values()),
             "platoons_formed": len(self.formed),
@@ -927,11 +868,11 @@ class _Former:
             "share_km_in_platoon": self.km[1] / self.km[0] if self.km[0] > 0 else None,
             # platoon-seconds by size (its leader included)
             "size_seconds": {str(k): v for k, v in sorted(self.size_time.items())},
-            "requests_queued": sum(e.reason.startswith("queued:") for e in rec.events),
+            "requests_queued": sum(e.reason.startswith("queued:") for e in self.rec.events),
             "queue_wait_max_s": max(waits) if waits else None,
         }
 
-    def completed(self, t: float, run: LoopPlatoon, out: StepOutput, rec: Recorder) -> None:
+    def completed(self, t: float, run: LoopPlatoon, out: StepOutput) -> None:
         """``join complete:`` for each of ``run``'s joining trucks whose gap has closed.
 
         It is a member, its formation ramp ended and its spacing error is within
@@ -952,10 +893,10 @@ class _Former:
             if placed and ctrl.state.active is None and e is not None and abs(e[0]) <= JOINED_M:
                 del self.joining[vid]
                 self.join_times.append(t - t0)
-                rec.event(fsm.Event(t, vid, "", "", f"join complete: {vid} in {name} after "
+                self.rec.event(fsm.Event(t, vid, "", "", f"join complete: {vid} in {name} after "
                                     f"{t - t0:.1f} s"), platoon=name)  # fmt: skip
 
-    def _lead(self, step: WorldStep, world: World, st: LoopState, runs: list[LoopPlatoon]) -> None:
+    def _lead(self, step: WorldStep) -> None:
         """Hold each formed platoon's leader to an acceleration its members can follow.
 
         SUMO's driver of a lone truck accelerates at its vType's ``accel`` at any speed; the
@@ -971,7 +912,7 @@ class _Former:
         ``catch_up_margin``; it slows at that deceleration at most.
         """
         veh = self.run.controller.vehicle
-        for run in runs:
+        for run in self.runs:
             if run.spec.name not in self.formed or run.controller is None:
                 continue
             v = step.vehicles.get(run.spec.leader)
@@ -983,14 +924,14 @@ class _Former:
             joining = self._busy(run) == JOINING
             if joining:  # a member catches up: the leader holds its speed
                 a = 0.0
-            world.set_accel(run.spec.leader, max(a, LEADER_ACCEL_MIN))
+            self.world.set_accel(run.spec.leader, max(a, LEADER_ACCEL_MIN))
             # and stays catch_up_margin below the slowest member's speed limiter, so that the
             # member can catch up at all (at its limiter it could not)
             members = run.controller.state.members
-            limiter = min((st.max_speeds.get(m, math.inf) for m in members), default=math.inf)
+            limiter = min((self.st.max_speeds.get(m, math.inf) for m in members), default=math.inf)
             hold = limiter - self.formation.rules.catch_up_margin
             if joining and math.isfinite(hold):
-                world.set_speed(run.spec.leader, min(v.speed, max(hold, 0.0)))
+                self.world.set_speed(run.spec.leader, min(v.speed, max(hold, 0.0)))
                 self.approaching.add(run.spec.leader)
                 continue
             # behind another platoon within the look-ahead: approach it at catch_up_margin, so
@@ -1000,24 +941,23 @@ class _Former:
             gap = ahead[1] if ahead is not None else math.inf
             other = step.vehicles.get(ahead[0]) if ahead is not None else None
             near = gap <= self.formation.rules.look_ahead
-            if near and other is not None and other.id in self.platooned(runs):
+            if near and other is not None and other.id in self.platooned():
                 # braking at APPROACH_DECELERATION brings it to catch_up_margin at APPROACH_GAP_M
                 room = max(gap - APPROACH_GAP_M, 0.0)
                 margin = max(self.formation.rules.catch_up_margin,
                              math.sqrt(2.0 * APPROACH_DECELERATION * room))  # fmt: skip
                 target = other.speed + margin
                 slower = v.speed - APPROACH_DECELERATION * self.ratio * self.run.step_length
-                world.set_speed(run.spec.leader, max(target, slower))
+                self.world.set_speed(run.spec.leader, max(target, slower))
                 self.approaching.add(run.spec.leader)
             elif run.spec.leader in self.approaching:
-                world.set_speed(run.spec.leader, -1.0)  # back to SUMO's own speed
+                self.world.set_speed(run.spec.leader, -1.0)  # back to SUMO's own speed
                 self.approaching.discard(run.spec.leader)
 
-    @staticmethod
-    def platooned(runs: list[LoopPlatoon]) -> set[str]:
+    def platooned(self) -> set[str]:
         """Every vehicle of a running platoon, its leader included."""
         out: set[str] = set()
-        for r in runs:
+        for r in self.runs:
             if r.controller is not None:
                 out.add(r.spec.leader)
                 out.update(r.controller.state.members)
@@ -1298,6 +1238,26 @@ def _reading_state(road: Road, v: VehicleReading, hints: dict[str, float]) -> Ro
     v_x = v.speed * road.speed_scale(v.edge_id, v.lane_index)  # along the road's geometry
     return RoadState(s=pose.s, d=pose.d, psi=pose.psi_rel, v_x=v_x, curvature=pose.curvature,
                      length=v.length, width=v.width)  # fmt: skip
+
+
+def _take_over(
+    world: World,
+    st: LoopState,
+    road: Road,
+    plant: TruckPlant,
+    platoon: Platoon,
+    step: WorldStep,
+    vid: str,
+) -> None:
+    """Take truck ``vid`` over from the world's driver: its plant starts from its pose and speed.
+
+    Its length and width, and its speed limiter (its vType's ``maxSpeed``) are read once, here.
+    """
+    v = step.vehicles[vid]
+    world.take_over(vid)
+    st.lengths[vid], st.widths[vid] = v.length, v.width
+    st.max_speeds[vid] = world.max_speed(vid)
+    _sync_plant(st, road, plant, platoon, step, vid)
 
 
 def _sync_plant(

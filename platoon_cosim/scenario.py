@@ -588,6 +588,8 @@ def load_scenario(sumocfg: Path) -> Scenario:
     )
     scenario = replace(scenario, faults=faults)
     _check_depart_speeds(scenario.controlled, parsed, speeds)
+    if scenario.formation is not None:
+        _check_formation_spacing(scenario.first.spacing, toml_path, scenario.formation, parsed)
     for (where, entry), spec in zip(entries, scenario.platoons, strict=True):
         key = f"{where}.spacing.d0" if "spacing" in entry else "spacing.d0"
         _check_standstill_spacing(spec.spacing, toml_path, spec.leader, spec.controlled, parsed,
@@ -679,6 +681,35 @@ def _formation(
     rules = from_table(FormationParams, {k: v for k, v in table.items() if k in rule_keys}, path,
                        "formation")  # fmt: skip
     return Formation(frozenset(types), float(share), rules)
+
+
+def _check_formation_spacing(
+    spacing: Spacing, path: Path, formation: Formation, routes: _Routes
+) -> None:
+    """``d0`` leaves the standstill gap between two platoon-capable trucks of the longest vType.
+
+    The platoons formed from traffic take the first platoon's spacing (``[spacing]``): two
+    trucks of the longest capable vType must not touch at standstill
+    (:func:`_check_standstill_spacing`'s rule).
+    """
+    lengths = []
+    for vt in sorted(formation.types):
+        raw = routes.vtypes.get(vt, (path, None))[1]
+        try:
+            lengths.append((float(raw) if raw is not None else ASSUMED_LENGTH, vt))
+        except ValueError:
+            continue  # refused with its file and key by _length where a vehicle uses it
+    if not lengths:
+        return
+    length, vt = max(lengths)
+    need = length + STANDSTILL_GAP
+    if spacing.d0 < need - 1e-9:
+        raise ScenarioError(
+            path, "spacing.d0",
+            f"d0 = {spacing.d0} m is too short for the platoons formed from traffic: two trucks "
+            f"of vType {vt!r} ({length} m) need their length plus the standstill gap of "
+            f"{STANDSTILL_GAP} m centre to centre: expected d0 >= {round(need, 3)} m",
+        )  # fmt: skip
 
 
 def _platoon_entries(data: Mapping[str, Any], path: Path) -> list[tuple[str, Mapping[str, Any]]]:

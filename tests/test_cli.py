@@ -379,3 +379,20 @@ def test_the_fcd_choices_are_the_adapters():
     from platoon_cosim import cli, sumo_adapter
 
     assert cli.FCD_CHOICES is sumo_adapter.FCD_CHOICES
+
+
+def test_init_from_the_corridor_gives_platoons_from_traffic(tmp_path, capsys):
+    """``init --from corridor``: [formation] and plain SUMO routes, no vehicle id in
+    platoon.toml; a user's own vType in their routes joins by listing it (issue #20)."""
+    from platoon_cosim.scenario import load_scenario
+
+    assert main(["init", str(tmp_path / "mine"), "--from", "corridor"]) == 0
+    toml = tmp_path / "mine" / "platoon.toml"
+    assert "[formation]" in toml.read_text() and "leader" not in toml.read_text()
+    routes = tmp_path / "mine" / "routes.rou.xml"
+    text = routes.read_text()
+    routes.write_text(text.replace('<vType id="car"', '<vType id="my_truck" vClass="truck" '
+                                   'length="12.5"/>\n    <vType id="car"', 1))  # fmt: skip
+    toml.write_text(toml.read_text().replace('vtypes = ["hgv"]', 'vtypes = ["hgv", "my_truck"]'))
+    s = load_scenario(tmp_path / "mine")
+    assert s.formation is not None and s.formation.types == {"hgv", "my_truck"}

@@ -472,3 +472,16 @@ def test_mistakes_in_formation_are_named(scenario_dir, old, new, match):
         load_scenario(scenario_dir / "scenario.sumocfg")
     assert e.value.path.name == "platoon.toml"
     assert re.search(match, str(e.value)), str(e.value)
+
+
+def test_d0_too_short_for_the_longest_capable_truck_is_refused(scenario_dir):
+    """Formed platoons take [spacing]: two 16 m trucks at d0 = 16 m would touch at standstill."""
+    edit(scenario_dir / "routes.rou.xml", '<vType id="car"',
+         '<vType id="long_hgv" vClass="truck" length="16.0"/>\n    <vType id="car"')  # fmt: skip
+    toml = scenario_dir / "platoon.toml"
+    toml.write_text(toml.read_text().replace("d0 = 20.0", "d0 = 16.0")
+                    + '\n[formation]\nvtypes = ["truck", "long_hgv"]\n')  # fmt: skip
+    with pytest.raises(ScenarioError, match=r"spacing.d0: d0 = 16.0 m is too short for the "
+                       r"platoons formed from traffic: two trucks of vType 'long_hgv' \(16.0 m\) "
+                       r"need .* expected d0 >= 18.0 m"):  # fmt: skip
+        load_scenario(scenario_dir / "scenario.sumocfg")
