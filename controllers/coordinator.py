@@ -234,6 +234,35 @@ class PlatoonController:
                                  left=False, started=None, lc_started=None, origin=None,
                                  slot=None)  # fmt: skip
 
+    def hand_over(self) -> str:
+        """The first member becomes the leader (the old one leaves); returns its id.
+
+        The manoeuvres in progress or queued go on: a slot or request behind the old leader is
+        behind the new one. The new leader's own controllers go (the world's driver drives it).
+        Not while the first member has a manoeuvre of its own in progress (the caller waits).
+        """
+        st = self.state
+        first = st.members[0]
+        old = self.leader
+        for table in (self.trucks, self.faults, self._failed, self._forming, self._settling,
+                      self._steady):  # fmt: skip
+            table.pop(first, None)
+        if self._monitor is not None:
+            self._monitor.forget(first)
+
+        def behind(x: str | None) -> str | None:
+            return first if x in (old, first) else x
+
+        outsiders = tuple((o[0], behind(o[1]) or first, o[2]) for o in st.outsiders)
+        queue = tuple(replace(r, behind=behind(r.behind)) if r.behind else r for r in st.queue)
+        active = st.active
+        if active is not None and active.behind:
+            active = replace(active, behind=behind(active.behind))
+        self.state = replace(st, members=st.members[1:], outsiders=outsiders, queue=queue,
+                             active=active)  # fmt: skip
+        self.leader = first
+        return first
+
     def join_rear(self, vid: str, *, formed: bool = False) -> None:
         """Truck ``vid``, just taken over behind the last member, becomes the platoon's last.
 

@@ -611,10 +611,9 @@ class _Former:
             self.aborted += 1
             self.lone.add(vid)  # it may try again, later
             self.retry[vid] = step.time + JOIN_RETRY_S
-            self.rec.event(fsm.Event(step.time, vid, "", "",
-                                f"join aborted: {vid} is not in {run.spec.name} (its cut-in "
-                                "ended without it): SUMO's driver takes it back"),
-                      platoon=run.spec.name)  # fmt: skip
+            why = (f"join aborted: {vid} is not in {run.spec.name} (its cut-in ended without "
+                   "it): SUMO's driver takes it back")  # fmt: skip
+            self.rec.event(fsm.Event(step.time, vid, "", "", why), platoon=run.spec.name)
 
     def _missed_exits(self, run: LoopPlatoon, step: WorldStep) -> None:
         """A member whose exit cut-out ended without it leaving goes back to SUMO's driver.
@@ -642,10 +641,10 @@ class _Former:
             self.st.removed.add(vid)
             self.owner.pop(vid, None)
             self.joining.pop(vid, None)
-            self.rec.event(fsm.Event(step.time, vid, "", "",
-                                f"left: {vid} leaves {run.spec.name} where it is: its cut-out "
-                                f"for {m.trigger.describe()} ended without it (SUMO's driver "
-                                "takes it to its exit)"), platoon=run.spec.name)  # fmt: skip
+            why = (f"left: {vid} leaves {run.spec.name} where it is: its cut-out for "
+                   f"{m.trigger.describe()} ended without it (SUMO's driver takes it to its "
+                   "exit)")  # fmt: skip
+            self.rec.event(fsm.Event(step.time, vid, "", "", why), platoon=run.spec.name)
             state = ctrl.state
 
     def _exit(self, vid: str, run: LoopPlatoon, step: WorldStep) -> None:
@@ -661,12 +660,16 @@ class _Former:
     def _hand_over(self, run: LoopPlatoon, step: WorldStep) -> None:
         """A leader that leaves the road: its first member leads on, handed to SUMO's driver.
 
-        The leader leaves when it is on an edge off the road (its exit; a junction's internal
-        edge still counts as the road) or gone from the self.world. Up to there its platoon follows
-        it, in its own lane. The first member is then released to SUMO's driver (from its
-        self.plant's speed), with the old leader no longer ahead of it in its lane (SUMO's driver
+        The leader leaves when its body is wholly out of the platoon's lane (a lane change for
+        its exit, which SUMO's driver makes), when it is on an edge off the road (its exit; a
+        junction's internal edge still counts as the road) or gone from the world. Up to there
+        its platoon follows it. The first member is then released to SUMO's driver (from its
+        plant's speed), with the old leader no longer ahead of it in its lane (SUMO's driver
         would brake hard to open its own time gap behind it), and keeps its lane as a leader;
         the others follow it as before. A leader without members leaves its platoon dissolved.
+        (Handed over only once it was off the road, a platoon followed its exiting leader down
+        to its speed on a jammed ramp, standing on the motorway: 5 collisions in the corridor's
+        10 minutes, measured.)
         """
         ctrl = run.controller
         if ctrl is None:
@@ -674,36 +677,38 @@ class _Former:
         leader = run.spec.leader
         v = step.vehicles.get(leader)
         if v is not None:
-            if v.edge_id in self.edges or v.edge_id.startswith(":"):
-                return  # still on the road
-            why = f"it took {v.edge_id}"
+            on_road = v.edge_id in self.edges or v.edge_id.startswith(":")
+            d = _reading_state(self.road, v, {}).d if v.edge_id in self.edges else math.nan
+            lane = self.road.lane_offsets()[run.spec.lane]
+            out_of_lane = abs(d - lane) >= 0.5 * (_lane_width(self.road) + v.width)
+            if on_road and not out_of_lane:
+                return  # still ahead of its platoon, in its lane
+            why = f"it took {v.edge_id}" if not on_road else "it left the platoon's lane"
         else:
             why = "it left the simulation"
         members = ctrl.state.members
         if not members:
             run.controller, run.dissolved = None, True
-            self.rec.event(fsm.Event(step.time, leader, "", "",
-                                f"dissolved: {run.spec.name}: {leader} leaves ({why})"),
-                      platoon=run.spec.name)  # fmt: skip
+            why = f"dissolved: {run.spec.name}: {leader} leaves ({why})"
+            self.rec.event(fsm.Event(step.time, leader, "", "", why), platoon=run.spec.name)
             return
-        first, rest = members[0], members[1:]
+        first = members[0]
+        active = ctrl.state.active
+        if v is not None and active is not None and active.vehicle == first:
+            return  # its own manoeuvre first (the old leader is still on the road)
         speed = float(self.st.plants[first][3]) if first in self.st.plants else math.nan
-        self.world.release(first)  # SUMO drives it on from the self.plant's pose and speed
+        self.world.release(first)  # SUMO drives it on from the plant's pose and speed
         self.st.plants.pop(first, None)
         self.owner.pop(first, None)
         self.joining.pop(first, None)
-        new = PlatoonController(run.params, first, [])
-        for vid in rest:
-            new.join_rear(vid, formed=vid not in self.joining)
-        run.controller = new
-        run.spec = replace(run.spec, leader=first, members=tuple(rest))
+        ctrl.hand_over()  # the manoeuvres in progress go on behind the new leader
+        run.spec = replace(run.spec, leader=first, members=ctrl.state.members)
         self.world.hold_lane(first)
         run.held = True
         self.formed.add(run.spec.name)  # its leader drives as a formed platoon's
-        self.rec.event(fsm.Event(step.time, leader, "", "",
-                            f"handed over: {leader} leaves {run.spec.name} ({why}); {first} "
-                            f"leads it, handed to SUMO's driver at {speed:.1f} m/s"),
-                  platoon=run.spec.name)  # fmt: skip
+        why = (f"handed over: {leader} leaves {run.spec.name} ({why}); {first} leads it, "
+               f"handed to SUMO's driver at {speed:.1f} m/s")  # fmt: skip
+        self.rec.event(fsm.Event(step.time, leader, "", "", why), platoon=run.spec.name)
 
     def _merge(self, m: Merge, step: WorldStep) -> None:
         """Platoon ``m.platoon`` joins the rear of ``m.into``: its leader is taken over."""
@@ -730,7 +735,7 @@ class _Former:
         self.rec.event(fsm.Event(step.time, leader, "", "", why), platoon=front.spec.name)
 
     def _head(self, run: LoopPlatoon, step: WorldStep) -> Head | None:
-        """A platoon's front; None before its controller self.runs or without its leader."""
+        """A platoon's front; None before its controller runs or without its leader."""
         ctrl = run.controller
         leader = run.spec.leader
         v = step.vehicles.get(leader)
@@ -774,9 +779,8 @@ class _Former:
         self.runs.append(run)
         self.lone.discard(leader)
         self.rec.add_platoon(spec)
-        self.rec.event(fsm.Event(step.time, leader, "", "",
-                            f"formed: {spec.name} led by {leader} in lane {lane}"),
-                  platoon=spec.name)  # fmt: skip
+        why = f"formed: {spec.name} led by {leader} in lane {lane}"
+        self.rec.event(fsm.Event(step.time, leader, "", "", why), platoon=spec.name)
         return run
 
     def _lone(self, vid: str, step: WorldStep) -> Lone | None:
@@ -792,7 +796,7 @@ class _Former:
         return Lone(vid, lane, v.speed, me.s, step.leaders.get(vid), left)
 
     def _tail(self, run: LoopPlatoon, step: WorldStep) -> Tail | None:
-        """A platoon's rear end; None before its controller self.runs or without its leader."""
+        """A platoon's rear end; None before its controller runs or without its leader."""
         ctrl = run.controller
         leader = run.spec.leader
         if ctrl is None or leader not in step.vehicles:
@@ -1238,6 +1242,12 @@ def _reading_state(road: Road, v: VehicleReading, hints: dict[str, float]) -> Ro
     v_x = v.speed * road.speed_scale(v.edge_id, v.lane_index)  # along the road's geometry
     return RoadState(s=pose.s, d=pose.d, psi=pose.psi_rel, v_x=v_x, curvature=pose.curvature,
                      length=v.length, width=v.width)  # fmt: skip
+
+
+def _lane_width(road: Road) -> float:
+    """The road's lane width [m] (its first two lanes' distance; 3.75 m with one lane)."""
+    offsets = road.lane_offsets()
+    return abs(offsets[1] - offsets[0]) if len(offsets) > 1 else 3.75
 
 
 def _take_over(
