@@ -17,9 +17,9 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
   under the same conditions, forms a platoon with it: the truck ahead leads (SUMO's driver keeps
   driving it), the truck behind is its first member.
 * **Cut-in join.** A lone truck in a lane next to a platoon's, beside it (behind its leader,
-  at most :data:`CUT_IN_REACH_M` behind its last vehicle), under the same rules, joins by the
-  paper's cut-in (gap generation, then the lane change) behind the platoon vehicle nearest
-  ahead of it.
+  at most :data:`CUT_IN_REACH_M` behind its last vehicle), within ``catch_up_margin`` of the
+  platoon's speed, under the same rules, joins by the paper's cut-in (gap generation, then the
+  lane change) behind the platoon vehicle nearest ahead of it.
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
   neither busy), joins that platoon's rear: its leader is taken over and its members follow it
@@ -98,6 +98,7 @@ class Tail:
     route_left: float  # road its leader's route still has ahead of the last vehicle [m]
     # its vehicles front to back, the leader first: (id, centre along the road [m])
     chain: tuple[tuple[str, float], ...] = ()
+    v: float = math.nan  # its last vehicle's speed [m/s]
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,7 +146,7 @@ class Refusal:
     truck: str
     target: str  # the platoon's name, or the truck ahead
     reason: str
-    kind: str  # "lane", "route", "size" or "busy": a refusal is reported once per kind
+    kind: str  # "lane", "route", "size", "busy" or "speed": a refusal is reported once per kind
 
 
 def plan_merges(
@@ -277,6 +278,11 @@ def _cut_in(
     if best is None:
         return None
     _, t, behind, dist = best
+    if abs(x.v - t.v) > params.catch_up_margin:  # e.g. slow on an acceleration lane
+        slow = (f"at {x.v:.1f} m/s, the platoon at {t.v:.1f} m/s: more than catch_up_margin "
+                f"{params.catch_up_margin:g} m/s apart for a cut-in")  # fmt: skip
+        refusals.append(Refusal(x.id, t.platoon, slow, "speed"))
+        return None
     why = _refuse(t.lane, t.lane, min(x.route_left, t.route_left), t.size, t.busy, params)
     if why:
         refusals.append(Refusal(x.id, t.platoon, *why))

@@ -96,6 +96,10 @@ APPROACH_GAP_M = 30.0
 #: A lone truck is taken over only with its front this close to its lane's centre [m] (not in
 #: the middle of a lane change of SUMO's sublane model).
 TAKE_OVER_LATERAL_M = 0.3
+#: A lone truck closing in on the vehicle ahead is taken over only with more time to collision
+#: than this [s]: never in the middle of SUMO's driver's braking (a candidate taken over 8 m
+#: behind a car 6.7 m/s slower could not brake in time within the envelope, measured).
+TAKE_OVER_TTC_S = 6.0
 #: A joining truck has joined once its spacing error is within this [m] (``_Former.completed``).
 JOINED_M = 1.0
 #: How long a truck whose join was aborted waits before it may try again [s].
@@ -790,6 +794,11 @@ class _Former:
             return None
         if abs(v.lateral_offset) > TAKE_OVER_LATERAL_M or abs(v.lateral_speed) > 0.1:
             return None  # changing lanes (SUMO's sublane model): taken over once in its lane
+        ahead = step.leaders.get(vid)
+        front = step.vehicles.get(ahead[0]) if ahead is not None else None
+        if ahead is not None and front is not None and v.speed - front.speed > 0.5:
+            if ahead[1] < TAKE_OVER_TTC_S * (v.speed - front.speed):
+                return None  # closing in on the vehicle ahead: SUMO's driver brakes first
         me = _reading_state(self.road, v, {})
         lane = nearest_lane(me.d, self.road.lane_offsets())
         left = self._route_left(vid, me.s, step)
@@ -808,8 +817,9 @@ class _Former:
                       if (v := step.vehicles.get(vid)) is not None)  # fmt: skip
         s_last = chain[-1][1] if chain and chain[-1][0] == last else math.nan
         left = self._route_left(leader, s_last, step)
+        v_last = step.vehicles[last].speed if last in step.vehicles else math.nan
         return Tail(run.spec.name, leader, last, run.spec.lane, 1 + len(state.members), what, left,
-                    chain)  # fmt: skip
+                    chain, v_last)  # fmt: skip
 
     def _route_left(self, vid: str, s: float, step: WorldStep) -> float:
         """Road ``vid``'s route has ahead of ``s`` before it leaves the road [m]."""

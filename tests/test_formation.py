@@ -27,7 +27,7 @@ CHAIN = (("V0", 500.0), ("V1", 475.0), ("V3", 450.0))
 
 
 def tail(name="P0", last="V3", lane=0, size=3, busy="", route_left=FAR, leader="V0", chain=CHAIN):
-    return Tail(name, leader, last, lane, size, busy, route_left, chain)
+    return Tail(name, leader, last, lane, size, busy, route_left, chain, 22.0)
 
 
 def lone(vid, ahead=None, lane=0, route_left=FAR, s=300.0):
@@ -169,3 +169,11 @@ def test_a_platoon_merged_into_does_not_merge_itself_in_the_same_instant():
     tails = [tail(), tail("P1", "W2", leader="W0"), tail("P2", "X2", leader="X0")]
     merges, _ = plan_merges(heads, tails, RULES)
     assert merges == [Merge("P1", "P0", 50.0)]
+
+
+def test_no_cut_in_join_at_another_speed():
+    """A truck much slower than the platoon (on an acceleration lane) does not cut in."""
+    slow = Lone("T1", 1, 15.0, 460.0, None, FAR)
+    joins, refusals = plan_joins([slow], [tail()], RULES)
+    assert joins == [] and [r.kind for r in refusals] == ["speed"]
+    assert refusals[0].reason.startswith("at 15.0 m/s, the platoon at 22.0 m/s")
