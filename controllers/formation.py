@@ -18,8 +18,9 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
   driving it), the truck behind is its first member.
 * **Cut-in join.** A lone truck in a lane next to a platoon's, beside it (behind its leader,
   at most :data:`CUT_IN_REACH_M` behind its last vehicle), within ``catch_up_margin`` of the
-  platoon's speed, under the same rules, joins by the paper's cut-in (gap generation, then the
-  lane change) behind the platoon vehicle nearest ahead of it.
+  platoon's speed and above :data:`CUT_IN_SPEED_MIN`, under the same rules, joins by the
+  paper's cut-in (gap generation, then the lane change) behind the platoon vehicle nearest
+  ahead of it.
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
   neither busy), joins that platoon's rear: its leader is taken over and its members follow it
@@ -257,6 +258,10 @@ def plan_joins(
 #: cut-in [m]: beside the platoon, or about one spacing behind it (one further back joins at
 #: the rear, once behind it in its lane).
 CUT_IN_REACH_M = 50.0
+#: No cut-in join below this speed [m/s] (54 km/h): in congestion the candidate, which tracks
+#: its slot in its own lane, closed on stop-and-go traffic ahead of it faster than collision
+#: avoidance could brake (a collision in the corridor at 2-8 m/s, measured).
+CUT_IN_SPEED_MIN = 15.0
 #: What a platoon is busy with once a truck cuts into it at this instant.
 CUTTING_IN = "cut-in join"
 
@@ -278,6 +283,11 @@ def _cut_in(
     if best is None:
         return None
     _, t, behind, dist = best
+    if min(x.v, t.v) < CUT_IN_SPEED_MIN:  # congestion: the lanes' gaps come and go
+        slow = (f"at {x.v:.1f} m/s, the platoon at {t.v:.1f} m/s: no cut-in join below "
+                f"{CUT_IN_SPEED_MIN:g} m/s")  # fmt: skip
+        refusals.append(Refusal(x.id, t.platoon, slow, "speed"))
+        return None
     if abs(x.v - t.v) > params.catch_up_margin:  # e.g. slow on an acceleration lane
         slow = (f"at {x.v:.1f} m/s, the platoon at {t.v:.1f} m/s: more than catch_up_margin "
                 f"{params.catch_up_margin:g} m/s apart for a cut-in")  # fmt: skip

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -177,3 +178,9 @@ def test_no_cut_in_join_at_another_speed():
     joins, refusals = plan_joins([slow], [tail()], RULES)
     assert joins == [] and [r.kind for r in refusals] == ["speed"]
     assert refusals[0].reason.startswith("at 15.0 m/s, the platoon at 22.0 m/s")
+
+
+def test_no_cut_in_join_in_congestion():
+    joins, refusals = plan_joins([Lone("T1", 1, 8.0, 460.0, None, FAR)],
+                                 [replace(tail(), v=8.0)], RULES)  # fmt: skip
+    assert joins == [] and refusals[0].reason.endswith("no cut-in join below 15 m/s")
