@@ -48,10 +48,10 @@ def test_the_corridor_is_platoons_from_traffic():
 
 def test_platoons_form_join_and_leave(corridor):
     f = corridor.summary["formation"]
-    assert f["capable_trucks"] >= 30  # about 7 per minute
-    assert f["platoons_formed"] >= 3, f
-    assert f["joins_completed"] >= 3, f  # rear joins, each within seconds
-    assert f["join_time_s"]["max"] < 30.0, f
+    assert f["capable_trucks"] >= 30  # README: 35
+    assert f["platoons_formed"] >= 3, f  # README: 3
+    assert f["joins_completed"] >= 3, f  # README: 4 rear joins, each done in 5-10 s
+    assert f["join_time_s"]["max"] < 15.0, f
     # cut-in joins from the next lane are requested; each ends completed or handed back
     asked = reasons(corridor, "join requested:")
     assert len(asked) >= 1
@@ -63,7 +63,7 @@ def test_platoons_form_join_and_leave(corridor):
         r for r in reasons(corridor, "cut-out complete:") if "offramp" in r[2]
     ]
     assert left, corridor.events.to_string()
-    assert 0.1 < f["share_km_in_platoon"] < 1.0
+    assert f["share_km_in_platoon"] == pytest.approx(0.27, abs=0.05)  # README: 27 %
 
 
 def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
@@ -78,9 +78,9 @@ def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
 def test_no_collision_and_the_envelope(corridor):
     s = corridor.summary
     assert s["collisions_platoon"] == 0, s["collisions"]
-    assert s["min_gap_m"] >= 1.0
+    assert s["min_gap_m"] >= 2.0  # README: 2.4 m
     # collision avoidance may brake beyond the normal envelope (cars squeeze into the gaps of
     # dense traffic): allowed, as events; the rest of the envelope holds
     assert not envelope_problems(s, emergency_braking=True), envelope_problems(s)
-    assert s["envelope"]["events"]["emergency_braking"] <= 5
+    assert s["envelope"]["events"]["emergency_braking"] <= 2  # README: one
     assert s["fallbacks"] == 0
