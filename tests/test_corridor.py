@@ -63,6 +63,7 @@ def test_platoons_form_join_and_leave(corridor):
         r for r in reasons(corridor, "cut-out complete:") if "offramp" in r[2]
     ]
     assert left, corridor.events.to_string()
+    assert reasons(corridor, "handed over:")  # a leader that took its exit
     assert f["share_km_in_platoon"] == pytest.approx(0.27, abs=0.05)  # README: 27 %
 
 

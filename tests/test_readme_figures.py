@@ -200,3 +200,27 @@ def test_the_readmes_envelope_soak_table() -> None:
 def test_the_soak_has_no_platoon_collision() -> None:
     """The committed soak's runs are free of platoon collisions."""
     assert json.loads(SOAK.read_text())["collisions_platoon"] == 0
+
+
+def test_the_readmes_corridor_figures() -> None:
+    """README, "The corridor": its whole 10 minutes as ``benchmarks/corridor_run.py`` measured
+    them (``benchmarks/results/corridor.json``, committed): the figures quoted, and the safety."""
+    got = json.loads((ROOT / "benchmarks" / "results" / "corridor.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    section = readme[readme.index("* **The whole 10 minutes, seed 42**") :]
+    section = section[: section.index("* **Not met**")]
+    f = got["formation"]
+    quoted = {
+        "capable trucks": f["capable_trucks"], "platoons formed": f["platoons_formed"],
+        "at once at the peak": f["platoons_at_once_max"], "rear joins": f["joins"],
+        "cut-in joins": f["joins_cut_in"], "completed": f["joins_completed"],
+        "exits": got["exits"],
+    }  # fmt: skip
+    for words, value in quoted.items():
+        assert re.search(rf"\b{value} [^;,]*{words}", section), (words, value, section)
+    assert f"median {f['join_time_s']['p50']:.0f} s" in section
+    assert f"{round(100 * f['share_km_in_platoon'])} %" in section
+    assert f"min gap {got['min_gap_m']:.1f} m" in section
+    assert got["seed"] == 42 and got["sim_time_s"] == pytest.approx(600.0, abs=0.1)
+    assert got["collisions_platoon"] == 0 and got["emergency_braking"] == 0
+    assert got["a_x_abs_max_mps2"] <= 3.5 and got["jerk_1s_max_mps3"] <= 2.5
