@@ -492,6 +492,7 @@ class _Former:
         self.cut_ins: set[str] = set()  # trucks that joined (or tried) by a cut-in
         self.retry: dict[str, float] = {}  # a truck whose join was aborted -> when it may retry
         self.merges = 0
+        self.splits = 0  # platoons above max_size split
         self.aborted = 0  # joins whose truck was gone (or handed back) before it completed
         self.join_times: list[float] = []  # of the completed joins [s]
         self.km = [0.0, 0.0]  # capable trucks' distance on the road: all, in a platoon [m]
@@ -524,6 +525,8 @@ class _Former:
             self._missed_exits(each, step)
         for each in self.runs:
             self._hand_over(each, step)
+        for each in list(self.runs):
+            self._split_oversize(each, step)
         tails = [t for r in self.runs if (t := self._tail(r, step)) is not None]
         heads = [h for r in self.runs if (h := self._head(r, step)) is not None]
         merges, refusals = plan_merges(heads, tails, f.rules)
@@ -714,6 +717,40 @@ class _Former:
                f"handed to SUMO's driver at {speed:.1f} m/s")  # fmt: skip
         self.rec.event(fsm.Event(step.time, leader, "", "", why), platoon=run.spec.name)
 
+    def _split_oversize(self, run: LoopPlatoon, step: WorldStep) -> None:
+        """A platoon above ``max_size`` splits: its trucks beyond form a platoon of their own.
+
+        Merges and joins never go beyond ``max_size``; a platoon of ``platoon.toml`` may. The
+        first truck beyond it is handed to SUMO's driver (from its plant's speed) as the new
+        platoon's leader, keeping its lane; the trucks behind it follow it as before. Not while
+        the platoon has a manoeuvre in progress or queued.
+        """
+        ctrl = run.controller
+        limit = self.formation.rules.max_size
+        if ctrl is None or 1 + len(ctrl.state.members) <= limit or self._busy(run):
+            return
+        members = ctrl.state.members
+        head, rest = members[limit - 1], members[limit:]
+        for vid in reversed(rest):  # from the back: nobody closes up on the way
+            ctrl.remove_truck(vid)
+        ctrl.remove_truck(head)
+        speed = float(self.st.plants[head][3]) if head in self.st.plants else math.nan
+        self.world.release(head)
+        self.st.plants.pop(head, None)
+        self.owner.pop(head, None)
+        new = self._new_platoon(head, step, why="split")
+        assert new.controller is not None
+        for vid in rest:
+            new.controller.join_rear(vid, formed=True)
+            self.owner[vid] = new
+        new.spec = replace(new.spec, members=tuple(rest))
+        run.spec = replace(run.spec, members=ctrl.state.members)
+        trucks = ", ".join([head, *rest])
+        why = (f"split: {run.spec.name} above max_size {limit}: {head} leads {new.spec.name} "
+               f"({trucks}), handed to SUMO's driver at {speed:.1f} m/s")  # fmt: skip
+        self.rec.event(fsm.Event(step.time, head, "", "", why), platoon=run.spec.name)
+        self.splits += 1
+
     def _merge(self, m: Merge, step: WorldStep) -> None:
         """Platoon ``m.platoon`` joins the rear of ``m.into``: its leader is taken over."""
         by_name = {r.spec.name: r for r in self.runs}
@@ -768,7 +805,7 @@ class _Former:
             return JOINING
         return ""
 
-    def _new_platoon(self, leader: str, step: WorldStep) -> LoopPlatoon:
+    def _new_platoon(self, leader: str, step: WorldStep, why: str = "formed") -> LoopPlatoon:
         """A platoon led by lone truck ``leader`` (its members join it next)."""
         first = self.run.first
         me = _reading_state(self.road, step.vehicles[leader], {})
@@ -783,8 +820,10 @@ class _Former:
         self.runs.append(run)
         self.lone.discard(leader)
         self.rec.add_platoon(spec)
-        why = f"formed: {spec.name} led by {leader} in lane {lane}"
-        self.rec.event(fsm.Event(step.time, leader, "", "", why), platoon=spec.name)
+        text = f"formed: {spec.name} led by {leader} in lane {lane}"
+        if why != "formed":
+            text += f" ({why})"
+        self.rec.event(fsm.Event(step.time, leader, "", "", text), platoon=spec.name)
         return run
 
     def _lone(self, vid: str, step: WorldStep) -> Lone | None:
@@ -877,6 +916,7 @@ class _Former:
                 "max": float(times.max()) if times.size else None,
             },
             "merges": self.merges,
+            "splits": self.splits,
             "capable_km": self.km[0] / 1000.0,
             "capable_km_in_platoon": self.km[1] / 1000.0,
             "share_km_in_platoon": self.km[1] / self.km[0] if self.km[0] > 0 else None,

@@ -513,11 +513,12 @@ def load_scenario(sumocfg: Path) -> Scenario:
     default_spacing = _spacing(spacing_t, toml_path, "spacing")
     leader_t = _table(data, "leader", toml_path)
     check_keys(leader_t, LEADER_KEYS, toml_path, "leader")
-    if leader_t and isinstance(data["platoon"], list):
+    if leader_t and not isinstance(data.get("platoon"), Mapping):
         raise ScenarioError(
             toml_path, "leader",
-            "with [[platoon]] entries each platoon gives its leader's speed_profile in its own "
-            "entry (speed_profile = { t = [...], v = [...] }): expected no [leader] table",
+            "[leader] goes with a [platoon] table: with [[platoon]] entries each platoon gives "
+            "its leader's speed_profile in its own entry (speed_profile = { t = [...], v = "
+            "[...] }), and without a platoon there is no leader: expected no [leader] table",
         )  # fmt: skip
     specs = [
         _platoon_spec(

@@ -486,11 +486,11 @@ def apply_variant(folder: Path, variant: Mapping[str, Any]) -> None:
 def _apply_knobs(folder: Path, knobs: Mapping[str, Any]) -> None:
     """The SUMO-side knobs, on the routes files of the scenario's ``.sumocfg``."""
     data = tomllib.loads((folder / "platoon.toml").read_text())
-    ours = {
-        data["platoon"]["leader"],
-        *data["platoon"]["members"],
-        *(m.get("vehicle") for m in data.get("manoeuvre", [])),
-    }
+    raw = data.get("platoon", [])  # [platoon], [[platoon]] entries, or none ([formation])
+    entries = [raw] if isinstance(raw, dict) else list(raw)
+    ours = {v for e in entries for v in (e.get("leader"), *e.get("members", []))}
+    ours |= {m.get("vehicle") for m in data.get("manoeuvre", [])}
+    ours.discard(None)
     cfg = next(folder.glob("*.sumocfg"))
     files = []
     for el in ET.parse(cfg).getroot().iter("route-files"):
@@ -646,7 +646,7 @@ def _one(folder: Path, out: Path, spec: Mapping[str, Any]) -> int:
     if ts is not None:  # drafting behind the vehicle physically ahead in the lane, whoever it is
         ts = ts.assign(gap=ts["lane_gap"])
     figures = run_metrics(summary) | traffic_metrics(
-        out, platoon_ids={scenario.leader, *scenario.controlled}, measurement_edge=edge,
+        out, platoon_ids={*scenario.leaders, *scenario.controlled}, measurement_edge=edge,
         measurement_pos=pos, timeseries=ts if ts is not None and not ts.empty else None,
         vehicle=scenario.controller.vehicle, drag_curve=NUSZKOWSKI_2017,
     )  # fmt: skip
@@ -664,7 +664,7 @@ def road_figures(out: Path, scenario: Any) -> dict[str, float]:
     """
     from platoon_cosim.traffic import edge_metrics
 
-    edges = scenario.routes[scenario.leader]
+    edges = scenario.routes.get(scenario.leader) or scenario.road.edges  # [formation]: the road
     e = edge_metrics(out)
     e = e[e["edge"].isin(list(edges))]
     if e.empty or e["sampled_s"].sum() <= 0:
@@ -710,7 +710,7 @@ MEASURE_AT = 1000.0
 
 def measurement_point(scenario: Any) -> tuple[str, float]:
     """Where a run's throughput is counted: :data:`MEASURE_AT` along the leader's first edge."""
-    edge = scenario.routes[scenario.leader][0]
+    edge = (scenario.routes.get(scenario.leader) or scenario.road.edges)[0]
     start, end = scenario.road.edge_span(edge)
     return edge, min(MEASURE_AT, 0.5 * (end - start))
 

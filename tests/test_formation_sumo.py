@@ -13,6 +13,8 @@ the straight highway and on the 600 m curve drawn every 20 m, with background tr
 * ``max-size``: the same with ``max_size = 3``: T1 fills P0, P1 may not merge.
 * ``cut-in-join``: T1, beside P0 (V0, V1, V3) in the next lane, joins by the paper's cut-in
   behind V1.
+* ``split``: P0 with four members and ``max_size = 3``: V3's successor V4 leads the rest as a
+  platoon of its own.
 * ``penetration``: six trucks behind P0, a share of 0.5 of the type platoon-capable: exactly
   those that :func:`controllers.formation.capable` draws with the run's seed join.
 
@@ -23,7 +25,7 @@ from __future__ import annotations
 
 import re
 import shutil
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -33,8 +35,8 @@ from test_cosim import run_cli
 from variants import (
     PlatoonLayout,
     Run,
+    RunPool,
     build,
-    build_networks,
     envelope_problems,
     make_platoons,
     worst_lateral_error,
@@ -60,19 +62,16 @@ CASES: dict[str, dict[str, Any]] = {
     # T1 beside P0 in the next lane, between V1 and V3: it cuts in behind V1
     "cut-in-join": dict(road="straight", lone=(("T1", 972.0, 1),), members=("V1", "V3"),
                         formation={"vtypes": '["platoon_truck"]'}),
+    # a configured platoon of five vehicles, max_size 3: it splits at once
+    "split": dict(road="straight", lone=(), members=("V1", "V3", "V4", "V5"),
+                  formation={"vtypes": '["platoon_truck"]', "max_size": 3}),
     "penetration": dict(road="straight", lone=SIX,
                         formation={"vtypes": '["platoon_truck"]', "penetration": 0.5}),
 }  # fmt: skip
 
 
-class Runs:
-    """The cases' runs on two worker threads (each run is its own process)."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self.networks = build_networks(root / "networks")
-        self.pool = ThreadPoolExecutor(max_workers=2)
-        self.futures: dict[str, Future[Run]] = {}
+class Runs(RunPool):
+    """The cases' runs (:class:`variants.RunPool`)."""
 
     def submit(self, name: str) -> None:
         case = CASES[name]
@@ -86,12 +85,9 @@ class Runs:
         folder = make_platoons(self.root / name, network, [p0], speed=SPEED, end=END,
                                lone=lone, formation=case["formation"])  # fmt: skip
         out = self.root / f"{name}-out"
-        self.futures[name] = self.pool.submit(
-            lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, END, seed=SEED))
+        self.start(
+            name, lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, END, seed=SEED))
         )
-
-    def get(self, name: str) -> Run:
-        return self.futures[name].result()
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +96,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory):
     for name in CASES:
         r.submit(name)
     yield r
-    r.pool.shutdown(cancel_futures=True)
+    r.close()
 
 
 def reasons(run: Run, prefix: str) -> list[tuple[str, str]]:
@@ -304,3 +300,20 @@ def test_a_truck_beside_a_platoon_joins_by_a_cut_in(runs):
     assert set(last.loc[last["vehicle"] == "T1", "predecessor"]) == {"V1"}
     f = run.summary["formation"]
     assert f["joins_cut_in"] == 1 and f["joins_aborted"] == 0
+
+
+def test_a_platoon_above_its_maximum_size_splits(runs):
+    run = runs.get("split")
+    (split,) = reasons(run, "split:")
+    assert split[0] == "V4" and split[1].startswith(
+        "split: P0 above max_size 3: V4 leads P1 (V4, V5), handed to SUMO's driver at"
+    ), split
+    assert reasons(run, "formed:") == [("V4", "formed: P1 led by V4 in lane 0 (split)")]
+    ts = run.ts
+    last = ts[ts["t"] >= END - 1.0]
+    assert set(last.loc[last["platoon"] == "P0", "vehicle"]) == {"V1", "V3"}
+    assert set(last.loc[last["platoon"] == "P1", "vehicle"]) == {"V5"}
+    assert "V4" not in set(last["vehicle"])  # SUMO drives it, as P1's leader
+    assert run.summary["collisions_platoon"] == 0
+    assert not envelope_problems(run.summary), envelope_problems(run.summary)
+    assert run.summary["formation"]["splits"] == 1

@@ -17,8 +17,6 @@ Each run is ``platoon-cosim run`` in its own process, two at a time.
 
 from __future__ import annotations
 
-from concurrent.futures import Future, ThreadPoolExecutor
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -27,8 +25,8 @@ from variants import (
     TRUCK_LENGTH,
     PlatoonLayout,
     Run,
+    RunPool,
     build,
-    build_networks,
     bumper_gaps,
     envelope_problems,
     make_platoons,
@@ -56,18 +54,10 @@ CASES: dict[str, dict[str, Any]] = {
 }  # fmt: skip
 
 
-class Runs:
-    """The cases' runs on two worker threads (each run is its own process)."""
-
-    def __init__(self, root: Path) -> None:
-        self.root = root
-        self.networks = build_networks(root / "networks")
-        self.pool = ThreadPoolExecutor(max_workers=2)
-        self.futures: dict[str, Future[Run]] = {}
+class Runs(RunPool):
+    """The cases' runs (:class:`variants.RunPool`)."""
 
     def submit(self, name: str) -> None:
-        if name in self.futures:
-            return
         case = CASES[name]
         network = self.networks[case["road"]]
         platoons = case["platoons"]
@@ -87,13 +77,7 @@ class Runs:
             text = text[:profile] + f"speed_profile = {{ t = [0.0], v = [{v}] }}" + text[line_end:]
             toml.write_text(text)
         out = self.root / f"{name}-out"
-        self.futures[name] = self.pool.submit(
-            lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, END))
-        )
-
-    def get(self, name: str) -> Run:
-        self.submit(name)
-        return self.futures[name].result()
+        self.start(name, lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, END)))
 
 
 @pytest.fixture(scope="module")
@@ -102,7 +86,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory):
     for name in CASES:
         r.submit(name)
     yield r
-    r.pool.shutdown(cancel_futures=True)
+    r.close()
 
 
 cases = pytest.mark.parametrize("case", list(CASES))

@@ -389,7 +389,7 @@ MANY_CASES = [
     ("d0 = 15.0, time", "d0 = 10.0, time", r"platoon\[1\].spacing.d0: d0 = 10.0 m is too short"),
     ("d0 = 15.0, time", "d0 = 15.0, gap = 1.0, time", r"platoon\[1\].spacing.gap: unknown key"),
     ("v = [20.0] }", "v = [50.0] }", r"platoon\[0\].speed_profile.v\[0\]: leader speed 50.0 m/s .* outside the trucks' speed range"),
-    ("[spacing]", "[leader.speed_profile]\nt = [0.0]\nv = [20.0]\n\n[spacing]", r"leader: with \[\[platoon\]\] entries each platoon gives its leader's speed_profile in its own entry"),
+    ("[spacing]", "[leader.speed_profile]\nt = [0.0]\nv = [20.0]\n\n[spacing]", r"leader: \[leader\] goes with a \[platoon\] table: with \[\[platoon\]\] entries each platoon gives its leader's speed_profile in its own entry"),
 ]  # fmt: skip
 
 
@@ -484,4 +484,19 @@ def test_d0_too_short_for_the_longest_capable_truck_is_refused(scenario_dir):
     with pytest.raises(ScenarioError, match=r"spacing.d0: d0 = 16.0 m is too short for the "
                        r"platoons formed from traffic: two trucks of vType 'long_hgv' \(16.0 m\) "
                        r"need .* expected d0 >= 18.0 m"):  # fmt: skip
+        load_scenario(scenario_dir / "scenario.sumocfg")
+
+
+def test_a_leader_table_without_a_platoon_is_named(scenario_dir):
+    """[formation] alone: no platoon of its own, the road a named route; [leader] is a mistake."""
+    toml = scenario_dir / "platoon.toml"
+    assert '<route id="main"' in (scenario_dir / "routes.rou.xml").read_text()
+    alone = '[formation]\nvtypes = ["truck"]\nroad = "main"\n'
+    toml.write_text(alone)
+    assert load_scenario(scenario_dir / "scenario.sumocfg").platoons == ()
+    toml.write_text(alone + "\n[leader.speed_profile]\nt = [0.0]\nv = [20.0]\n")
+    with pytest.raises(ScenarioError, match=r"leader: \[leader\] goes with a \[platoon\] table"):
+        load_scenario(scenario_dir / "scenario.sumocfg")
+    toml.write_text('[formation]\nvtypes = ["truck"]\n')
+    with pytest.raises(ScenarioError, match=r"formation.road: required without a \[platoon\]"):
         load_scenario(scenario_dir / "scenario.sumocfg")

@@ -26,6 +26,8 @@ import math
 import re
 import shutil
 import subprocess
+from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -262,6 +264,30 @@ class Run:
         return pd.read_parquet(self.out / "timeseries.parquet")
 
 
+class RunPool:
+    """Runs started on two worker threads (each run ``platoon-cosim run`` in its own process),
+    each test waiting for its own; the networks of :func:`build_networks` built once."""
+
+    def __init__(self, root: Path) -> None:
+        self.root = root
+        self.networks = build_networks(root / "networks")
+        self.pool = ThreadPoolExecutor(max_workers=2)
+        self.futures: dict[str, Future[Run]] = {}
+
+    def start(self, name: str, job: Callable[[], Run]) -> None:
+        """Start run ``name`` (once)."""
+        if name not in self.futures:
+            self.futures[name] = self.pool.submit(job)
+
+    def get(self, name: str) -> Run:
+        """Run ``name``, when done."""
+        return self.futures[name].result()
+
+    def close(self) -> None:
+        """Cancel what has not started."""
+        self.pool.shutdown(cancel_futures=True)
+
+
 # -- scenario folders ----------------------------------------------------------------------------
 @dataclass(frozen=True)
 class Variant:
@@ -311,6 +337,33 @@ def _toml(s: dict[str, Any], extra: str) -> str:
         text, n = re.subn(r"\[leader\.speed_profile\]\nt = .*\nv = .*\n\n?", "", text)
         assert n == 1, text
     return text + "\n" + extra
+
+
+def _write_folder(
+    dst: Path,
+    network: Network,
+    title: str,
+    end: float,
+    vtypes: str,
+    rows: list[str],
+    flow_per_lane: float,
+    toml: str,
+) -> None:
+    """A scenario folder: the network's files, ``scenario.sumocfg``, the routes (the vehicles
+    ``rows`` and background flows) and ``platoon.toml``."""
+    dst.mkdir(parents=True, exist_ok=True)
+    for suffix in ("net.xml", "nod.xml", "edg.xml"):
+        shutil.copyfile(f"{network.files}.{suffix}", dst / f"highway.{suffix}")
+    (dst / "scenario.sumocfg").write_text(
+        generate.SUMOCFG.format(title=title, end=end, additional="")
+    )
+    (dst / "routes.rou.xml").write_text(
+        generate.ROUTES.format(
+            title=title, vtypes=vtypes, edges=network.edges, routes="",
+            platoon="\n".join(rows), flows=_flows(end, flow_per_lane),
+        )
+    )  # fmt: skip
+    (dst / "platoon.toml").write_text(toml)
 
 
 def make_scenario(
@@ -438,23 +491,8 @@ def make_scenario(
     if safety:
         extra = "[safety]\n" + "".join(f"{k} = {v}\n" for k, v in safety.items())
 
-    dst.mkdir(parents=True, exist_ok=True)
-    for suffix in ("net.xml", "nod.xml", "edg.xml"):
-        shutil.copyfile(f"{network.files}.{suffix}", dst / f"highway.{suffix}")
-    (dst / "scenario.sumocfg").write_text(
-        generate.SUMOCFG.format(title=title, end=end, additional="")
-    )
-    (dst / "routes.rou.xml").write_text(
-        generate.ROUTES.format(
-            title=title,
-            vtypes=_vtypes(truck_max_speed, leader_max_speed, leader_speed_factor),
-            edges=network.edges,
-            routes="",
-            platoon="\n".join(rows),
-            flows=_flows(end, flow_per_lane),
-        )
-    )
-    (dst / "platoon.toml").write_text(_toml(s, extra))
+    vtypes = _vtypes(truck_max_speed, leader_max_speed, leader_speed_factor)
+    _write_folder(dst, network, title, end, vtypes, rows, flow_per_lane, _toml(s, extra))
     return Variant(
         folder=dst, leader="V0", members=tuple(members), candidates=tuple(candidates),
         manoeuvre=manoeuvre, vehicle="V2" if manoeuvre else None,
@@ -544,20 +582,8 @@ def make_platoons(
     if formation is not None:
         toml += ["[formation]", *(f"{k} = {v}" for k, v in formation.items()), ""]
     title = f"{len(platoons)} platoons at {speed:g} m/s on {network.name}"
-    dst.mkdir(parents=True, exist_ok=True)
-    for suffix in ("net.xml", "nod.xml", "edg.xml"):
-        shutil.copyfile(f"{network.files}.{suffix}", dst / f"highway.{suffix}")
-    (dst / "scenario.sumocfg").write_text(
-        generate.SUMOCFG.format(title=title, end=end, additional="")
-    )
-    (dst / "routes.rou.xml").write_text(
-        generate.ROUTES.format(
-            title=title, vtypes=_vtypes(TRUCK_TOP_SPEED, build.SPEED, None),
-            edges=network.edges, routes="", platoon="\n".join(rows),
-            flows=_flows(end, flow_per_lane),
-        )
-    )  # fmt: skip
-    (dst / "platoon.toml").write_text("\n".join(toml))
+    vtypes = _vtypes(TRUCK_TOP_SPEED, build.SPEED, None)
+    _write_folder(dst, network, title, end, vtypes, rows, flow_per_lane, "\n".join(toml))
     return dst
 
 
