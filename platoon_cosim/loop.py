@@ -480,6 +480,7 @@ class _Former:
         )  # fmt: skip
         self.seed = world.seed_used or 0
         self.capable: dict[str, bool] = {}  # every vehicle seen -> platoon-capable
+        self.running: set[str] = set()  # the capable ones in the world now (each step's cost)
         self.lone: set[str] = set()  # capable trucks SUMO's drivers drive
         self.route_end: dict[str, float] = {}  # where each capable truck's route leaves the road
         self.joining: dict[str, tuple[str, float]] = {}  # truck -> (platoon, join time [s])
@@ -512,11 +513,14 @@ class _Former:
                 continue
             ok = capable(vid, v.type_id, f.types, f.penetration, self.seed)
             self.capable[vid] = ok
+            if ok:
+                self.running.add(vid)
             if ok and vid not in self.owner and vid not in {r.spec.leader for r in self.runs}:
                 self.lone.add(vid)
                 self.world.watch_vehicle(vid)
-        for vid in [v for v in self.lone if v not in step.vehicles]:
-            self.lone.discard(vid)  # arrived or teleported
+        for vid in [v for v in self.running if v not in step.vehicles]:
+            self.running.discard(vid)  # arrived or teleported
+            self.lone.discard(vid)
         self._count(step)
         if k % self.ratio != 0:
             return
@@ -892,9 +896,9 @@ class _Former:
             self.size_time[size] = self.size_time.get(size, 0.0) + dt
             active += 1
         self.peak = max(self.peak, active)
-        for vid, ok in self.capable.items():
+        for vid in self.running:
             v = step.vehicles.get(vid)
-            if ok and v is not None and v.edge_id in self.edges:
+            if v is not None and v.edge_id in self.edges:
                 self.km[0] += v.speed * dt
                 if vid in grouped:
                     self.km[1] += v.speed * dt
