@@ -59,9 +59,14 @@ class FormationParams:
     # catch-up mode: a speedFactor of 1.2 in its examples, 4.4 m/s at 80 km/h; less here, as a
     # truck's engine gives 0.36 m/s^2 at 25 m/s)
     catch_up_margin: float = 3.0
+    # how long a member follows an intruder before the platoon splits in front of it [s]
+    # (simpla splits after platoonSplitTime, 3 s in its examples, once a follower has fallen
+    # out; a car that passes through a platoon's gap leaves within seconds)
+    intruder_split: float = 30.0
 
     def __post_init__(self) -> None:
         _checks.positive("look_ahead", self.look_ahead)
+        _checks.positive("intruder_split", self.intruder_split)
         _checks.nonnegative("shared_route", self.shared_route)
         _checks.positive("catch_up_margin", self.catch_up_margin)
         if isinstance(self.max_size, bool) or not isinstance(self.max_size, int):

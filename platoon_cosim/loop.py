@@ -493,7 +493,9 @@ class _Former:
         self.cut_ins: set[str] = set()  # trucks that joined (or tried) by a cut-in
         self.retry: dict[str, float] = {}  # a truck whose join was aborted -> when it may retry
         self.merges = 0
-        self.splits = 0  # platoons above max_size split
+        self.splits = 0  # platoons split (above max_size, at an intruder that stays)
+        # (platoon, member, intruder) -> since when the member follows that intruder [s]
+        self.intruded: dict[tuple[str, str, str], float] = {}
         self.aborted = 0  # joins whose truck was gone (or handed back) before it completed
         self.join_times: list[float] = []  # of the completed joins [s]
         self.km = [0.0, 0.0]  # capable trucks' distance on the road: all, in a platoon [m]
@@ -531,6 +533,7 @@ class _Former:
             self._hand_over(each, step)
         for each in list(self.runs):
             self._split_oversize(each, step)
+            self._split_at_intruders(each, step)
         tails = [t for r in self.runs if (t := self._tail(r, step)) is not None]
         heads = [h for r in self.runs if (h := self._head(r, step)) is not None]
         merges, refusals = plan_merges(heads, tails, f.rules)
@@ -724,17 +727,49 @@ class _Former:
     def _split_oversize(self, run: LoopPlatoon, step: WorldStep) -> None:
         """A platoon above ``max_size`` splits: its trucks beyond form a platoon of their own.
 
-        Merges and joins never go beyond ``max_size``; a platoon of ``platoon.toml`` may. The
-        first truck beyond it is handed to SUMO's driver (from its plant's speed) as the new
-        platoon's leader, keeping its lane; the trucks behind it follow it as before. Not while
-        the platoon has a manoeuvre in progress or queued.
+        Merges and joins never go beyond ``max_size``; a platoon of ``platoon.toml`` may. Not
+        while the platoon has a manoeuvre in progress or queued.
         """
         ctrl = run.controller
         limit = self.formation.rules.max_size
         if ctrl is None or 1 + len(ctrl.state.members) <= limit or self._busy(run):
             return
+        self._split(run, limit - 1, step, f"above max_size {limit}")
+
+    def _split_at_intruders(self, run: LoopPlatoon, step: WorldStep) -> None:
+        """A platoon whose member follows an intruder longer than ``intruder_split`` splits.
+
+        It splits in front of that member, which leads the trucks behind it as a platoon of
+        their own.
+        """
+        ctrl = run.controller
+        if ctrl is None:
+            return
+        now = {(run.spec.name, m, i) for m, i in ctrl.state.intruder_of}
+        for key in [k for k in self.intruded if k[0] == run.spec.name and k not in now]:
+            del self.intruded[key]
+        for key in now:
+            self.intruded.setdefault(key, step.time)
+        wait = self.formation.rules.intruder_split
         members = ctrl.state.members
-        head, rest = members[limit - 1], members[limit:]
+        for (_, member, intruder), since in sorted(self.intruded.items()):
+            if since > step.time - wait or member not in members or ctrl.state.active:
+                continue
+            del self.intruded[(run.spec.name, member, intruder)]
+            why = f"{intruder} in front of {member} for {step.time - since:.0f} s"
+            self._split(run, members.index(member), step, why)
+            return  # one split an instant
+
+    def _split(self, run: LoopPlatoon, k: int, step: WorldStep, cause: str) -> None:
+        """Split ``run`` in front of its member ``k``: that member leads the trucks behind it.
+
+        It is handed to SUMO's driver (from its plant's speed) as the new platoon's leader,
+        keeping its lane; the trucks behind it follow it as before.
+        """
+        ctrl = run.controller
+        assert ctrl is not None
+        members = ctrl.state.members
+        head, rest = members[k], members[k + 1 :]
         for vid in reversed(rest):  # from the back: nobody closes up on the way
             ctrl.remove_truck(vid)
         ctrl.remove_truck(head)
@@ -750,8 +785,8 @@ class _Former:
         new.spec = replace(new.spec, members=tuple(rest))
         run.spec = replace(run.spec, members=ctrl.state.members)
         trucks = ", ".join([head, *rest])
-        why = (f"split: {run.spec.name} above max_size {limit}: {head} leads {new.spec.name} "
-               f"({trucks}), handed to SUMO's driver at {speed:.1f} m/s")  # fmt: skip
+        why = (f"split: {run.spec.name} ({cause}): {head} leads {new.spec.name} ({trucks}), "
+               f"handed to SUMO's driver at {speed:.1f} m/s")  # fmt: skip
         self.rec.event(fsm.Event(step.time, head, "", "", why), platoon=run.spec.name)
         self.splits += 1
 

@@ -15,6 +15,8 @@ the straight highway and on the 600 m curve drawn every 20 m, with background tr
   behind V1.
 * ``split``: P0 with four members and ``max_size = 3``: V3's successor V4 leads the rest as a
   platoon of its own.
+* ``intruder-split``: a car between V1 and V3 keeps the platoon's speed; V3 follows it and,
+  after ``intruder_split``, leads a platoon of its own.
 * ``penetration``: six trucks behind P0, a share of 0.5 of the type platoon-capable: exactly
   those that :func:`controllers.formation.capable` draws with the run's seed join.
 
@@ -65,6 +67,11 @@ CASES: dict[str, dict[str, Any]] = {
     # a configured platoon of five vehicles, max_size 3: it splits at once
     "split": dict(road="straight", lone=(), members=("V1", "V3", "V4", "V5"),
                   formation={"vtypes": '["platoon_truck"]', "max_size": 3}),
+    # a car between V1 and V3 at the platoon's speed, which stays: V3 follows it, and after
+    # intruder_split (10 s here) the platoon splits in front of V3
+    "intruder-split": dict(road="straight", lone=(), policy="constant-time-headway",
+                           cars=(("C1", 950.0),), members=("V1", "V3"),
+                           formation={"vtypes": '["platoon_truck"]', "intruder_split": 10.0}),
     "penetration": dict(road="straight", lone=SIX,
                         formation={"vtypes": '["platoon_truck"]', "penetration": 0.5}),
 }  # fmt: skip
@@ -80,10 +87,27 @@ class Runs(RunPool):
         if network.arc is not None:  # the leader 10 m before the arc: all depart on the approach
             shift = network.arc[0] - 10.0 - P0.head
         p0 = PlatoonLayout(**{**P0.__dict__, "head": P0.head + shift,
-                              "members": case.get("members", P0.members)})  # fmt: skip
+                              "members": case.get("members", P0.members),
+                              "policy": case.get("policy", P0.policy)})  # fmt: skip
         lone = tuple((vid, pos + shift, lane) for vid, pos, lane in case["lone"])
         folder = make_platoons(self.root / name, network, [p0], speed=SPEED, end=END,
                                lone=lone, formation=case["formation"])  # fmt: skip
+        if case.get("cars"):  # cars that keep the platoon's speed (no dawdling, no lane change)
+            routes = folder / "routes.rou.xml"
+            text = routes.read_text()
+            cars = "".join(
+                f'    <vehicle id="{vid}" type="steady_car" route="main" depart="0" '
+                f'departPos="{pos + shift:.1f}" departLane="0" departSpeed="{SPEED}" '
+                'insertionChecks="none"/>\n'
+                for vid, pos in case["cars"]
+            )
+            vtype = (f'    <vType id="steady_car" vClass="passenger" length="4.5" '
+                     f'maxSpeed="{SPEED}" speedFactor="1" sigma="0" lcSpeedGain="0" '
+                     'lcKeepRight="0"/>\n')  # fmt: skip
+            i = text.index("    <route id=")
+            text = text[:i] + vtype + text[i:]
+            j = text.index('    <vehicle id="V0"')
+            routes.write_text(text[:j] + cars + text[j:])
         out = self.root / f"{name}-out"
         self.start(
             name, lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, END, seed=SEED))
@@ -306,7 +330,7 @@ def test_a_platoon_above_its_maximum_size_splits(runs):
     run = runs.get("split")
     (split,) = reasons(run, "split:")
     assert split[0] == "V4" and split[1].startswith(
-        "split: P0 above max_size 3: V4 leads P1 (V4, V5), handed to SUMO's driver at"
+        "split: P0 (above max_size 3): V4 leads P1 (V4, V5), handed to SUMO's driver at"
     ), split
     assert reasons(run, "formed:") == [("V4", "formed: P1 led by V4 in lane 0 (split)")]
     ts = run.ts
@@ -317,3 +341,20 @@ def test_a_platoon_above_its_maximum_size_splits(runs):
     assert run.summary["collisions_platoon"] == 0
     assert not envelope_problems(run.summary), envelope_problems(run.summary)
     assert run.summary["formation"]["splits"] == 1
+
+
+def test_an_intruder_that_stays_splits_the_platoon(runs):
+    run = runs.get("intruder-split")
+    ev = run.events
+    followed = ev[ev["reason"].str.startswith("intruder C1 ahead")]
+    assert len(followed) >= 1 and set(followed["vehicle"]) == {"V3"}, ev.to_string()
+    (split,) = reasons(run, "split:")
+    assert split[0] == "V3" and split[1].startswith(
+        "split: P0 (C1 in front of V3 for 10 s): V3 leads P1 (V3), handed to SUMO's driver"
+    )
+    t_split = float(ev.loc[ev["reason"].str.startswith("split:"), "t"].iloc[0])
+    assert t_split - float(followed["t"].iloc[0]) == pytest.approx(10.0, abs=0.6)
+    ts = run.ts
+    assert ts.loc[ts["vehicle"] == "V3", "t"].max() <= t_split + 0.06  # SUMO's from then on
+    assert run.summary["collisions_platoon"] == 0
+    assert not envelope_problems(run.summary), envelope_problems(run.summary)

@@ -457,7 +457,8 @@ FORMATION_CASES = [
     ("penetration = 0.5", "penetration = -0.1", r"formation.penetration: expected a share .* got -0.1"),
     ("penetration = 0.5", "max_size = 1", r"formation.max_size: expected a whole number >= 2 \(a leader and one member\), got 1"),
     ("penetration = 0.5", "look_ahead = 0.0", r"formation.look_ahead: expected a positive number"),
-    ("penetration = 0.5", "catch_up = 3.0", r"formation.catch_up: unknown key; expected one of: catch_up_margin, look_ahead"),
+    ("penetration = 0.5", "intruder_split = 0.0", r"formation.intruder_split: expected a positive number"),
+    ("penetration = 0.5", "catch_up = 3.0", r"formation.catch_up: unknown key; expected one of: catch_up_margin, intruder_split, look_ahead"),
     ("penetration = 0.5", 'road = "ring"', r"formation.road: expected the id of a <route> of the routes \(routes.rou.xml\): one of main, got 'ring'"),
 ]  # fmt: skip
 
