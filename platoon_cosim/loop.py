@@ -351,7 +351,7 @@ def drive(
             former.step(step, k)
         t_ctrl0 = time.perf_counter()
         outs: list[tuple[LoopPlatoon, StepOutput, Observation]] = []
-        truck_states: dict[str, RoadState] = {}  # every driven truck's, this step (observe)
+        cache = StepCache(step)  # what more than one platoon's observation reads, once
         seen: set[str] = set()  # every vehicle some platoon observed at this step
         for r in runs:
             spec = r.spec
@@ -373,7 +373,7 @@ def drive(
                     r.controller.trucks.pop(vid)  # a candidate not on the road yet: added then
             if r.controller is None or not here:
                 continue
-            obs = observe(step, st, platoon, r, road, k, dt, truck_states)
+            obs = observe(step, st, platoon, r, road, k, dt, cache)
             seen.update(obs.states, obs.others)
             requests, r.pending = r.pending, []
             for i, m in enumerate((*spec.manoeuvres, *r.exits)):
@@ -1057,6 +1057,32 @@ class _Former:
         return out
 
 
+class StepCache:
+    """What the observations of one step share (:func:`observe`, one per platoon).
+
+    The road states of the trucks' plants and of the world's readings, each computed once, and
+    the on-road vehicles' positions as arrays: a platoon finds the vehicles near it in one
+    array operation, not a loop over every vehicle in Python.
+    """
+
+    def __init__(self, step: WorldStep) -> None:
+        self.step = step
+        self.trucks: dict[str, RoadState] = {}
+        self.readings: dict[str, RoadState] = {}
+        self._ids: list[str] | None = None
+        self._xy: FloatArray | None = None
+
+    def near(self, x: float, y: float, reach: float) -> list[str]:
+        """The on-road vehicles whose front is within ``reach`` of ``(x, y)`` [m]."""
+        if self._ids is None:
+            on = [(vid, v.x, v.y) for vid, v in self.step.vehicles.items() if v.on_road]
+            self._ids = [vid for vid, _, _ in on]
+            self._xy = np.array([(vx, vy) for _, vx, vy in on], dtype=float).reshape(-1, 2)
+        assert self._xy is not None
+        d = np.hypot(self._xy[:, 0] - x, self._xy[:, 1] - y)
+        return [self._ids[i] for i in np.flatnonzero(d < reach)]
+
+
 def observe(
     step: WorldStep,
     st: LoopState,
@@ -1065,7 +1091,7 @@ def observe(
     road: Road,
     k: int,
     dt: float,
-    truck_states: dict[str, RoadState],
+    cache: StepCache | None = None,
 ) -> Observation:
     """The step's observation of platoon ``run`` in road coordinates (step 4 of the loop).
 
@@ -1073,9 +1099,11 @@ def observe(
     controller drives (from its plant); ``others`` every other vehicle within
     :data:`LOOK_AHEAD_M` of the platoon's ends, in any lane, the other platoons' trucks among
     them (from their plants); ``speed_limits`` the driven trucks' (:func:`speed_limits`).
-    ``truck_states`` holds the road states of the trucks' plants computed at this step: each
-    is computed once, whichever platoon asks first.
+    ``cache`` holds what the step's observations share (:class:`StepCache`): each vehicle's
+    road state is computed once, whichever platoon asks first.
     """
+    cache = cache or StepCache(step)
+    truck_states, readings = cache.trucks, cache.readings
     ctrl = run.controller
     assert ctrl is not None
     spec = run.spec
@@ -1105,12 +1133,16 @@ def observe(
         + sum(st.lengths[v] for v in ctrl.trucks if v in st.lengths)
         + len(ctrl.trucks) * 2.0 * spec.spacing.desired_distance(40.0)
     )
-    hx, hy = head.x, head.y
-    others = {
-        vid: truck_state(vid) if vid in st.plants else _reading_state(road, v, hints)
-        for vid, v in step.vehicles.items()
-        if vid not in states and v.on_road and math.hypot(v.x - hx, v.y - hy) < reach
-    }
+    others: dict[str, RoadState] = {}
+    for vid in cache.near(head.x, head.y, reach):  # in one array operation per platoon
+        if vid in states:
+            continue
+        if vid in st.plants:
+            others[vid] = truck_state(vid)
+        elif (reading := readings.get(vid)) is not None:
+            others[vid] = reading
+        else:
+            others[vid] = readings[vid] = _reading_state(road, step.vehicles[vid], hints)
     platoon_ids = (spec.leader, *ctrl.trucks)
     limits = speed_limits(road, platoon, states, ctrl.trucks, st, spec.truck_speed_limit)
     return Observation(
