@@ -1,4 +1,4 @@
-"""Co-simulation speed: the default scenario end to end, and platoons of 10 and 20 trucks.
+"""Co-simulation speed: the default scenario, platoons of 10 and 20 trucks, the corridor at scale.
 
 Each run is ``platoon-cosim run`` in its own process (libsumo runs one simulation per process);
 the figures come from its ``summary.json`` and time series: the real-time factor (simulated /
@@ -7,6 +7,14 @@ wall time), the share of the wall time spent in SUMO (stepping and reading), in 
 observation building, recording, writing); and the controllers' time per truck-step, split into
 the NMPC's solves (``inner_solve_s``), the DMPC's (``outer_solve_s``) and the rest of the
 controllers (the Python around them: decision layer, supervisor, references, plant).
+
+The corridor cases (issue #20) are the bundled corridor (its traffic and ``[formation]``) with
+about 20, 50 and 100 controlled trucks from the start, in platoons of five
+(:func:`sumo_scenarios.generate.corridor_platoons`), for :data:`CORRIDOR_END` simulated seconds:
+their real-time factor, the controllers' time per truck-step and how both grow with the trucks
+and platoons. Target: the controllers' time per truck-step grows by at most
+:data:`GROWTH_TARGET` from 20 to 100 trucks. Each case also gets its floor, libsumo stepping
+(g) plus the NMPC's and DMPC's solves, and the wall time over it (issue #21's yardstick).
 
 Targets (issue #12), all printed with a verdict: the default scenario at >= 0.6 of SUMO alone's
 real-time factor, 20 trucks at >= 0.4 of it, and the 20 trucks' controllers at <= 0.06 ms per
@@ -48,6 +56,12 @@ ROOT = Path(__file__).resolve().parent.parent
 RATIO_TARGETS = {"default": 0.6, "20 trucks": 0.4}
 #: case -> the most controllers' time per truck-step [ms]
 CONTROLLER_TARGETS = {"20 trucks": 0.06}
+#: The corridor cases: name -> controlled trucks (platoons of five).
+CORRIDOR_CASES = {"corridor 20": 20, "corridor 50": 50, "corridor 100": 100}
+#: Simulated time of each corridor case [s] (``--end`` overrides it).
+CORRIDOR_END = 60.0
+#: The most the controllers' time per truck-step may grow from 20 to 100 trucks (issue #20).
+GROWTH_TARGET = 1.3
 
 
 def run_one(scenario: Path, out: Path, end: float | None) -> dict[str, Any]:
@@ -60,15 +74,17 @@ def run_one(scenario: Path, out: Path, end: float | None) -> dict[str, Any]:
     return json.loads((out / "summary.json").read_text())
 
 
-def solver_times(out: Path) -> tuple[int, float, float]:
-    """Truck-steps of a run and the wall time [s] of its NMPC and DMPC solves in all.
+def solver_times(out: Path) -> tuple[int, float, float, int]:
+    """Truck-steps, the NMPC's and DMPC's solve time [s] in all and controlled trucks of a run.
 
     The truck-steps are the rows of its time series (one per controlled truck and step).
     """
     import pandas as pd
 
-    ts = pd.read_parquet(out / "timeseries.parquet", columns=["inner_solve_s", "outer_solve_s"])
-    return len(ts), float(ts["inner_solve_s"].sum()), float(ts["outer_solve_s"].sum())
+    ts = pd.read_parquet(out / "timeseries.parquet",
+                         columns=["vehicle", "inner_solve_s", "outer_solve_s"])  # fmt: skip
+    return (len(ts), float(ts["inner_solve_s"].sum()), float(ts["outer_solve_s"].sum()),
+            int(ts["vehicle"].nunique()))  # fmt: skip
 
 
 def cosim_command(scenario: Path, out: Path | None, end: float | None, **options: Any) -> list[str]:
@@ -218,22 +234,34 @@ def startup() -> float:
 
 
 def measure(end: float | None = None) -> dict[str, dict[str, float]]:
-    """Run the three cases and return their figures."""
+    """Run every case (:data:`CORRIDOR_CASES` included) and return their figures."""
     cases: dict[str, dict[str, float]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        scenarios = {"default": ROOT / "sumo_scenarios" / "cut_in_constant_speed"}
+        scenarios: dict[str, tuple[Path, float | None]] = {
+            "default": (ROOT / "sumo_scenarios" / "cut_in_constant_speed", end)
+        }
         for n in (10, 20):
             folder = Path(tmp) / f"following_{n}"
             generate.write(folder, generate.following(n))
-            scenarios[f"{n} trucks"] = folder
-        for name, folder in scenarios.items():
+            scenarios[f"{n} trucks"] = (folder, end)
+        for name, trucks in CORRIDOR_CASES.items():
+            folder = Path(tmp) / name.replace(" ", "_")
+            generate.corridor_platoons(folder, trucks, end=CORRIDOR_END)
+            scenarios[name] = (folder, end)
+        for name, (folder, stop) in scenarios.items():
             tag = name.replace(" ", "_")
-            s = run_one(folder, Path(tmp) / f"out_{tag}", end)
-            alone = sumo_alone(folder, Path(tmp) / f"alone_{tag}", end)
+            s = run_one(folder, Path(tmp) / f"out_{tag}", stop)
+            corridor = name in CORRIDOR_CASES
+            cfg = next(folder.glob("*.sumocfg"))
+            stepping = libsumo_time(LIBSUMO_FLOORS["(g) libsumo, stepping only"], cfg,
+                                    Path(tmp) / f"floor_{tag}", stop)  # fmt: skip
+            # SUMO alone on the corridor: its (g) (the binary's three runs would add minutes)
+            alone = stepping if corridor else sumo_alone(folder, Path(tmp) / f"alone_{tag}", stop)
             wall = s["wall_time_s"]
             rest = wall - s["wall_time_sumo_s"] - s["wall_time_controllers_s"]
-            n, nmpc, dmpc = solver_times(Path(tmp) / f"out_{tag}")
+            n, nmpc, dmpc, trucks = solver_times(Path(tmp) / f"out_{tag}")
             ctrl = s["wall_time_controllers_s"]
+            floor = stepping + nmpc + dmpc
             cases[name] = {
                 "sim_time_s": s["sim_time_s"],
                 "wall_time_s": wall,
@@ -243,11 +271,18 @@ def measure(end: float | None = None) -> dict[str, dict[str, float]]:
                 "share_rest": rest / wall,
                 "background_vehicles": s["background_vehicles"],
                 "collisions_platoon": s["collisions_platoon"],
+                "controlled_trucks": trucks,
+                "platoons": len(s.get("platoons", {})) or 1,
                 "truck_steps": n,
                 "controllers_per_truck_step_ms": 1e3 * ctrl / n,
                 "nmpc_per_truck_step_ms": 1e3 * nmpc / n,
                 "dmpc_per_truck_step_ms": 1e3 * dmpc / n,
                 "other_controllers_per_truck_step_ms": 1e3 * (ctrl - nmpc - dmpc) / n,
+                "libsumo_stepping_s": stepping,
+                "floor_s": floor,
+                "wall_over_floor": wall / floor,
+                "solves_per_truck_step_ms": 1e3 * (nmpc + dmpc) / n,
+                "glue_per_truck_step_ms": 1e3 * (wall - floor) / n,
                 "sumo_alone_real_time_factor": s["sim_time_s"] / alone,
                 "ratio_to_sumo_alone": s["real_time_factor"] / (s["sim_time_s"] / alone),
             }
@@ -265,6 +300,13 @@ def verdicts(cases: dict[str, Any]) -> list[str]:
         ms = cases[name]["controllers_per_truck_step_ms"]
         lines.append(f"target {name}: controllers <= {target:.2f} ms per truck-step: "
                      f"{ms:.3f} ms {'met' if ms <= target else 'MISSED'}")  # fmt: skip
+    first, last = (cases[n]["controllers_per_truck_step_ms"] for n in
+                   (min(CORRIDOR_CASES, key=CORRIDOR_CASES.__getitem__),
+                    max(CORRIDOR_CASES, key=CORRIDOR_CASES.__getitem__)))  # fmt: skip
+    growth = last / first
+    lines.append(f"target corridor: controllers per truck-step grow <= {GROWTH_TARGET:.1f}x from "
+                 f"{min(CORRIDOR_CASES.values())} to {max(CORRIDOR_CASES.values())} trucks: "
+                 f"{growth:.2f}x {'met' if growth <= GROWTH_TARGET else 'MISSED'}")  # fmt: skip
     return lines
 
 
@@ -280,12 +322,13 @@ def main() -> None:
     if args.json:
         print(json.dumps(cases | {"sumo_options": options, "startup_s": start}, indent=2))
         return
-    print(f"{'case':12s} {'sim [s]':>8s} {'wall [s]':>9s} {'x real time':>12s} {'SUMO':>6s} "
-          f"{'ctrl':>6s} {'rest':>6s} {'background':>11s} {'ctrl/truck-step':>16s} "
-          f"{'SUMO alone':>11s} {'of SUMO alone':>14s}")  # fmt: skip
+    print(f"{'case':12s} {'trucks':>6s} {'platoons':>8s} {'sim [s]':>8s} {'wall [s]':>9s} "
+          f"{'x real time':>12s} {'SUMO':>6s} {'ctrl':>6s} {'rest':>6s} {'background':>11s} "
+          f"{'ctrl/truck-step':>16s} {'SUMO alone':>11s} {'of SUMO alone':>14s}")  # fmt: skip
     for name, c in cases.items():
-        print(f"{name:12s} {c['sim_time_s']:8.1f} {c['wall_time_s']:9.1f} "
-              f"{c['real_time_factor']:12.1f} {c['share_sumo']:6.0%} {c['share_controllers']:6.0%} "
+        print(f"{name:12s} {c['controlled_trucks']:6.0f} {c['platoons']:8.0f} "
+              f"{c['sim_time_s']:8.1f} {c['wall_time_s']:9.1f} {c['real_time_factor']:12.1f} "
+              f"{c['share_sumo']:6.0%} {c['share_controllers']:6.0%} "
               f"{c['share_rest']:6.0%} {c['background_vehicles']:11.0f} "
               f"{c['controllers_per_truck_step_ms']:13.3f} ms "
               f"{c['sumo_alone_real_time_factor']:10.1f}x "
@@ -296,6 +339,13 @@ def main() -> None:
         print(f"{name:28s} {c['controllers_per_truck_step_ms']:6.3f} ms "
               f"{c['nmpc_per_truck_step_ms']:6.3f} ms {c['dmpc_per_truck_step_ms']:6.3f} ms "
               f"{c['other_controllers_per_truck_step_ms']:6.3f} ms")  # fmt: skip
+    print(f"\n{'against the floor':28s} {'floor [s]':>10s} {'wall/floor':>11s} "
+          f"{'solves/truck-step':>18s} {'glue/truck-step':>16s}")  # fmt: skip
+    for name, c in cases.items():
+        print(
+            f"{name:28s} {c['floor_s']:10.2f} {c['wall_over_floor']:11.2f} "
+            f"{c['solves_per_truck_step_ms']:15.3f} ms {c['glue_per_truck_step_ms']:13.3f} ms"
+        )
     print()
     for line in verdicts(cases):
         print(line)

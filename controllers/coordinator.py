@@ -1021,8 +1021,8 @@ class PlatoonController:
         """
         v_top = self.params.vehicle.v_x_max
         if name == "speed-limit" and speed is not None and speed.source != "top-speed":
-            # a curve's speed varies along it: one episode per curve, not per value
-            curve = speed.source == "speed-curve"
+            # a curve's speed, or the vehicle ahead's, varies: one episode each, not per value
+            curve = speed.source in ("speed-curve", "speed-vehicle")
             key = speed.source if curve else f"{speed.source} {speed.limit:g}"
             self._episode(vid, key, t, phase, events, lambda: limit_text(vid, speed, v_top))
             return

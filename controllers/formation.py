@@ -23,8 +23,20 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
   ahead of it.
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
-  neither busy), joins that platoon's rear: its leader is taken over and its members follow it
+  neither busy, both above :data:`CUT_IN_SPEED_MIN`: in the corridor a merge taken at 12.8 m/s
+  in congestion met a truck changing into the lane alongside, with an emergency braking,
+  measured), joins that platoon's rear: its leader is taken over and its members follow it
   into the platoon ahead (:class:`Head`, :class:`Merge`).
+* **Catch-up.** Trucks at the same speed limiter never close a gap by themselves: a lone truck
+  (or a platoon's leader) whose nearest partner ahead in its lane, a lone capable truck or a
+  formed platoon's last vehicle, is at most ``catch_up_range`` away and not catching up at
+  ``catch_up_margin`` already asks it to slow to its own speed less ``catch_up_margin``, so that
+  it comes within reach of a join or a merge (:func:`plan_catch_ups`, :class:`CatchUp`). Only
+  where the two drive at about one speed (:data:`CATCH_UP_SPEED_TOLERANCE`), where the road
+  they would still share after the catch-up is at least ``shared_route``, both
+  are above :data:`CUT_IN_SPEED_MIN`, their sizes together are at most ``max_size`` and
+  neither platoon is busy; a truck that catches up, or has a partner right ahead within the
+  look-ahead, is not slowed for another.
 
 Trucks are taken front to back, so that a truck that joins in this instant is the rear of its
 platoon for the truck behind it. The catch-up itself is the member's formation ramp
@@ -34,10 +46,13 @@ faster than its predecessor, within the envelope and the road's speed limit.
 
 from __future__ import annotations
 
+import bisect
 import math
 import random
 from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, replace
+from typing import Any
 
 from controllers import _checks
 from controllers.errors import ParameterError
@@ -59,6 +74,13 @@ class FormationParams:
     # catch-up mode: a speedFactor of 1.2 in its examples, 4.4 m/s at 80 km/h; less here, as a
     # truck's engine gives 0.36 m/s^2 at 25 m/s)
     catch_up_margin: float = 3.0
+    # how far ahead a lone truck or a platoon's leader seeks a partner to catch up with; the
+    # partner slows by catch_up_margin [m]. Trucks at the same limiter keep their gaps, several
+    # hundred metres on a motorway; platoon matching over V2V reaches ITS-G5's few hundred
+    # metres (Liang, Martensson, Johansson, IEEE T-ITS 17(4) 2016, form platoons on the road by
+    # slowing the truck ahead). Off (0) by default: in the corridor 500 m doubled the platoons
+    # formed but let the envelope's jerk be exceeded in normal driving (README, "Catch-up")
+    catch_up_range: float = 0.0
     # how long a member follows an intruder before the platoon splits in front of it [s]
     # (simpla splits after platoonSplitTime, 3 s in its examples, once a follower has fallen
     # out; a car that passes through a platoon's gap leaves within seconds)
@@ -68,6 +90,7 @@ class FormationParams:
         _checks.positive("look_ahead", self.look_ahead)
         _checks.positive("intruder_split", self.intruder_split)
         _checks.nonnegative("shared_route", self.shared_route)
+        _checks.nonnegative("catch_up_range", self.catch_up_range)
         _checks.positive("catch_up_margin", self.catch_up_margin)
         if isinstance(self.max_size, bool) or not isinstance(self.max_size, int):
             raise ParameterError("max_size", f"expected a whole number >= 2, got {self.max_size!r}")
@@ -118,6 +141,8 @@ class Head:
     busy: str  # its manoeuvre in progress or queued, or one still to come ("" if none)
     ahead: tuple[str, float] | None  # (id, bumper gap [m]) in its lane within the look-ahead
     route_left: float  # road its leader's route still has ahead of it [m]
+    s: float = math.nan  # its leader's centre along the road [m]
+    v: float = math.nan  # its leader's speed [m/s]
 
 
 @dataclass(frozen=True, slots=True)
@@ -143,6 +168,21 @@ class Join:
     platoon: str | None = None
     # a cut-in join: the platoon vehicle it cuts in behind (None: a rear join)
     behind: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class CatchUp:
+    """Vehicle ``front`` slows to ``speed`` so that ``rear``, behind it in its lane, catches up.
+
+    ``rear`` is a lone truck or a platoon's leader; ``front`` a lone truck or a formed platoon's
+    leader, and ``target`` that lone truck or platoon's name.
+    """
+
+    rear: str
+    front: str
+    target: str
+    gap: float  # from the rear's centre to the centre of the target's last vehicle [m]
+    speed: float  # the front's speed while the rear catches up [m/s]
 
 
 @dataclass(frozen=True, slots=True)
@@ -184,6 +224,11 @@ def plan_merges(
         why = _refuse(h.lane, tail.lane, shared, tail.size + h.size - 1, busy, params)
         if why:
             refusals.append(Refusal(h.leader, tail.platoon, *why))
+            continue
+        if min(h.v, tail.v) < CUT_IN_SPEED_MIN:  # congestion: vehicles squeeze in alongside
+            slow = (f"at {h.v:.1f} m/s, the platoon at {tail.v:.1f} m/s: no merge below "
+                    f"{CUT_IN_SPEED_MIN:g} m/s")  # fmt: skip
+            refusals.append(Refusal(h.leader, tail.platoon, slow, "speed"))
             continue
         merges.append(Merge(h.platoon, tail.platoon, gap))
         taken.update((h.platoon, tail.platoon))
@@ -267,8 +312,135 @@ CUT_IN_REACH_M = 50.0
 #: its slot in its own lane, closed on stop-and-go traffic ahead of it faster than collision
 #: avoidance could brake (a collision in the corridor at 2-8 m/s, measured).
 CUT_IN_SPEED_MIN = 15.0
+#: A catch-up starts only with its rear at least this close to its front's speed [m/s]: at one
+#: limiter both drive alike; a rear held up behind slower traffic would have the front slow
+#: by far more than ``catch_up_margin`` (measured in the corridor: a front slowed from 25 to
+#: 15.9 m/s for a rear at 18.9 m/s, and a cut-in candidate behind it had to brake hard).
+CATCH_UP_SPEED_TOLERANCE = 0.5
 #: What a platoon is busy with once a truck cuts into it at this instant.
 CUTTING_IN = "cut-in join"
+
+
+def plan_catch_ups(
+    lone: Sequence[Lone],
+    heads: Iterable[Head],
+    tails: Iterable[Tail],
+    params: FormationParams,
+    steady: AbstractSet[str] = frozenset(),
+    ongoing: Mapping[str, CatchUp] | None = None,
+    why: dict[str, str] | None = None,
+) -> list[CatchUp]:
+    """The catch-ups for this instant (rules in the module docstring).
+
+    Parameters
+    ----------
+    lone
+        The lone capable trucks that neither join nor form a platoon at this instant.
+    heads
+        The platoons' fronts (their leaders may catch up with a platoon ahead).
+    tails
+        The platoons' rear ends.
+    params
+        The rules.
+    steady
+        The platoons whose leaders keep their own speed (a configured platoon's follows its
+        ``speed_profile`` or SUMO's driver): a partner behind one waits.
+    ongoing
+        The catch-ups of the last instant by rear: one goes on while the rest of the rules
+        hold, though its rear is now faster by ``catch_up_margin`` (the catch-up made it so).
+        Its speed rises with the rear's but never falls: a rear behind a vehicle that follows
+        the front one slows too, and a speed derived anew would slow both again and again.
+    why
+        If given, filled with the reason of each catch-up of ``ongoing`` that ends, by rear.
+
+    Returns
+    -------
+    list of CatchUp
+        One per rear that catches up, front to back.
+    """
+    if params.catch_up_range <= 0.0:
+        return []
+    margin = params.catch_up_margin
+    before = ongoing or {}
+    # per lane, front to back: (s of the last vehicle, vehicle that would slow, target, speed,
+    # size, route left) of the lone trucks and the platoons' rear ends
+    by_lane: dict[int, list[tuple[float, str, str, float, int, float]]] = {}
+    for x in lone:
+        by_lane.setdefault(x.lane, []).append((x.s, x.id, x.id, x.v, 1, x.route_left))
+    for t in tails:
+        if t.chain and t.platoon:
+            by_lane.setdefault(t.lane, []).append(
+                (t.chain[-1][1], t.leader, t.platoon, t.v, t.size, t.route_left)
+            )
+    places = {lane: sorted(rows) for lane, rows in by_lane.items()}
+    keys = {lane: [r[0] for r in rows] for lane, rows in places.items()}
+    # a truck with a partner right ahead of it is about to join: not slowed for another
+    lasts = {t.last for t in tails} | {x.id for x in lone}
+    fixed_ids = {x.id for x in lone if x.ahead is not None and x.ahead[0] in lasts
+                 and x.ahead[1] <= params.look_ahead}  # fmt: skip
+    fixed = set(steady) | {t.platoon for t in tails if t.busy}
+    # (vehicle, own platoon, lane, s, speed, size, route left), front to back
+    rears = [(x.id, "", x.lane, x.s, x.v, 1, x.route_left) for x in lone]
+    rears += [(h.leader, h.platoon, h.lane, h.s, h.v, h.size, h.route_left) for h in heads
+              if not h.busy and math.isfinite(h.s)]  # fmt: skip
+    rears.sort(key=lambda r: -r[3])
+    out: list[CatchUp] = []
+    rearing: set[str] = set()  # vehicles that catch up (not slowed for another)
+    slowed: set[str] = set()
+    reasons: dict[str, str] = {}
+
+    def nearest(vid: str, platoon: str, lane: int, s: float) -> tuple[Any, ...] | None:
+        """The nearest lone truck or rear end ahead in ``lane``, not the rear's own."""
+        rows = places.get(lane, [])
+        for i in range(bisect.bisect_right(keys.get(lane, []), s), len(rows)):
+            if rows[i][1] != vid and rows[i][2] != platoon:
+                return rows[i]
+        return None
+
+    for vid, platoon, lane, s, v, size, left in rears:
+        found = nearest(vid, platoon, lane, s)
+        if found is None:
+            reasons[vid] = "nothing to catch up with ahead of it in its lane"
+            continue
+        s_f, front, target, v_f, size_f, left_f = found
+        gap = s_f - s
+        was = before.get(vid)
+        if was is not None and was.front != front:
+            reasons[vid] = f"{was.target} is no longer the nearest ahead of it in its lane"
+            continue
+        if target in fixed or front in fixed_ids or front in rearing or front in slowed:
+            reasons[vid] = f"{target} is busy (a manoeuvre, a join or a catch-up of its own)"
+            continue
+        if gap > params.catch_up_range:
+            reasons[vid] = f"{gap:.0f} m behind {target}, beyond catch_up_range"
+            continue
+        if min(v, v_f) < CUT_IN_SPEED_MIN:
+            reasons[vid] = f"below {CUT_IN_SPEED_MIN:g} m/s (congestion)"
+            continue
+        if was is not None:  # it rises with the rear's speed, never falls
+            speed = max(was.speed, v - margin)
+        elif v - v_f >= margin:
+            continue  # it catches up at its own speed already
+        elif v < v_f - CATCH_UP_SPEED_TOLERANCE:
+            continue  # slower than the front one (held up): slowing that would not do
+        else:
+            speed = v - margin
+        # the road both still share once caught up, each at its speed meanwhile
+        shared = min(left - gap, left_f) - gap / margin * speed
+        if shared < params.shared_route or size + size_f > params.max_size:
+            reasons[vid] = "shared_route or max_size no longer allows it"
+            continue
+        out.append(CatchUp(vid, front, target, gap, speed))
+        rearing.add(vid)
+        slowed.add(front)
+    if why is not None:  # the catch-ups that end: why
+        for rear in before:
+            if rear not in rearing:
+                why[rear] = reasons.get(
+                    rear, "it is no longer a lone truck or a platoon's leader in a lane "
+                    "(it changes lanes, or was taken over)",
+                )  # fmt: skip
+    return out
 
 
 def _cut_in(

@@ -1,6 +1,6 @@
 """The speed limits a controlled truck keeps, and how it slows down for a lower one.
 
-A truck keeps the lowest of four limits (DESIGN.md section 3):
+A truck keeps the lowest of these limits (DESIGN.md section 3):
 
 =================  =========================================================  ==============
 source             what                                                       event name
@@ -11,6 +11,9 @@ truck limit        the legal limit of trucks (``[platoon] truck_speed_limit``)  
 lane limit         the network's lane speed where the truck is, and ahead     ``speed-lane``
 curve speed        ``sqrt(a_lat_curve / kappa)`` of the lane's curvature,     ``speed-curve``
                    where the truck is and ahead (``[envelope] a_lat_curve``)
+vehicle ahead      the speed of the vehicle ahead of a truck outside its       ``speed-vehicle``
+                   platoon's lane (a cut-in candidate, a truck cutting out),
+                   met :data:`APPROACH_MARGIN_S` behind it, as ACC would
 =================  =========================================================  ==============
 
 The world reads them (the co-simulation: ``platoon_cosim.loop``) and hands them over each step
@@ -60,7 +63,8 @@ __all__ = [
 
 #: The sources of a binding speed limit, as named in ``limit:`` events (``"top-speed"``: the
 #: speed range (8), reported by ``controllers.coordinator`` as before these limits existed).
-SOURCES = ("top-speed", "speed-vtype", "speed-truck", "speed-lane", "speed-curve")
+SOURCES = ("top-speed", "speed-vtype", "speed-truck", "speed-lane", "speed-curve",
+           "speed-vehicle")  # fmt: skip
 #: How long before a lower lane limit the truck is to be at it [s], at that limit's speed: the
 #: two loops follow a falling reference about a second behind (measured on the plant at 1 m/s^2).
 APPROACH_MARGIN_S = 2.0
@@ -93,6 +97,12 @@ class SpeedLimits:
     curve_gap, curve_limit
         ``(n, m)`` the same ahead: distances [m] and speeds [m/s], ``inf`` padded (``None``:
         none).
+    vehicle_gap, vehicle_limit
+        ``(n,)`` for a truck outside its platoon's lane, the bumper gap to the vehicle ahead in
+        its lane less the standstill gap [m], and that vehicle's speed [m/s]; ``inf`` for the
+        others (``None``: none). Followed like a lower limit ahead (:func:`approach_speed`): a
+        truck at that vehicle's speed keeps :data:`APPROACH_MARGIN_S` behind it; collision
+        avoidance is beyond, for a vehicle that brakes harder.
     """
 
     vehicles: tuple[str, ...]
@@ -104,6 +114,8 @@ class SpeedLimits:
     curve: FloatArray | None = None
     curve_gap: FloatArray | None = None
     curve_limit: FloatArray | None = None
+    vehicle_gap: FloatArray | None = None
+    vehicle_limit: FloatArray | None = None
 
     def __post_init__(self) -> None:
         n = len(self.vehicles)
@@ -123,6 +135,10 @@ class SpeedLimits:
             raise ParameterError(
                 "truck", f"expected a positive speed [m/s] or inf, got {self.truck!r}"
             )
+        for name in ("vehicle_gap", "vehicle_limit"):
+            value = getattr(self, name)
+            if value is not None and np.shape(value) != (n,):
+                raise ParameterError(name, f"expected shape ({n},), got {np.shape(value)}")
         if self.curve is not None and np.shape(self.curve) != (n,):
             raise ParameterError("curve", f"expected shape ({n},), got {np.shape(self.curve)}")
         gap_shape = None if self.curve_gap is None else np.shape(self.curve_gap)
@@ -233,15 +249,26 @@ def binding_limits(
     lane = lowest(limits.lane, limits.ahead_gap, limits.ahead_limit)
     curve_here = inf if limits.curve is None else limits.curve
     curve = lowest(curve_here, limits.curve_gap, limits.curve_limit)
+    vehicle = inf
+    if limits.vehicle_gap is not None and limits.vehicle_limit is not None:
+        finite = np.isfinite(limits.vehicle_gap)
+        vehicle = np.where(finite, approach_speed(np.where(finite, limits.vehicle_limit, 0.0),
+                                                  np.where(finite, limits.vehicle_gap, 0.0),
+                                                  deceleration), np.inf)  # fmt: skip
     table = np.stack(
-        [np.full(n, v_x_max), limits.vtype, np.full(n, limits.truck), lane[0], curve[0]], axis=1
+        [np.full(n, v_x_max), limits.vtype, np.full(n, limits.truck), lane[0], curve[0], vehicle],
+        axis=1,
     )
     which = np.argmin(table, axis=1)  # the first minimum: SOURCES' order on a tie
     out = {}
     for i, vid in enumerate(limits.vehicles):
         j = int(which[i])
         speed = float(table[i, j])
-        if j >= 3:  # a lane limit or a curve: its value and where it starts
+        if j == 5:  # the vehicle ahead: its speed and its gap
+            assert limits.vehicle_gap is not None and limits.vehicle_limit is not None
+            out[vid] = TruckLimit(speed, SOURCES[j], float(limits.vehicle_limit[i]),
+                                  float(limits.vehicle_gap[i]))  # fmt: skip
+        elif j >= 3:  # a lane limit or a curve: its value and where it starts
             _, is_ahead, value, gap = lane if j == 3 else curve
             out[vid] = TruckLimit(speed, SOURCES[j], float(value[i]),
                                   float(gap[i]) if is_ahead[i] else 0.0)  # fmt: skip
@@ -294,6 +321,8 @@ def limit_text(vid: str, lim: TruckLimit, v_x_max: float) -> str:
         "speed-truck": f"held at the trucks' speed limit {lim.limit:.1f} m/s",
         "speed-lane": f"held at the lane's speed limit {lim.limit:.1f} m/s",
         "speed-curve": f"held at the curve's speed {lim.limit:.1f} m/s",
+        "speed-vehicle": f"slowing for the vehicle ahead in its lane, at {lim.limit:.1f} m/s "
+        f"{lim.gap:.0f} m ahead",
     }[lim.source]
     if lim.source == "speed-lane" and lim.gap > 0:
         what = f"slowing for the lane's speed limit {lim.limit:.1f} m/s {lim.gap:.0f} m ahead"

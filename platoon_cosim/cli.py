@@ -357,7 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--quiet", action="store_true", help="no progress bar, no summary line")
     run.add_argument("--force", action="store_true", help="replace an existing output folder")
     run.add_argument("--no-figures", action="store_true",
-                     help="skip run.png and timing.png (about a second)")  # fmt: skip
+                     help="skip run.png, timing.png and time-space.png (seconds)")  # fmt: skip
     run.add_argument("--fcd", choices=FCD_CHOICES, default=None,
                      help="SUMO's fcd.parquet: the platoon's vehicles (default; all vehicles "
                           "with [formation]), all vehicles, or none")  # fmt: skip

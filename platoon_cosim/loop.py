@@ -45,6 +45,7 @@ from numpy.typing import NDArray
 
 from controllers import decision as fsm
 from controllers.coordinator import (
+    STANDSTILL_GAP,
     CoordinatorParams,
     PlatoonController,
     RoadState,
@@ -54,19 +55,22 @@ from controllers.coordinator import (
     nearest_lane,
 )
 from controllers.formation import (
+    CatchUp,
     Head,
     Join,
     Lone,
     Merge,
     Tail,
     capable,
+    plan_catch_ups,
     plan_joins,
     plan_merges,
 )
 from controllers.plant import FaultInjector, TruckPlant
 from controllers.speed_limits import APPROACH_MARGIN_S, SpeedLimits
 from platoon_cosim.errors import SimulationError
-from platoon_cosim.recorder import Recorder
+from platoon_cosim.outputs import platoon_rgba
+from platoon_cosim.recorder import POSITION_SAMPLE_S, Recorder
 from platoon_cosim.road import Road
 from platoon_cosim.scenario import Formation, Manoeuvre, Platoon, PlatoonSpec, Scenario
 from platoon_cosim.sumo_adapter import SumoAdapter, sumo_to_cog
@@ -93,6 +97,11 @@ APPROACH_DECELERATION = 1.0
 #: The gap [m] at which a formed leader approaching a platoon ahead is down to its speed plus
 #: ``catch_up_margin`` (then its merge's ramp takes over, or SUMO's car following).
 APPROACH_GAP_M = 30.0
+#: A catch-up that the rules do not plan for a moment goes on this long [s]: its rear is not
+#: seen as a lone truck while it changes lanes' sublanes or brakes behind a vehicle cutting in
+#: (measured in the corridor: catch-ups ended and started again within 1 s, each time from a
+#: lower speed).
+CATCH_UP_GRACE_S = 5.0
 #: A lone truck is taken over only with its front this close to its lane's centre [m] (not in
 #: the middle of a lane change of SUMO's sublane model).
 TAKE_OVER_LATERAL_M = 0.3
@@ -179,6 +188,11 @@ def cog_to_front(platoon: Platoon, length: float) -> float:
     return platoon.truck.cog_to_front if platoon.truck.cog_to_front is not None else 0.5 * length
 
 
+def _road(scenario: Scenario) -> Road:
+    """The road of ``scenario``'s platoons (its own, or its first leader's route's)."""
+    return scenario.road or Road.from_net(scenario.net_file, scenario.routes[scenario.leader])
+
+
 def run_loop(
     scenario: Scenario,
     out_dir: Path,
@@ -221,7 +235,7 @@ def run_loop(
         The background drivers' action-step length [s], a whole multiple of the step length;
         None keeps SUMO's default (the step length). The platoon's vehicles decide every step.
     """
-    road = scenario.road or Road.from_net(scenario.net_file, scenario.routes[scenario.leader])
+    road = _road(scenario)
     stop = end if end is not None else scenario.end
     look_ahead = LOOK_AHEAD_M
     if scenario.formation is not None:  # platoons from traffic: every vehicle may join one
@@ -261,6 +275,7 @@ def run_baseline_loop(
     """
     stop = end if end is not None else scenario.end
     rec = Recorder(scenario, stop)
+    road = _road(scenario)
     wall0 = time.perf_counter()
     with SumoAdapter(
         scenario.sumocfg, seed=seed, end=stop, output_dir=out_dir, extra_args=SUMO_ARGS,
@@ -268,9 +283,14 @@ def run_baseline_loop(
         fcd_vehicles=(*scenario.leaders, *scenario.controlled),
     ) as sumo:  # fmt: skip
         rec.seed = sumo.seed_used
+        sample = max(1, round(POSITION_SAMPLE_S / sumo.step_length))
+        k = 0
         while True:
             step = sumo.step()
             rec.record_world(step.time, step)
+            if k % sample == 0:  # the same time-space samples as the co-simulation's
+                rec.record_positions(_positions(step.time, step, road, {}))
+            k += 1
             for spec in scenario.platoons:
                 if spec.leader in step.vehicles and spec.leader_profile is not None:
                     sumo.set_speed(
@@ -327,6 +347,8 @@ def drive(
     former = None
     if platoon.formation is not None:
         former = _Former(platoon, platoon.formation, road, world, st, runs, owner, rec, plant)
+    sample = max(1, round(POSITION_SAMPLE_S / dt))  # steps between the road's samples
+    shown: dict[str, str] = {}  # vehicle -> the platoon whose colour it wears
     k = 0
     t = 0.0
     while True:
@@ -409,6 +431,16 @@ def drive(
                 rec.event(fsm.Event(t, vid, phase, to, f"{why}{vid} in its lane for its route's "
                                     f"{ramp}: the world's driver takes it there"),
                           platoon=name)  # fmt: skip
+        membership = _membership(runs)
+        if membership != shown:  # --gui: every vehicle in its platoon's colour
+            for vid in shown.keys() - membership.keys():
+                world.set_colour(vid, None)
+            for vid, name in membership.items():
+                if shown.get(vid) != name:
+                    world.set_colour(vid, platoon_rgba(name))
+            shown = membership
+        if k % sample == 0:
+            rec.record_positions(_positions(t, step, road, membership))
         driven: set[str] = set()
         for r, out, _ in outs:
             phase = out.decision.phase.value
@@ -445,6 +477,40 @@ def drive(
                 rec.event(fsm.Event(t, req.vehicle, "", "", why), platoon=r.spec.name)
     rec.finish(time.perf_counter() - wall0)
     return rec
+
+
+def _membership(runs: Iterable[LoopPlatoon]) -> dict[str, str]:
+    """Each vehicle of a running platoon (its leader, its controller's trucks) -> its name."""
+    out: dict[str, str] = {}
+    for r in runs:
+        if r.ended or r.controller is None:
+            continue
+        out[r.spec.leader] = r.spec.name
+        for vid in r.controller.trucks:
+            out[vid] = r.spec.name
+    return out
+
+
+def _positions(
+    t: float, step: WorldStep, road: Road, members: Mapping[str, str]
+) -> list[tuple[float, str, float, int, float, str]]:
+    """Every vehicle on the road's edges at ``t``: rows of ``time_space.parquet``.
+
+    ``s`` is the centre along the road from SUMO's lane position (:meth:`Road.s_at`, no
+    projection, so that sampling every vehicle costs little); vehicles inside junctions are
+    left out.
+    """
+    rows = []
+    for vid, v in step.vehicles.items():
+        s = road.s_at(v.edge_id, v.lane_position)
+        if s is None:
+            continue
+        try:
+            lane = road.road_lane(v.edge_id, v.lane_index)
+        except ValueError:  # a road without SUMO lanes (the plant world): SUMO's index
+            lane = v.lane_index
+        rows.append((t, vid, s - 0.5 * v.length, lane, v.speed, members.get(vid, "")))
+    return rows
 
 
 class _Former:
@@ -487,6 +553,10 @@ class _Former:
         self.refused: set[tuple[str, str, str]] = set()  # (truck, target, reason) reported
         self.formed: set[str] = set()  # names of the platoons formed from traffic
         self.approaching: set[str] = set()  # formed leaders whose speed _lead sets
+        self.slowed: dict[str, CatchUp] = {}  # a truck slowed for one behind it -> the catch-up
+        self.held_rears: set[str] = set()  # lone trucks held in their lane while catching up
+        self.planned_at: dict[str, float] = {}  # front -> when its catch-up was last planned [s]
+        self.catch_ups = 0  # catch-ups started
         # the fleet's figures (summary.json "formation"): joins, and distances and sizes
         self.joins = 0
         self.joins_cut_in = 0
@@ -551,6 +621,7 @@ class _Former:
                 why = f"refused: {r.truck} does not join {r.target}: {r.reason}"
                 self.rec.event(fsm.Event(step.time, r.truck, "", "", why))
         by_leader = {r.spec.leader: r for r in self.runs if not r.ended}
+        paired = {vid for j in joins for vid in (j.truck, j.leader)}
         for j in joins:
             v = step.vehicles.get(j.truck)
             if v is None:
@@ -571,12 +642,78 @@ class _Former:
             why = (f"joined: {j.truck} joins {run.spec.name} at its rear behind {behind} "
                    f"({j.gap:.1f} m ahead)")  # fmt: skip
             self.rec.event(fsm.Event(step.time, j.truck, "", "", why), platoon=run.spec.name)
+        # trucks at one limiter keep their gaps: the partner ahead slows for the one behind
+        rest = [x for x in lone if x.id not in paired and x.id in self.lone]
+        heads = [h for r in self.runs if (h := self._head(r, step)) is not None]
+        tails = [t for r in self.runs if (t := self._tail(r, step)) is not None]
+        steady = {r.spec.name for r in self.runs if r.spec.name not in self.formed}
+        ongoing = {c.rear: c for c in self.slowed.values()}
+        # not before every platoon on the road has its controller (and so its rear end)
+        if all(r.controller is not None for r in self.runs if r.spec.leader in step.vehicles):
+            ended: dict[str, str] = {}
+            plan = plan_catch_ups(rest, heads, tails, f.rules, steady, ongoing, ended)
+            self._catch_up(plan, step, ended)
         self._lead(step)  # the formed platoons' leaders, new ones included
+
+    def _catch_up(self, plan: list[CatchUp], step: WorldStep, why: Mapping[str, str]) -> None:
+        """Start, keep and end the catch-ups (:func:`controllers.formation.plan_catch_ups`).
+
+        A lone front truck is slowed here, towards its catch-up speed at
+        :data:`APPROACH_DECELERATION` at most; a formed platoon's leader by :meth:`_lead`. A
+        lone rear truck keeps its lane meanwhile (:meth:`World.hold_lane`: SUMO's driver would
+        overtake the slower truck it catches up with), and is freed if the catch-up ends
+        without a join. One that the rules do not plan for a moment goes on for
+        :data:`CATCH_UP_GRACE_S`. Events: ``catch-up:`` when one starts, ``catch-up ended:``
+        with ``why`` (by rear) when one ends without the two in one platoon.
+        """
+        new = {c.front: c for c in plan}
+        planned = {c.rear for c in plan} | set(new)
+        driven = self.lone | {r.spec.leader for r in self.runs if not r.ended}  # by SUMO
+        for front, old in self.slowed.items():  # one the rules miss for a moment goes on
+            recent = step.time - self.planned_at.get(front, -math.inf) <= CATCH_UP_GRACE_S
+            if front not in new and old.rear not in planned and recent:
+                if {front, old.rear} <= driven:
+                    new[front] = old
+        for c in plan:
+            self.planned_at[c.front] = step.time
+        for front, old in list(self.slowed.items()):
+            if front in new and new[front].rear == old.rear:
+                continue
+            del self.slowed[front]
+            run = self.owner.get(old.rear)
+            if run is None or run.spec.leader != front:  # not joined, nor merged into it
+                text = (f"catch-up ended: {old.rear} no longer catches up with {old.target}: "
+                        f"{why.get(old.rear, 'it left the road')}")  # fmt: skip
+                self.rec.event(fsm.Event(step.time, old.rear, "", "", text))
+            if old.rear in self.held_rears and old.rear in self.lone:
+                self.world.free_lane(old.rear)
+            self.held_rears.discard(old.rear)
+            if front in self.lone and front in self.approaching:
+                self.world.set_speed(front, -1.0)  # back to SUMO's own speed
+                self.approaching.discard(front)
+        period = self.ratio * self.run.step_length
+        for front, c in new.items():
+            if front not in self.slowed:
+                if c.rear in self.lone:
+                    self.world.hold_lane(c.rear)
+                    self.held_rears.add(c.rear)
+                self.catch_ups += 1
+                text = (f"catch-up: {front} slows to {c.speed:.1f} m/s for {c.rear}, "
+                        f"{c.gap:.0f} m behind {c.target}")  # fmt: skip
+                self.rec.event(fsm.Event(step.time, c.rear, "", "", text))
+            self.slowed[front] = c
+            v = step.vehicles.get(front)
+            if front in self.lone and v is not None:
+                self.world.set_speed(front, max(c.speed, v.speed - APPROACH_DECELERATION * period))
+                self.approaching.add(front)
 
     def _take(self, vid: str, run: LoopPlatoon, step: WorldStep) -> None:
         """Take SUMO-driven truck ``vid`` over into the rear of ``run``."""
         ctrl = run.controller
         assert ctrl is not None
+        if vid in self.held_rears:  # its own modes, for when SUMO's driver takes it back
+            self.world.free_lane(vid)
+            self.held_rears.discard(vid)
         _take_over(self.world, self.st, self.road, self.plant, self.run, step, vid)
         ctrl.join_rear(vid)
         self.owner[vid] = run
@@ -752,10 +889,12 @@ class _Former:
             self.intruded.setdefault(key, step.time)
         wait = self.formation.rules.intruder_split
         members = ctrl.state.members
-        for (_, member, intruder), since in sorted(self.intruded.items()):
+        mine = sorted((k, since) for k, since in self.intruded.items() if k[0] == run.spec.name)
+        for key, since in mine:  # (a platoon merged into another keeps its own keys: not these)
+            _, member, intruder = key
             if since > step.time - wait or member not in members or ctrl.state.active:
                 continue
-            del self.intruded[(run.spec.name, member, intruder)]
+            del self.intruded[key]
             why = f"{intruder} in front of {member} for {step.time - since:.0f} s"
             self._split(run, members.index(member), step, why)
             return  # one split an instant
@@ -827,7 +966,8 @@ class _Former:
         me = _reading_state(self.road, v, {})
         lane = nearest_lane(me.d, self.road.lane_offsets())
         return Head(run.spec.name, leader, lane, 1 + len(ctrl.state.members), busy,
-                    step.leaders.get(leader), self._route_left(leader, me.s, step))  # fmt: skip
+                    step.leaders.get(leader), self._route_left(leader, me.s, step), me.s,
+                    v.speed)  # fmt: skip
 
     def _busy(self, run: LoopPlatoon) -> str:
         """The platoon's manoeuvre in progress or queued, or a join in progress ("" if none)."""
@@ -955,6 +1095,7 @@ class _Former:
                 "max": float(times.max()) if times.size else None,
             },
             "merges": self.merges,
+            "catch_ups": self.catch_ups,
             "splits": self.splits,
             "capable_km": self.km[0] / 1000.0,
             "capable_km_in_platoon": self.km[1] / 1000.0,
@@ -1002,8 +1143,11 @@ class _Former:
         member can catch up at ``catch_up_margin``. Behind another platoon, within the
         look-ahead, its speed is held to that platoon's last vehicle's plus what braking at
         :data:`APPROACH_DECELERATION` takes away by :data:`APPROACH_GAP_M`, and at least plus
-        ``catch_up_margin``; it slows at that deceleration at most.
+        ``catch_up_margin``; it slows at that deceleration at most. A leader slowed for a
+        catch-up (:meth:`_catch_up`) drives at most at its catch-up speed, reached at that
+        deceleration at most.
         """
+        period = self.ratio * self.run.step_length
         veh = self.run.controller.vehicle
         for run in self.runs:
             if run.spec.name not in self.formed or run.controller is None:
@@ -1023,8 +1167,12 @@ class _Former:
             members = run.controller.state.members
             limiter = min((self.st.max_speeds.get(m, math.inf) for m in members), default=math.inf)
             hold = limiter - self.formation.rules.catch_up_margin
+            slowed = self.slowed.get(run.spec.leader)
+            cap = math.inf
+            if slowed is not None:  # a catch-up: towards its speed, gently
+                cap = max(slowed.speed, v.speed - APPROACH_DECELERATION * period)
             if joining and math.isfinite(hold):
-                self.world.set_speed(run.spec.leader, min(v.speed, max(hold, 0.0)))
+                self.world.set_speed(run.spec.leader, min(v.speed, max(hold, 0.0), cap))
                 self.approaching.add(run.spec.leader)
                 continue
             # behind another platoon within the look-ahead: approach it at catch_up_margin, so
@@ -1040,8 +1188,11 @@ class _Former:
                 margin = max(self.formation.rules.catch_up_margin,
                              math.sqrt(2.0 * APPROACH_DECELERATION * room))  # fmt: skip
                 target = other.speed + margin
-                slower = v.speed - APPROACH_DECELERATION * self.ratio * self.run.step_length
-                self.world.set_speed(run.spec.leader, max(target, slower))
+                slower = v.speed - APPROACH_DECELERATION * period
+                self.world.set_speed(run.spec.leader, min(max(target, slower), cap))
+                self.approaching.add(run.spec.leader)
+            elif math.isfinite(cap):
+                self.world.set_speed(run.spec.leader, cap)
                 self.approaching.add(run.spec.leader)
             elif run.spec.leader in self.approaching:
                 self.world.set_speed(run.spec.leader, -1.0)  # back to SUMO's own speed
@@ -1319,14 +1470,21 @@ def decide(
         if target != nearest_lane(states[vid].d, lanes):
             lead, follow = lane_neighbours(states[vid], others, lanes, target)
     obstacles: dict[str, RoadState] = {}
+    behind: dict[str, tuple[float, float]] = {}  # truck -> (gap to meet it at [m], its speed)
     for vid, ahead in obs.leaders.items():
         if ahead is not None and ahead[0] in others:
             if nearest_lane(states[vid].d, lanes) != platoon_lane:
-                obstacles[ahead[0]] = others[ahead[0]]
+                obstacles[ahead[0]] = o = others[ahead[0]]
+                behind[vid] = (ahead[1] - STANDSTILL_GAP, o.v_x)
+    limits = obs.speed_limits
+    if behind and limits is not None:  # outside the platoon's lane: follow it as ACC would
+        gaps = np.array([behind.get(v, (np.inf, np.inf))[0] for v in limits.vehicles])
+        speeds = np.array([behind.get(v, (np.inf, np.inf))[1] for v in limits.vehicles])
+        limits = replace(limits, vehicle_gap=gaps, vehicle_limit=speeds)
     return ctrl.step(
         obs.t, states, lanes, platoon_lane, target_leader=lead, target_follower=follow,
         intruders=intruders, requests=requests, road_bounds=bounds, obstacles=obstacles,
-        k=obs.k, speed_limits=obs.speed_limits, curvature_at=road.curvature,
+        k=obs.k, speed_limits=limits, curvature_at=road.curvature,
     )  # fmt: skip
 
 

@@ -119,6 +119,7 @@ LIMIT_SOURCES = {
     "speed-vtype": "limit_speed_vtype",
     "speed-truck": "limit_speed_truck",
     "speed-curve": "limit_speed_curve",
+    "speed-vehicle": "limit_speed_vehicle",
 }
 
 
@@ -704,7 +705,7 @@ def event_counts(events: pd.DataFrame | None, vehicles: list[str] | None = None)
         ``overall``: ``{"limit": n, "abort": n, "fault": n, "emergency_braking": n,
         "injected_fault": n, "trigger_not_fired": n, "replan": n, "queued": n,
         "limit_speed_lane": n, "limit_speed_vtype": n, "limit_speed_truck": n,
-        "limit_speed_curve": n}`` (the last four:
+        "limit_speed_curve": n, "limit_speed_vehicle": n}`` (the last five:
         the ``limit:`` events of each speed limit, :data:`LIMIT_SOURCES`, also counted in
         ``limit``);
         ``per_truck``: the same by truck id (the given ``vehicles`` and every event's vehicle).

@@ -27,6 +27,24 @@ FCD_COLUMNS = ("t", "id", "x", "y", "angle", "speed", "lane", "pos", "type")
 FCD_UNITS = {"t": "s", "x": "m", "y": "m", "angle": "deg, 0 = north, clockwise", "speed": "m/s",
              "pos": "m"}  # fmt: skip
 _FLOAT_COLUMNS = ("t", "x", "y", "angle", "speed", "pos")
+#: The platoons' colours, by the number in their names (``P3``: the fourth, cycling): in
+#: ``--gui`` (:meth:`platoon_cosim.world.World.set_colour`) and in ``time-space.png`` alike
+#: (matplotlib's ``tab10``, without its grey, kept for the traffic).
+PLATOON_COLOURS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+                   "#bcbd22", "#17becf")  # fmt: skip
+
+
+def platoon_colour(name: str) -> str:
+    """The colour of platoon ``name`` (``P<n>``; another name: the first colour), as ``#rrggbb``."""
+    digits = name[1:] if name[:1] == "P" else ""
+    n = int(digits) if digits.isdigit() else 0
+    return PLATOON_COLOURS[n % len(PLATOON_COLOURS)]
+
+
+def platoon_rgba(name: str) -> tuple[int, int, int, int]:
+    """:func:`platoon_colour` as SUMO's ``(r, g, b, a)``, 0-255 each."""
+    c = platoon_colour(name)
+    return int(c[1:3], 16), int(c[3:5], 16), int(c[5:7], 16), 255
 
 
 def check_output_dir(out: Path, *, force: bool) -> None:

@@ -271,6 +271,12 @@ class PlantWorld:
     def watch_vehicle(self, vid: str) -> None:
         """Nothing to do: the plant world reports every vehicle's leader it has."""
 
+    def free_lane(self, vid: str) -> None:
+        """Nothing to do: the leader keeps its lane."""
+
+    def set_colour(self, vid: str, rgba: tuple[int, int, int, int] | None) -> None:
+        """Nothing to do: the plant world has no window."""
+
     def set_speed(self, vid: str, speed: float) -> None:
         """The leader drives at ``speed`` [m/s] from the next step on (exactly)."""
         if vid != "V0":

@@ -10,6 +10,7 @@ import pandas as pd
 
 from platoon_cosim import metrics
 from platoon_cosim.config import ControllerConfig
+from platoon_cosim.outputs import platoon_colour
 
 if TYPE_CHECKING:
     from platoon_cosim.reproduce import OuterLoopCase
@@ -199,13 +200,74 @@ def _run_figure(plt: Any, ts: pd.DataFrame, path: Path, title: str) -> None:
     plt.close(fig)
 
 
-def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
-    """Figs. 9-14 in the paper's style.
+#: Platoons named in ``time-space.png``'s legend, at most (the rest share the colours).
+TIME_SPACE_LEGEND = 20
+
+
+def _tracks(samples: pd.DataFrame, step: float) -> tuple[np.ndarray, np.ndarray]:
+    """The vehicles' tracks ``(t, s [km])`` as one line, for one plot call.
+
+    NaN between two vehicles, and where a vehicle was away from the lane for more than one
+    sample ``step`` [s].
+    """
+    g = samples.sort_values(["vehicle", "t"], kind="stable")
+    t = g["t"].to_numpy(dtype=float)
+    s = g["s"].to_numpy(dtype=float) / 1e3
+    vid = g["vehicle"].to_numpy()
+    cut = np.flatnonzero((vid[1:] != vid[:-1]) | (np.diff(t) > 1.5 * step)) + 1
+    return np.insert(t, cut, np.nan), np.insert(s, cut, np.nan)
+
+
+def time_space_figure(pos: pd.DataFrame, path: Path, title: str) -> bool:
+    """``time-space.png``: the road over time, lane by lane, the platoons' vehicles coloured.
+
+    One panel per road lane that a platoon's vehicle used (the leftmost lane on top), each
+    vehicle's track in it from the samples of ``time_space.parquet``: grey for traffic, in its
+    platoon's colour (:func:`platoon_cosim.outputs.platoon_colour`, as in ``--gui``) for the
+    platoons' vehicles. A platoon is a band of parallel lines; a join, a merge or a split shows
+    where bands meet or part. Returns False (nothing written) if there is no sample.
+    """
+    if pos.empty:
+        return False
+    plt = _pyplot()
+    times = np.unique(pos["t"].to_numpy(dtype=float))
+    step = float(np.median(np.diff(times))) if len(times) > 1 else 1.0
+    mine = pos[pos["platoon"] != ""]
+    lanes = sorted(set(mine["lane"]) or {int(pos["lane"].mode().iloc[0])}, reverse=True)
+    names = sorted(set(mine["platoon"]), key=lambda n: (len(n), n))
+    height = 0.6 + 3.0 * len(lanes)
+    fig, axes = plt.subplots(len(lanes), 1, figsize=(11, height), sharex=True, sharey=True,
+                             squeeze=False)  # fmt: skip
+    for ax, lane in zip(axes[:, 0], lanes, strict=True):
+        here = pos[pos["lane"] == lane]
+        ax.plot(*_tracks(here[here["platoon"] == ""], step), color="0.78", lw=0.5)
+        for name, g in here[here["platoon"] != ""].groupby("platoon", sort=False):
+            ax.plot(*_tracks(g, step), color=platoon_colour(str(name)), lw=1.2)
+        ax.set_ylabel(f"lane {lane}: s [km]")
+        ax.grid(alpha=0.3)
+    labels = ["traffic", *names[:TIME_SPACE_LEGEND]]
+    handles = [plt.Line2D([], [], color="0.78" if n == "traffic" else platoon_colour(n))
+               for n in labels]  # fmt: skip
+    fig.legend(handles, labels, loc="upper right", fontsize=8, ncol=min(11, len(handles)),
+               bbox_to_anchor=(0.99, 0.998))  # fmt: skip
+    axes[-1, 0].set_xlabel("t [s]")
+    fig.suptitle(f"{title}: time-space", x=0.02, ha="left")
+    fig.tight_layout(rect=(0.0, 0.0, 1.0, 1.0 - 0.45 / height))
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return True
+
+
+def run_figures(
+    ts: pd.DataFrame, folder: Path, title: str, positions: pd.DataFrame | None = None
+) -> list[Path]:
+    """Figs. 9-14 in the paper's style, and the time-space diagram.
 
     ``run.png``: speeds, positions, lateral positions, spacing errors and the accelerations
     (:func:`metrics.accelerations`, the envelope's limits dashed) with the phases shaded, of the
     first platoon; each further platoon of the run has its own, ``run-P1.png``, ...;
-    ``timing.png``: the computation time per step, of every truck.
+    ``timing.png``: the computation time per step, of every truck; ``time-space.png``
+    (:func:`time_space_figure`) from ``positions`` (``time_space.parquet``), if given.
     """
     plt = _pyplot()
     paths = []
@@ -231,4 +293,6 @@ def run_figures(ts: pd.DataFrame, folder: Path, title: str) -> list[Path]:
     paths.append(folder / "timing.png")
     fig.savefig(paths[-1], dpi=100)
     plt.close(fig)
+    if positions is not None and time_space_figure(positions, folder / "time-space.png", title):
+        paths.append(folder / "time-space.png")
     return paths

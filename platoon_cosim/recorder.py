@@ -39,6 +39,12 @@ EVENT_COLUMNS = ["t", "vehicle", "from_phase", "to_phase", "reason", "platoon"]
 #: The wait a manoeuvre's start event gives (controllers.decision: "after 3.25 s in the queue").
 _QUEUE_WAIT = r"after (\d+(?:\.\d+)?) s in the queue"
 _QUEUE_WAIT_RE = re.compile(_QUEUE_WAIT)
+#: Columns of ``time_space.parquet``: every vehicle on the platoons' road, sampled every
+#: :data:`POSITION_SAMPLE_S` (``s`` its centre along the road [m], ``lane`` its road lane,
+#: ``v`` [m/s], ``platoon`` the one it belongs to, "" for traffic).
+POSITION_COLUMNS = ["t", "vehicle", "s", "lane", "v", "platoon"]
+#: How often ``time_space.parquet`` samples the road [s].
+POSITION_SAMPLE_S = 1.0
 #: How long after the last phase switch the errors count as settled [s].
 SETTLE_S = 10.0
 
@@ -69,6 +75,7 @@ class Recorder:
         self.softened = 0
         self.phases: dict[str, list[str]] = {}  # each platoon's phase at each of its steps
         self.seed: int | None = None  # the seed SUMO ran with (None: drawn by SUMO)
+        self.positions: list[tuple[float, str, float, int, float, str]] = []  # POSITION_COLUMNS
 
     # -- collecting ---------------------------------------------------------------------------
     def add_platoon(self, spec: PlatoonSpec) -> None:
@@ -107,6 +114,10 @@ class Recorder:
                 else:
                     acc[0] += v.speed
                     acc[1] += 1.0
+
+    def record_positions(self, rows: list[tuple[float, str, float, int, float, str]]) -> None:
+        """Add one sample of the road (rows of :data:`POSITION_COLUMNS`)."""
+        self.positions.extend(rows)
 
     def record(
         self,
@@ -166,6 +177,10 @@ class Recorder:
     def timeseries(self) -> pd.DataFrame:
         """The time series (columns :data:`TIMESERIES_COLUMNS`)."""
         return pd.DataFrame(self.rows, columns=TIMESERIES_COLUMNS)
+
+    def positions_frame(self) -> pd.DataFrame:
+        """The road's samples (columns :data:`POSITION_COLUMNS`)."""
+        return pd.DataFrame(self.positions, columns=POSITION_COLUMNS)
 
     def events_frame(self) -> pd.DataFrame:
         """The events (columns :data:`EVENT_COLUMNS`)."""
@@ -297,9 +312,13 @@ class Recorder:
         return out
 
     def write(self, folder: Path, *, csv: bool = False) -> dict[str, Any]:
-        """Write ``timeseries.parquet`` (and ``.csv``), ``events.csv``, ``summary.json``."""
+        """Write the run's tables and ``summary.json`` into ``folder``.
+
+        ``timeseries.parquet`` (and ``.csv``), ``time_space.parquet``, ``events.csv``.
+        """
         ts = self.timeseries()
         ts.to_parquet(folder / "timeseries.parquet", index=False)
+        self.positions_frame().to_parquet(folder / "time_space.parquet", index=False)
         if csv:
             ts.to_csv(folder / "timeseries.csv", index=False)
         self.events_frame().to_csv(folder / "events.csv", index=False)

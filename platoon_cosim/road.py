@@ -140,6 +140,7 @@ class _EdgeLanes:
     # length of each SUMO lane's shape over SUMO's length of it (SUMO gives every lane of an edge
     # the edge's length: on a curve the outer lanes are longer than SUMO counts them)
     scales: tuple[float, ...] = ()
+    length: float = math.nan  # SUMO's length of the edge (of each of its lanes) [m]
 
 
 class Road:
@@ -388,6 +389,7 @@ class Road:
                     lanes,
                     tuple(float(lane.getSpeed()) for lane in edge.getLanes()),
                     tuple(_length_scale(lane) for lane in edge.getLanes()),
+                    float(edge.getLength()),
                 )
                 for eid, (start, end), lanes, edge in zip(
                     edges, ends, per_edge, sumo_edges, strict=True
@@ -654,6 +656,21 @@ class Road:
         if entry is None or not 0 <= sumo_index < len(entry.scales):
             return 1.0
         return entry.scales[sumo_index]
+
+    def s_at(self, edge_id: str, lane_position: float) -> float | None:
+        """``s`` [m] of SUMO's ``lane_position`` [m] on any lane of route edge ``edge_id``.
+
+        SUMO measures every lane of an edge in the edge's length; the same share of the spine
+        lane's length on that edge is ``s``, without a projection (cheap enough for every
+        vehicle). None for an edge off the route (an internal one: inside a junction).
+        """
+        entry = self._by_edge.get(edge_id)
+        if entry is None:  # a road without SUMO's lanes (the plant world's): its edges' starts
+            start = self.edge_starts.get(edge_id)
+            return None if start is None else start + lane_position
+        if not entry.length > 0.0:
+            return entry.start + lane_position
+        return entry.start + (entry.end - entry.start) * lane_position / entry.length
 
     def edge_at(self, s: float) -> str:
         """The route edge at ``s``: the last one whose spine lane starts at or before ``s``.

@@ -87,7 +87,8 @@ def run_scenario(
                 bar.close()
         summary = rec.write(tmp, csv=csv)
         if figures:  # a study's runs go without (its report has its own)
-            plots.run_figures(rec.timeseries(), tmp, f"{scenario.name} (seed {rec.seed})")
+            plots.run_figures(rec.timeseries(), tmp, f"{scenario.name} (seed {rec.seed})",
+                              rec.positions_frame())  # fmt: skip
     return summary
 
 

@@ -448,6 +448,8 @@ class SumoAdapter:
     def _reset(self) -> None:
         """Forget everything about a previous run (start() calls it)."""
         self._static: dict[str, _Static] = {}
+        self._colours: dict[str, tuple[int, ...]] = {}  # own colours of the vehicles coloured
+        self._held: dict[str, tuple[int, float]] = {}  # held in lane: (lane-change mode, sigma)
         self._controlled: dict[str, tuple[int, int]] = {}  # id -> (speed mode, lane-change mode)
         self._removed: list[str] = []
         # poses pushed for the next step: vid -> (x_front, y_front, angle [deg], speed [m/s])
@@ -932,6 +934,28 @@ class SumoAdapter:
         except Exception as e:
             raise SimulationError(f"cannot watch vehicle {vid!r}: {e}") from e
 
+    def set_colour(self, vid: str, rgba: tuple[int, int, int, int] | None) -> None:
+        """Colour vehicle ``vid`` as its platoon's (``setColor``); None gives back its own colour.
+
+        Its own colour is read the first time it is coloured. A vehicle that has left SUMO is
+        left alone.
+        """
+        api = self._require()
+        if vid not in self._static:
+            self._colours.pop(vid, None)
+            return
+        try:
+            if rgba is None:
+                own = self._colours.pop(vid, None)
+                if own is not None:
+                    api.vehicle.setColor(vid, own)
+                return
+            if vid not in self._colours:
+                self._colours[vid] = tuple(api.vehicle.getColor(vid))
+            api.vehicle.setColor(vid, rgba)
+        except Exception as e:
+            raise SimulationError(f"cannot colour vehicle {vid!r}: {e}") from e
+
     def set_accel(self, vid: str, accel: float) -> None:
         """Set the acceleration ability of SUMO-driven vehicle ``vid`` [m/s^2] (``setAccel``)."""
         api = self._require()
@@ -951,10 +975,28 @@ class SumoAdapter:
         """
         api = self._require()
         try:
+            if vid not in self._held:
+                self._held[vid] = (int(api.vehicle.getLaneChangeMode(vid)),
+                                   float(api.vehicle.getImperfection(vid)))  # fmt: skip
             api.vehicle.setLaneChangeMode(vid, LEADER_LANE_CHANGE_MODE)
             api.vehicle.setImperfection(vid, 0.0)  # no dawdling: a leader on cruise control
         except Exception as e:
             raise SimulationError(f"cannot hold vehicle {vid!r} in its lane: {e}") from e
+
+    def free_lane(self, vid: str) -> None:
+        """Undo :meth:`hold_lane`: ``vid``'s lane-change mode and imperfection as before it.
+
+        A vehicle no longer in SUMO, or never held, is left alone.
+        """
+        api = self._require()
+        own = self._held.pop(vid, None)
+        if own is None or vid not in self._static:
+            return
+        try:
+            api.vehicle.setLaneChangeMode(vid, own[0])
+            api.vehicle.setImperfection(vid, own[1])
+        except Exception as e:
+            raise SimulationError(f"cannot free vehicle {vid!r}'s lane: {e}") from e
 
     def set_speed(self, vid: str, speed: float) -> None:
         """Ask SUMO to drive vehicle ``vid`` at ``speed`` [m/s] (its own models still drive it).

@@ -147,6 +147,17 @@ class World(Protocol):
         """
         ...
 
+    def free_lane(self, vid: str) -> None:
+        """Undo :meth:`hold_lane`: ``vid``'s driver changes lanes and dawdles as before."""
+        ...
+
+    def set_colour(self, vid: str, rgba: tuple[int, int, int, int] | None) -> None:
+        """Colour vehicle ``vid`` (0-255 each) as its platoon's; None gives back its own colour.
+
+        What ``--gui`` shows; a vehicle no longer in the world is left alone.
+        """
+        ...
+
     def max_speed(self, vid: str) -> float:
         """Vehicle ``vid``'s speed limiter [m/s] (SUMO: its vType's ``maxSpeed``); inf if none.
 

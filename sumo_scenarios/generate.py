@@ -510,6 +510,79 @@ def write_corridor(folder: Path) -> None:
     (folder / "platoon.toml").write_text(CORRIDOR_TOML)
 
 
+#: Where :func:`corridor_platoons` places its platoons' leaders, at most [m along the mainline]:
+#: far enough from the corridor's end that none reaches it in a benchmark's two minutes.
+CORRIDOR_PLACE = (150.0, 7400.0)
+
+
+def corridor_platoons(folder: Path, trucks: int, size: int = 5, end: float = 120.0) -> list[str]:
+    """The corridor with ``trucks`` controlled trucks from the start (``bench_cosim.py``).
+
+    The bundled corridor (its traffic, and ``[formation]`` with its penetration) plus platoons
+    of ``size`` vehicles of its truck type ``hgv`` (a leader and ``size - 1`` members; one
+    smaller platoon for a remainder) as ``[[platoon]]`` entries, ``trucks`` members in all (the
+    controlled trucks), at 25 m/s in lanes 0 and 1 by turns, spread evenly over
+    :data:`CORRIDOR_PLACE` of the mainline off the merge and diverge areas, each truck at the
+    spacing policy's distance behind the one ahead. ``end`` is the simulation's end [s].
+    Returns the platoons' leaders.
+    """
+    import sumolib
+
+    write_corridor(folder)
+    net = sumolib.net.readNet(str(folder / "highway.net.xml"))
+    main = CORRIDOR_MAIN.split()
+    starts, s0 = {}, 0.0
+    for e in main:
+        starts[e] = s0
+        s0 += net.getEdge(e).getLength()
+    plain = [e for e in main if net.getEdge(e).getLaneNumber() == 3]  # not a merge or diverge
+    # at 25 m/s, the corridor's CTH policy puts successive trucks d0 + T_h v = 35 m apart (10)
+    speed, length, apart = 25.0, 12.0, 15.0 + 0.8 * 25.0
+    sizes = [size] * (trucks // (size - 1))  # each with size - 1 controlled members
+    if trucks % (size - 1):
+        sizes.append(trucks % (size - 1) + 1)
+    lo, hi = CORRIDOR_PLACE
+    step = (hi - lo) / ((len(sizes) + 1) // 2)  # between two platoons' leaders in one lane
+    routes, vehicles, toml, leaders = [], [], [], []
+
+    def edge_of(front: float) -> str | None:  # the plain edge a truck fits on wholly, if any
+        return next((e for e in plain if starts[e] <= front - length
+                     and front <= starts[e] + net.getEdge(e).getLength()), None)  # fmt: skip
+
+    for i, n in enumerate(sizes):
+        lane = i % 2
+        head = hi - (i // 2) * step - (0.5 * step if lane else 0.0)
+        # the nearest place off the merge and diverge areas, 10 m by 10 m to either side
+        shift = next(d for j in range(1000) for d in (-10.0 * j, 10.0 * j)
+                     if all(edge_of(head + d - k * apart) for k in range(n)))  # fmt: skip
+        fronts = [head + shift - k * apart for k in range(n)]
+        ids = [f"P{i}_{k}" for k in range(n)]
+        for vid, front in zip(ids, fronts, strict=True):
+            edge = edge_of(front)
+            assert edge is not None
+            route = f"from_{edge}"
+            if route not in routes:
+                routes.append(route)
+            vehicles.append(vehicle(vid, "hgv", front - starts[edge], lane, speed, route))
+        leaders.append(ids[0])
+        members = ", ".join(f'"{m}"' for m in ids[1:])
+        toml.append(f'[[platoon]]\nleader = "{ids[0]}"\nmembers = [{members}]\nlane = {lane}\n')
+    text = (folder / "routes.rou.xml").read_text()
+    defs = "".join(
+        f'\n    <route id="{r}" edges="{" ".join(main[main.index(r[5:]) :])}"/>' for r in routes
+    )
+    text = text.replace(f'<route id="main" edges="{CORRIDOR_MAIN}"/>',
+                        f'<route id="main" edges="{CORRIDOR_MAIN}"/>{defs}', 1)  # fmt: skip
+    i = text.index("    <flow id=")
+    (folder / "routes.rou.xml").write_text(text[:i] + "\n".join(vehicles) + "\n" + text[i:])
+    cfg = (folder / "scenario.sumocfg").read_text()
+    (folder / "scenario.sumocfg").write_text(
+        cfg.replace(f'<end value="{CORRIDOR_END}"/>', f'<end value="{end}"/>', 1)
+    )
+    (folder / "platoon.toml").write_text(CORRIDOR_TOML + "\n" + "\n".join(toml))
+    return leaders
+
+
 def main() -> None:
     """Write every bundled scenario folder."""
     for name, s in SCENARIOS.items():

@@ -20,7 +20,8 @@ def test_short_runs_report_every_figure() -> None:
     cases = json.loads(proc.stdout)
     options = cases.pop("sumo_options")
     assert 0 < cases.pop("startup_s") < 600
-    assert set(cases) == {"default", "10 trucks", "20 trucks"}
+    assert set(cases) == {"default", "10 trucks", "20 trucks", "corridor 20", "corridor 50",
+                          "corridor 100"}  # fmt: skip
     assert set(options) == {"default", "20 trucks"}
     for name, rows in options.items():
         assert [label[:3] for label in rows] == [f"({c})" for c in "abcdefgh"]
@@ -42,6 +43,15 @@ def test_short_runs_report_every_figure() -> None:
                  + c["other_controllers_per_truck_step_ms"])  # fmt: skip
         assert abs(split - c["controllers_per_truck_step_ms"]) < 1e-9
         assert c["nmpc_per_truck_step_ms"] > 0 and c["truck_steps"] > 0
+        # against the floor (issue #21): libsumo stepping plus the solves
+        assert c["floor_s"] > c["libsumo_stepping_s"] > 0
+        assert c["wall_over_floor"] == c["wall_time_s"] / c["floor_s"]
+        per_step = c["solves_per_truck_step_ms"] + c["glue_per_truck_step_ms"]
+        assert abs(per_step * c["truck_steps"] / 1e3 + c["libsumo_stepping_s"]
+                   - c["wall_time_s"]) < 1e-9  # fmt: skip
+    for n in (20, 50, 100):  # the corridor at scale: its platoons of five, all on the road
+        c = cases[f"corridor {n}"]
+        assert c["controlled_trucks"] >= n and c["platoons"] >= n // 4, c
 
 
 BENCHMARKS = SCRIPT.parent

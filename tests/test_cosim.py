@@ -109,7 +109,8 @@ def test_every_bundled_scenario_is_a_case():
 def test_outputs(run):
     _, _, out, summary = run
     for f in ("timeseries.parquet", "events.csv", "summary.json", "fcd.parquet", "tripinfo.xml",
-              "summary.xml", "run.png", "timing.png"):  # fmt: skip
+              "summary.xml", "run.png", "timing.png", "time_space.parquet",
+              "time-space.png"):  # fmt: skip
         assert (out / f).stat().st_size > 0, f
     assert json.loads((out / "summary.json").read_text()) == summary
     assert summary["seed"] == 1  # --seed 1 (tests/test_sumo_adapter.py: the .sumocfg's seed)

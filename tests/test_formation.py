@@ -9,6 +9,7 @@ import pytest
 
 from controllers.errors import ParameterError
 from controllers.formation import (
+    CatchUp,
     FormationParams,
     Head,
     Join,
@@ -16,6 +17,7 @@ from controllers.formation import (
     Merge,
     Tail,
     capable,
+    plan_catch_ups,
     plan_joins,
     plan_merges,
 )
@@ -139,8 +141,9 @@ def test_penetration_draws_a_share_alike_in_every_run_with_the_seed():
     assert not any(capable(v, "truck", types, 0.0, seed=7) for v in ids[:50])
 
 
-def head(name="P1", leader="W0", ahead=("V3", 60.0), size=3, busy="", lane=0, route_left=FAR):
-    return Head(name, leader, lane, size, busy, ahead, route_left)
+def head(name="P1", leader="W0", ahead=("V3", 60.0), size=3, busy="", lane=0, route_left=FAR,
+         v=22.0):  # fmt: skip
+    return Head(name, leader, lane, size, busy, ahead, route_left, 300.0, v)
 
 
 def test_a_platoon_right_behind_another_merges_into_its_rear():
@@ -155,10 +158,14 @@ def test_a_platoon_right_behind_another_merges_into_its_rear():
         ({"busy": "cut-out of W2"}, {}, "waits for the platoon's cut-out of W2"),
         ({}, {"busy": "cut-in of V2"}, "waits for the platoon's cut-in of V2"),
         ({"lane": 1}, {}, "in lane 1, the platoon in lane 0"),
+        ({"v": 12.8}, {}, "at 12.8 m/s, the platoon at 22.0 m/s: no merge below 15 m/s"),
+        ({}, {"v": 9.0}, "at 22.0 m/s, the platoon at 9.0 m/s: no merge below 15 m/s"),
     ],
 )
 def test_a_merge_is_refused_with_its_reason(head_kw, tail_kw, reason):
-    merges, refusals = plan_merges([head(**head_kw)], [tail(**tail_kw)], RULES)
+    t = tail(**{k: v for k, v in tail_kw.items() if k != "v"})
+    t = replace(t, v=tail_kw.get("v", t.v))
+    merges, refusals = plan_merges([head(**head_kw)], [t], RULES)
     assert merges == [] and len(refusals) == 1
     assert refusals[0].target == "P0" and refusals[0].reason.startswith(reason)
 
@@ -184,3 +191,109 @@ def test_no_cut_in_join_in_congestion():
     joins, refusals = plan_joins([Lone("T1", 1, 8.0, 460.0, None, FAR)],
                                  [replace(tail(), v=8.0)], RULES)  # fmt: skip
     assert joins == [] and refusals[0].reason.endswith("no cut-in join below 15 m/s")
+
+
+# ------------------------------------------------------------------------- catch-up
+#: the rules with catch-ups on (off by default)
+CATCH = replace(RULES, catch_up_range=500.0)
+
+
+def at(vid, s, v=25.0, lane=0, route_left=FAR):
+    """A lone truck at its limiter, far from any other vehicle."""
+    return Lone(vid, lane, v, s, None, route_left)
+
+
+def test_the_truck_ahead_slows_for_the_one_behind_within_catch_up_range():
+    """Trucks at one limiter keep their gaps: the front one slows by catch_up_margin."""
+    (c,) = plan_catch_ups([at("A", 1000.0), at("B", 600.0)], [], [], CATCH)
+    assert c == CatchUp("B", "A", "A", 400.0, 25.0 - CATCH.catch_up_margin)
+    assert plan_catch_ups([at("A", 1000.0), at("B", 450.0)], [], [], CATCH) == []  # 550 m
+    assert plan_catch_ups([at("A", 1000.0), at("B", 600.0)], [], [], RULES) == []  # off: default
+
+
+@pytest.mark.parametrize(
+    ("a", "b", "why"),
+    [
+        (dict(lane=1), {}, "another lane"),
+        ({}, dict(v=28.5), "catches up at its own speed already"),
+        ({}, dict(v=22.0), "held up behind slower traffic: no slowing the front one by 6 m/s"),
+        (dict(v=14.0), dict(v=14.0), "congestion"),
+        # after 400 m at 3 m/s (about 2.9 km at 22 m/s) less than 1 km would be left
+        (dict(route_left=3800.0), {}, "the front one leaves too soon"),
+        ({}, dict(route_left=4300.0), "the rear one leaves too soon"),
+    ],
+)
+def test_no_catch_up_where_a_rule_does_not_hold(a, b, why):
+    assert plan_catch_ups([at("A", 1000.0, **a), at("B", 600.0, **b)], [], [], CATCH) == [], why
+
+
+def test_a_chain_of_trucks_catches_up_pair_by_pair():
+    """B catches up with A; C, behind B, waits (B is not slowed while it catches up)."""
+    plan = plan_catch_ups([at("C", 300.0), at("A", 1000.0), at("B", 700.0)], [], [], CATCH)
+    assert [(c.rear, c.front) for c in plan] == [("B", "A")]
+
+
+def test_a_platoon_catches_up_with_a_formed_platoon_and_a_truck_with_a_platoon():
+    front = tail("P1", last="W2", size=3, leader="W0",
+                 chain=(("W0", 1070.0), ("W1", 1035.0), ("W2", 1000.0)))  # fmt: skip
+    front = replace(front, v=25.0)
+    head = Head("P2", "X0", 0, 2, "", None, FAR, 650.0, 25.0)
+    (c,) = plan_catch_ups([], [head], [front], CATCH)
+    assert (c.rear, c.front, c.target, c.gap) == ("X0", "W0", "P1", 350.0)
+    (c,) = plan_catch_ups([at("T", 700.0)], [], [front], CATCH)  # a lone truck, too
+    assert (c.rear, c.front, c.target) == ("T", "W0", "P1")
+    # not into a busy platoon, nor beyond max_size, nor a platoon that keeps its own speed
+    assert plan_catch_ups([at("T", 700.0)], [], [replace(front, busy="cut-in of V2")], CATCH) == []
+    assert plan_catch_ups([at("T", 700.0)], [], [replace(front, size=10)], CATCH) == []
+    assert plan_catch_ups([at("T", 700.0)], [], [front], CATCH, steady={"P1"}) == []
+    # nor past a platoon that keeps its own speed to a truck beyond it
+    plan = plan_catch_ups([at("A", 1500.0), at("T", 700.0)], [], [front], CATCH, steady={"P1"})
+    assert plan == []
+
+
+def test_a_catch_up_goes_on_once_the_front_truck_has_slowed():
+    """Once slowed, the front truck is catch_up_margin slower: the catch-up goes on (no
+    flip-flop between slowing and releasing it), and ends once a rule no longer holds."""
+    slowed = [at("A", 1000.0, v=22.0), at("B", 700.0)]
+    assert plan_catch_ups(slowed, [], [], CATCH) == []  # B catches up by itself
+    before = {"B": CatchUp("B", "A", "A", 300.0, 22.0)}
+    (c,) = plan_catch_ups(slowed, [], [], CATCH, ongoing=before)
+    assert (c.rear, c.front, c.speed) == ("B", "A", 22.0)
+    # its speed stays, though the rear has slowed behind a vehicle that follows the front one
+    (c,) = plan_catch_ups([at("A", 1000.0, v=22.0), at("B", 800.0, v=20.0)], [], [], CATCH,
+                          ongoing=before)  # fmt: skip
+    assert c.speed == 22.0
+    (c,) = plan_catch_ups([at("A", 1000.0, v=22.0), at("B", 800.0, v=26.0)], [], [], CATCH,
+                          ongoing=before)  # fmt: skip
+    assert c.speed == 23.0  # it rises with the rear's
+    assert plan_catch_ups([at("A", 1000.0, v=22.0, lane=1), at("B", 700.0)], [], [], CATCH,
+                          ongoing=before) == []  # fmt: skip
+
+
+def test_a_truck_about_to_join_is_not_slowed_for_one_behind():
+    a = Lone("A", 0, 25.0, 1000.0, ("V3", 60.0), FAR)  # right behind P0's last vehicle
+    front = replace(tail(), v=25.0, chain=(("V0", 1130.0), ("V1", 1095.0), ("V3", 1060.0)))
+    assert plan_catch_ups([a, at("B", 700.0)], [], [front], CATCH, steady={"P0"}) == []
+
+
+def test_an_intruder_timer_of_a_platoon_merged_away_is_not_this_platoons():
+    """Regression (the corridor's 10 minutes crashed with a KeyError): a member that followed an
+    intruder in platoon P10, which then merged into P1, left P10's timer behind; P1's split
+    check must neither take it for its own nor delete a key it does not have."""
+    from types import SimpleNamespace
+
+    from platoon_cosim.loop import _Former
+
+    former = object.__new__(_Former)
+    former.intruded = {("P10", "A", "X"): 0.0}  # P10's, stale: P10 merged into P1
+    former.formation = SimpleNamespace(rules=replace(RULES, intruder_split=10.0))
+    splits: list[tuple[int, str]] = []
+    former._split = lambda run, k, step, why: splits.append((k, why))  # type: ignore[method-assign]
+    state = SimpleNamespace(intruder_of=(), members=["A"], active=None)
+    run = SimpleNamespace(spec=SimpleNamespace(name="P1"), controller=SimpleNamespace(state=state))
+    former._split_at_intruders(run, SimpleNamespace(time=100.0))
+    assert splits == [] and former.intruded == {("P10", "A", "X"): 0.0}
+    state.intruder_of = (("A", "X"),)  # now A follows X in P1: P1's own timer, then its split
+    former._split_at_intruders(run, SimpleNamespace(time=100.0))
+    former._split_at_intruders(run, SimpleNamespace(time=111.0))
+    assert splits == [(0, "X in front of A for 11 s")]

@@ -17,6 +17,9 @@ the straight highway and on the 600 m curve drawn every 20 m, with background tr
   platoon of its own.
 * ``intruder-split``: a car between V1 and V3 keeps the platoon's speed; V3 follows it and,
   after ``intruder_split``, leads a platoon of its own.
+* ``catch-up``: two lone trucks 270 m apart, beyond the look-ahead, at the same limiter, with
+  ``catch_up_range = 500``: T1 slows by ``catch_up_margin`` until T2 is close enough to form a
+  platoon with it.
 * ``penetration``: six trucks behind P0, a share of 0.5 of the type platoon-capable: exactly
   those that :func:`controllers.formation.capable` draws with the run's seed join.
 
@@ -32,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
 import pytest
 from test_cosim import run_cli
 from variants import (
@@ -74,6 +78,12 @@ CASES: dict[str, dict[str, Any]] = {
                            formation={"vtypes": '["platoon_truck"]', "intruder_split": 10.0}),
     "penetration": dict(road="straight", lone=SIX,
                         formation={"vtypes": '["platoon_truck"]', "penetration": 0.5}),
+    # two lone trucks 270 m apart at the same 25 m/s limiter (the corridor's trucks'), P0 far
+    # ahead: T1 slows for T2; T2's join from 200 m at about 2.5 m/s takes some 90 s
+    "catch-up": dict(road="straight", lone=(("T1", 600.0, 0), ("T2", 330.0, 0)), head=3000.0,
+                     limiter=25.0, end=150.0,
+                     formation={"vtypes": '["platoon_truck", "limited_truck"]',
+                                "catch_up_range": 500.0}),
 }  # fmt: skip
 
 
@@ -86,11 +96,12 @@ class Runs(RunPool):
         shift = 0.0
         if network.arc is not None:  # the leader 10 m before the arc: all depart on the approach
             shift = network.arc[0] - 10.0 - P0.head
-        p0 = PlatoonLayout(**{**P0.__dict__, "head": P0.head + shift,
+        p0 = PlatoonLayout(**{**P0.__dict__, "head": case.get("head", P0.head) + shift,
                               "members": case.get("members", P0.members),
                               "policy": case.get("policy", P0.policy)})  # fmt: skip
         lone = tuple((vid, pos + shift, lane) for vid, pos, lane in case["lone"])
-        folder = make_platoons(self.root / name, network, [p0], speed=SPEED, end=END,
+        end = case.get("end", END)
+        folder = make_platoons(self.root / name, network, [p0], speed=SPEED, end=end,
                                lone=lone, formation=case["formation"])  # fmt: skip
         if case.get("cars"):  # cars that keep the platoon's speed (no dawdling, no lane change)
             routes = folder / "routes.rou.xml"
@@ -108,9 +119,22 @@ class Runs(RunPool):
             text = text[:i] + vtype + text[i:]
             j = text.index('    <vehicle id="V0"')
             routes.write_text(text[:j] + cars + text[j:])
+        if case.get("limiter"):  # the lone trucks of a vType with a speed limiter
+            routes = folder / "routes.rou.xml"
+            text = routes.read_text()
+            ids = [vid for vid, _, _ in case["lone"]]
+            for vid in ids:
+                text = text.replace(
+                    f'id="{vid}" type="platoon_truck"', f'id="{vid}" type="limited_truck"'
+                )
+            own = re.search(r'<vType id="platoon_truck" [^>]*/>', text)
+            assert own is not None
+            limited = re.sub(r'maxSpeed="[\d.]+"', f'maxSpeed="{case["limiter"]}"',
+                             own[0].replace("platoon_truck", "limited_truck"))  # fmt: skip
+            routes.write_text(text.replace(own[0], own[0] + "\n    " + limited, 1))
         out = self.root / f"{name}-out"
         self.start(
-            name, lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, END, seed=SEED))
+            name, lambda: Run(dict(case, folder=folder), out, run_cli(folder, out, end, seed=SEED))
         )
 
 
@@ -179,6 +203,66 @@ def test_a_rear_join_a_new_platoon_and_a_merge(runs, case):
     last = ts[(ts["t"] >= END - 2.0) & (ts["platoon"] == "P0")]
     assert set(last["vehicle"]) == {"V1", "T1", "T2", "T3"}
     assert last["e_x"].abs().max() < 0.5, last.groupby("vehicle")["e_x"].describe()
+
+
+@pytest.mark.parametrize("case", ["join-merge", "join-merge-curve"])
+def test_the_time_space_samples_name_each_vehicle_s_platoon(runs, case):
+    """``time_space.parquet`` (and so ``time-space.png`` and ``--gui``'s colours): every vehicle
+    on the road each second, labelled with its platoon from the moment it belongs to one."""
+    run = runs.get(case)
+    pos = pd.read_parquet(run.out / "time_space.parquet")
+    assert list(pos.columns) == ["t", "vehicle", "s", "lane", "v", "platoon"]
+    times = np.unique(pos["t"])
+    assert np.allclose(np.diff(times), 1.0) and times[-1] >= END - 1.0
+    ev = run.events
+    when = {r.split(":")[0]: float(t) for t, r in zip(ev["t"], ev["reason"], strict=True)
+            if r.startswith(("formed:", "merged:"))}  # fmt: skip
+    t1_joined = float(ev.loc[ev["reason"].str.startswith("joined: T1"), "t"].iloc[0])
+
+    def label(vid: str, lo: float, hi: float) -> set[str]:
+        me = pos[(pos["vehicle"] == vid) & (pos["t"] > lo + 0.5) & (pos["t"] < hi - 0.5)]
+        assert not me.empty, (vid, lo, hi)
+        return set(me["platoon"])
+
+    assert label("V0", 0.0, END) == {"P0"} and label("V1", 0.0, END) == {"P0"}
+    assert label("T1", t1_joined, END) == {"P0"}  # T1-T3 join or form at the first instant
+    assert label("T2", when["formed"], when["merged"]) == {"P1"}
+    assert label("T2", when["merged"], END) == {"P0"}
+    assert set(pos.loc[pos["vehicle"].str.startswith("cars"), "platoon"]) == {""}
+    # s is the centre along the road: it grows with each vehicle's speed, 1 s apart
+    v0 = pos[pos["vehicle"] == "V0"].sort_values("t")
+    ds = np.diff(v0["s"].to_numpy())
+    mean_v = 0.5 * (v0["v"].to_numpy()[1:] + v0["v"].to_numpy()[:-1])
+    assert np.abs(ds - mean_v).max() < 0.5  # [m] over 1 s (junctions shift SUMO's lengths)
+
+
+def test_a_truck_ahead_slows_for_one_behind_at_the_same_limiter(runs):
+    """Trucks at one speed limiter never close a gap: T1 slows by ``catch_up_margin`` (gently)
+    until T2 is within the look-ahead, then the two form a platoon and T2 joins it."""
+    run = runs.get("catch-up")
+    (start,) = reasons(run, "catch-up:")
+    assert start[0] == "T2" and re.fullmatch(
+        r"catch-up: T1 slows to (\d+\.\d) m/s for T2, 270 m behind T1", start[1]
+    ), start
+    assert reasons(run, "formed:") == [("T1", "formed: P1 led by T1 in lane 0")]
+    (joined,) = reasons(run, "joined:")
+    assert joined[0] == "T2" and "joins P1 at its rear behind T1" in joined[1]
+    assert not reasons(run, "catch-up ended:")  # it ended in the platoon, so no such event
+    assert "T2" in dict(reasons(run, "join complete:"))
+    f = run.summary["formation"]
+    assert (f["catch_ups"], f["joins"], f["joins_completed"]) == (1, 1, 1)
+    ev = run.events
+    t0 = float(ev.loc[ev["reason"].str.startswith("catch-up:"), "t"].iloc[0])
+    t1 = float(ev.loc[ev["reason"].str.startswith("formed:"), "t"].iloc[0])
+    pos = pd.read_parquet(run.out / "time_space.parquet")
+    t1_v = pos[pos["vehicle"] == "T1"].set_index("t")["v"]
+    t2_v = pos[pos["vehicle"] == "T2"].set_index("t")["v"]
+    target = float(start[1].split("slows to ")[1].split(" ")[0])
+    # T2's speed less catch_up_margin (T2 departs at 22 m/s and accelerates to its limiter)
+    assert target == pytest.approx(float(t2_v[t2_v.index <= t0 + 1.0].iloc[-1]) - 3.0, abs=0.6)
+    during = t1_v[(t1_v.index > t0 + 5.0) & (t1_v.index <= t1)]
+    assert during.to_numpy() == pytest.approx(25.0 - 3.0, abs=0.3)  # its limiter less 3 m/s
+    assert np.diff(t1_v.to_numpy()).min() >= -1.0 - 0.05  # at 1 m/s^2 at most, each second
 
 
 def test_the_maximum_size_is_kept(runs):

@@ -324,7 +324,7 @@ def test_event_counts():
     )
     c = metrics.event_counts(ev, ["V1", "V2", "V3", "V4"])
     speeds = {"limit_speed_lane": 0, "limit_speed_vtype": 0, "limit_speed_truck": 0,
-              "limit_speed_curve": 0}  # fmt: skip
+              "limit_speed_curve": 0, "limit_speed_vehicle": 0}  # fmt: skip
     assert c["overall"] == {"limit": 5, "abort": 1, "fault": 1, "emergency_braking": 1,
                             "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
                             "queued": 1, **speeds, "limit_speed_lane": 1,

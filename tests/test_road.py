@@ -755,3 +755,26 @@ def test_speed_scale_is_the_lanes_drawn_over_sumos_length(curved: Road) -> None:
     assert curved.speed_scale("approach", 0) == pytest.approx(1.0, abs=1e-6)
     assert curved.speed_scale(":arc_begin_0", 0) == 1.0  # not a route edge
     assert curved.speed_scale("arc", 7) == 1.0
+
+
+def test_s_at_a_lane_position_is_the_projected_place(curved: Road) -> None:
+    """:meth:`Road.s_at` (the time-space samples): SUMO's lane position on any lane of a route
+    edge, the arc's outer and inner lanes included, lands where projecting the lane's point
+    does, within 0.25 m (a pixel of a time-space diagram is metres; measured: 0.14 m, where
+    the lanes' ends are cut at the junctions); a junction's internal lane is not on the road."""
+    import sumolib
+
+    net = sumolib.net.readNet(str(CURVED))
+    worst = 0.0
+    for eid in CURVED_EDGES:
+        edge = net.getEdge(eid)
+        for lane in edge.getLanes():
+            scale = curved.speed_scale(eid, lane.getIndex())
+            for share in (0.05, 0.5, 0.95):
+                pos = share * lane.getLength()
+                x, y = sumolib.geomhelper.positionAtShapeOffset(lane.getShape(), pos * scale)
+                s = curved.s_at(eid, pos)
+                assert s is not None
+                worst = max(worst, abs(s - curved.to_road(x, y, 0.0).s))
+    assert worst < 0.25, worst  # [m]
+    assert curved.s_at(":arc_begin_0", 1.0) is None and curved.s_at("elsewhere", 1.0) is None

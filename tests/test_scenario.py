@@ -458,7 +458,8 @@ FORMATION_CASES = [
     ("penetration = 0.5", "max_size = 1", r"formation.max_size: expected a whole number >= 2 \(a leader and one member\), got 1"),
     ("penetration = 0.5", "look_ahead = 0.0", r"formation.look_ahead: expected a positive number"),
     ("penetration = 0.5", "intruder_split = 0.0", r"formation.intruder_split: expected a positive number"),
-    ("penetration = 0.5", "catch_up = 3.0", r"formation.catch_up: unknown key; expected one of: catch_up_margin, intruder_split, look_ahead"),
+    ("penetration = 0.5", "catch_up = 3.0", r"formation.catch_up: unknown key; expected one of: catch_up_margin, catch_up_range, intruder_split"),
+    ("penetration = 0.5", "catch_up_range = -1.0", r"formation.catch_up_range: expected a number >= 0"),
     ("penetration = 0.5", 'road = "ring"', r"formation.road: expected the id of a <route> of the routes \(routes.rou.xml\): one of main, got 'ring'"),
 ]  # fmt: skip
 

@@ -105,6 +105,32 @@ def test_binding_limits_names_the_lowest():
     assert binding_limits(tie, 35.0, 1.0)["V1"].source == "top-speed"  # (8) names a tie
 
 
+def test_the_vehicle_ahead_of_a_truck_outside_its_platoons_lane_binds_as_acc_would():
+    """``speed-vehicle``: a slower vehicle ahead in the truck's lane is met
+    APPROACH_MARGIN_S behind it, at the comfortable deceleration (the corridor: a cut-in
+    candidate closing at 9 m/s on a slowed truck in its lane braked only at 12 m, at the
+    emergency envelope, before this limit)."""
+    inf = np.inf
+    limits = SpeedLimits(
+        vehicles=("C1", "C2", "C3"), lane=np.full(3, 36.1), ahead_gap=np.full((3, 0), inf),
+        ahead_limit=np.full((3, 0), inf), vtype=np.full(3, 25.0),
+        vehicle_gap=np.array([100.0, inf, 500.0]), vehicle_limit=np.array([16.0, inf, 24.0]),
+    )  # fmt: skip
+    got = binding_limits(limits, 35.0, 1.0)
+    c1 = got["C1"]  # sqrt(16^2 + 2 (100 - 16 T)) = 19.8 m/s now: it slows at 1 m/s^2
+    assert (c1.source, c1.limit, c1.gap) == ("speed-vehicle", 16.0, 100.0)
+    assert c1.speed == pytest.approx(math.sqrt(16.0**2 + 2.0 * (100.0 - 16.0 * APPROACH_MARGIN_S)))
+    assert limit_text("C1", c1, 35.0) == (
+        "limit: C1 slowing for the vehicle ahead in its lane, at 16.0 m/s 100 m ahead "
+        "(speed-vehicle)"
+    )
+    # none ahead, or one far enough ahead: its limiter binds
+    assert got["C2"].source == got["C3"].source == "speed-vtype"
+    with pytest.raises(ParameterError, match="vehicle_gap"):
+        SpeedLimits(("C1",), np.full(1, 30.0), np.full((1, 0), inf), np.full((1, 0), inf),
+                    np.full(1, 30.0), vehicle_gap=np.full(2, 1.0))  # fmt: skip
+
+
 def test_speed_limits_shapes_are_checked():
     with pytest.raises(ParameterError, match=r"^lane"):
         SpeedLimits(("V1",), np.zeros(2), np.zeros((1, 0)), np.zeros((1, 0)), np.zeros(1))

@@ -352,6 +352,22 @@ def test_release_hands_the_truck_back_to_sumo() -> None:
         assert speeds[-1] > speeds[0] + 1.0  # SUMO's own driver accelerates towards maxSpeed
 
 
+def test_a_platoon_colour_is_set_and_the_own_colour_given_back() -> None:
+    """``--gui`` colours a platoon's vehicles; a vehicle that leaves its platoon gets its own."""
+    with adapter("pose.rou.xml") as sumo:
+        sumo.step()
+        api = sumo._api  # what SUMO holds (no adapter method reads it)
+        own = tuple(api.vehicle.getColor("T"))
+        sumo.set_colour("T", (31, 119, 180, 255))
+        sumo.step()
+        assert tuple(api.vehicle.getColor("T")) == (31, 119, 180, 255)
+        sumo.set_colour("T", (255, 127, 14, 255))  # another platoon: its own colour still kept
+        sumo.set_colour("T", None)
+        sumo.step()
+        assert tuple(api.vehicle.getColor("T")) == own
+        sumo.set_colour("gone", (1, 2, 3, 255))  # not (or no longer) in SUMO: left alone
+
+
 def test_traci_backend_runs_the_same_code() -> None:
     """The GUI's code path (traci over a socket), with the plain ``sumo`` binary."""
     with adapter("pose.rou.xml", backend="traci", watch=("T",)) as sumo:
