@@ -247,6 +247,12 @@ def test_a_terminated_run_leaves_nothing(tmp_path, force):
 @pytest.mark.parametrize(("name", "status"), [("SIGTERM", 143), ("SIGHUP", 129)])
 def test_a_terminated_reproduce_leaves_nothing(tmp_path, name, status):
     """``reproduce outer-loop`` signalled after writing its table, before its figure."""
+    import signal
+
+    if name == "SIGHUP" and signal.getsignal(signal.SIGHUP) is signal.SIG_IGN:
+        # under nohup the child inherits an ignored SIGHUP, which the CLI keeps ignored (the
+        # next test): there is no hang-up to handle
+        pytest.skip("SIGHUP is ignored in this process (nohup)")
     patch = f"""
 from platoon_cosim import plots
 def signalled(*args, **kwargs):
