@@ -5,13 +5,19 @@ figures, into ``--out`` (a temporary folder by default), prints the figures the 
 and writes them to ``benchmarks/results/corridor.json`` (``--json``), which
 ``tests/test_readme_figures.py`` compares with the README. About 5 minutes on a 2-core machine.
 
-Usage: ``python benchmarks/corridor_run.py [--out DIR] [--json PATH] [--summarise-only]``.
+``--catch-up-range M`` runs a copy of the corridor with ``[formation] catch_up_range = M``
+(README, "The corridor": the figures with catch-ups, 500 m) and writes its figures to
+``--json`` only if that is given.
+
+Usage: ``python benchmarks/corridor_run.py [--out DIR] [--json PATH] [--summarise-only]
+[--catch-up-range M]``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -54,19 +60,32 @@ def main(argv: list[str] | None = None) -> int:
     """Run the corridor (unless ``--summarise-only``), print and write its figures."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, help="the run folder (default: a temporary one)")
-    ap.add_argument("--json", type=Path, default=JSON)
+    ap.add_argument("--json", type=Path, help=f"where to write the figures (default: {JSON})")
     ap.add_argument("--summarise-only", action="store_true", help="read --out, do not run")
+    ap.add_argument("--catch-up-range", type=float, help="[formation] catch_up_range [m]")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory() as tmp:
         out = args.out or Path(tmp) / "corridor"
+        scenario = CORRIDOR
+        if args.catch_up_range is not None:  # a copy, with catch-ups
+            scenario = Path(tmp) / "scenario"
+            shutil.copytree(CORRIDOR, scenario)
+            toml = scenario / "platoon.toml"
+            toml.write_text(
+                toml.read_text().replace(
+                    "[formation]\n", f"[formation]\ncatch_up_range = {args.catch_up_range}\n", 1
+                )
+            )
         if not args.summarise_only:
-            cmd = [sys.executable, "-m", "platoon_cosim.cli", "run", str(CORRIDOR), "--out",
+            cmd = [sys.executable, "-m", "platoon_cosim.cli", "run", str(scenario), "--out",
                    str(out), "--quiet", "--no-figures", "--force"]  # fmt: skip
             subprocess.run(cmd, check=True)
         result = figures(out)
     print(json.dumps(result, indent=2))
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(result, indent=2) + "\n")
+    path = args.json or (JSON if args.catch_up_range is None else None)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(result, indent=2) + "\n")
     return 0
 
 

@@ -668,8 +668,6 @@ class Road:
         if entry is None:  # a road without SUMO's lanes (the plant world's): its edges' starts
             start = self.edge_starts.get(edge_id)
             return None if start is None else start + lane_position
-        if not entry.length > 0.0:
-            return entry.start + lane_position
         return entry.start + (entry.end - entry.start) * lane_position / entry.length
 
     def edge_at(self, s: float) -> str:
