@@ -219,6 +219,8 @@ def plan_merges(
         tail = by_last.get(ahead)
         if tail is None or gap > params.look_ahead or tail.platoon in taken:
             continue
+        if tail.platoon == h.platoon:  # its own last vehicle ahead of its leader: not a merge
+            continue
         shared = min(h.route_left, tail.route_left)
         busy = tail.busy or h.busy
         why = _refuse(h.lane, tail.lane, shared, tail.size + h.size - 1, busy, params)

@@ -1109,9 +1109,10 @@ class _Former:
     def completed(self, t: float, run: LoopPlatoon, out: StepOutput) -> None:
         """``join complete:`` for each of ``run``'s joining trucks whose gap has closed.
 
-        It is a member, its formation ramp ended and its spacing error is within
-        :data:`JOINED_M` (behind a SUMO-driven leader in traffic the members' errors rarely
-        stay within e_x^s, 0.5 m).
+        It is a member, its formation ramp ended, it follows its platoon's own vehicle (not an
+        intruder: a spacing error read against a car that squeezed in ahead says nothing about
+        the join) and its spacing error is within :data:`JOINED_M` (behind a SUMO-driven leader
+        in traffic the members' errors rarely stay within e_x^s, 0.5 m).
         """
         ctrl = run.controller
         assert ctrl is not None
@@ -1124,6 +1125,7 @@ class _Former:
                 continue
             e = out.errors.get(vid)
             placed = vid in ctrl.state.members and not ctrl.forming(vid)
+            placed = placed and vid not in dict(ctrl.state.intruder_of)
             if placed and ctrl.state.active is None and e is not None and abs(e[0]) <= JOINED_M:
                 del self.joining[vid]
                 self.join_times.append(t - t0)

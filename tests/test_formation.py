@@ -179,6 +179,15 @@ def test_a_platoon_merged_into_does_not_merge_itself_in_the_same_instant():
     assert merges == [Merge("P1", "P0", 50.0)]
 
 
+def test_a_platoon_does_not_merge_into_itself():
+    """Regression: after a collision a member's pose can be ahead of its own leader, and the
+    leader's leader in SUMO is then its own platoon's last vehicle; that is no merge (it crashed
+    the loop, which emptied the platoon it merged into)."""
+    own = tail(last="V2", chain=(("V0", 1220.8), ("V1", 1225.8), ("V2", 1221.0)))
+    merges, refusals = plan_merges([head("P0", "V0", ("V2", -11.8))], [own], RULES)
+    assert merges == [] and refusals == []
+
+
 def test_no_cut_in_join_at_another_speed():
     """A truck much slower than the platoon (on an acceleration lane) does not cut in."""
     slow = Lone("T1", 1, 15.0, 460.0, None, FAR)
@@ -297,3 +306,27 @@ def test_an_intruder_timer_of_a_platoon_merged_away_is_not_this_platoons():
     former._split_at_intruders(run, SimpleNamespace(time=100.0))
     former._split_at_intruders(run, SimpleNamespace(time=111.0))
     assert splits == [(0, "X in front of A for 11 s")]
+
+
+def test_a_join_is_not_complete_against_an_intruder():
+    """A joining truck whose spacing error is read against a car that squeezed in ahead of it
+    (seen in the corridor: a join from 199 m "complete" after 4.2 s) has not joined; once it
+    follows its platoon's own vehicle again with a closed gap, it has."""
+    from types import SimpleNamespace
+
+    from platoon_cosim.loop import _Former
+
+    former = object.__new__(_Former)
+    former.joining = {"A": ("P1", 10.0)}
+    former.join_times, former.aborted = [], 0
+    events: list[str] = []
+    former.rec = SimpleNamespace(event=lambda e, platoon="": events.append(e.reason))
+    state = SimpleNamespace(intruder_of=(("A", "car7"),), members=["V0", "A"], active=None)
+    ctrl = SimpleNamespace(state=state, trucks={"V0": None, "A": None}, forming=lambda v: False)
+    run = SimpleNamespace(spec=SimpleNamespace(name="P1"), controller=ctrl)
+    out = SimpleNamespace(errors={"A": (0.2, 0.0)})  # closed, but against car7
+    former.completed(14.2, run, out)  # type: ignore[arg-type]
+    assert events == [] and "A" in former.joining
+    state.intruder_of = ()  # car7 has gone: A follows V0, its gap closed
+    former.completed(30.0, run, out)  # type: ignore[arg-type]
+    assert events == ["join complete: A in P1 after 20.0 s"] and former.join_times == [20.0]

@@ -16,6 +16,9 @@ netconvert, with background traffic of 600 veh/h per lane.
 4. Six members under constant time headway taken over 20 m apart: the envelope and string
    stability.
 5. Following on the 600 m curve at 30 m/s: the lateral errors once settled on the arc.
+6. Two platoons in one run, swept as the first: P1 (W0, W1) 130 m behind P0 (V0, V1, V2) in
+   its lane catches up with it under control and merges into its rear (``[formation]``,
+   issue #20): one merge, the join completed, no collision, the envelope, the lane.
 
 Each run is ``platoon-cosim run`` in its own process (``tests/test_cosim.py::run_cli``); the
 runs a session needs are started together on a pool of two workers and each test waits for its
@@ -35,12 +38,16 @@ import numpy as np
 import pytest
 from test_cosim import run_cli
 from variants import (
+    TRUCK_LENGTH,
     Network,
+    PlatoonLayout,
     Run,
     build,
     build_networks,
     bumper_gaps,
+    desired_spacing,
     envelope_problems,
+    make_platoons,
     make_scenario,
     manoeuvre_outcome,
     worst_lateral_error,
@@ -105,7 +112,16 @@ OTHERS: dict[str, dict[str, Any]] = {
         n_members=3, end=52.0,
     ),
 }  # fmt: skip
-VARIANTS = {**OTHERS, **SWEEP}
+#: Two platoons (section 6): P1's leader starts this far behind P0's last truck, bumper to bumper
+#: (within the formation's look-ahead, 200 m) [m]; the run is long enough for its join at
+#: 33 m/s, where the trucks' 35 m/s top speed leaves it 2 m/s to close (88 s measured).
+MERGE_GAP = 130.0
+MERGE_END = 120.0
+MERGES: dict[str, dict[str, Any]] = {
+    f"merge-{v}mps-{road}-{p}": dict(road=road, speed=float(v), policy=POLICIES[p], end=MERGE_END)
+    for v, road, p in itertools.product((15, 25, 33), ("straight", "curve600"), POLICIES)
+}
+VARIANTS = {**OTHERS, **SWEEP, **MERGES}
 #: The run each non-parametrized test needs.
 RUN_OF_TEST = {
     "test_stop_and_go": "stop-and-go",
@@ -131,8 +147,14 @@ class Runs:
             return
         spec = dict(VARIANTS[name])
         network = self.networks[spec.pop("road")]
-        variant = make_scenario(self.root / name, network, **spec)
         out = self.root / f"{name}-out"
+        if name in MERGES:
+            folder = two_platoons(self.root / name, network, **spec)
+            self.futures[name] = self.pool.submit(
+                lambda: Run(folder, out, run_cli(folder, out, spec["end"]))
+            )
+            return
+        variant = make_scenario(self.root / name, network, **spec)
         self.futures[name] = self.pool.submit(
             lambda: Run(variant, out, run_cli(variant.folder, out, variant.end))
         )
@@ -347,6 +369,76 @@ def test_curve_bias(runs):
     # Road.speed_scale): read as reported, it held V1 0.4 m behind its spacing (notebook 03)
     spacing = window.groupby("vehicle")["e_x"].agg(lambda e: e.abs().max())
     assert (spacing <= 0.05).all(), f"max |e_x| in [{lo:.1f}, {hi:.1f}] s: {spacing.to_dict()}"
+
+
+# -- 6. two platoons: one catches up with the other and merges -------------------------------------
+def two_platoons(folder: Path, network: Network, *, speed: float, policy: str, end: float) -> Path:
+    """P0 (V0, V1, V2) and, :data:`MERGE_GAP` behind its last truck, P1 (W0, W1), both at
+    ``speed`` [m/s] under ``policy``; on the curve all depart on its approach, P0's leader 10 m
+    before the arc. The trucks of both are platoon-capable (``[formation]``)."""
+    head = 1200.0 if network.arc is None else network.arc[0] - 10.0
+    gap = desired_spacing(policy, speed)
+    p0 = PlatoonLayout("V0", ("V1", "V2"), head=head, policy=policy)
+    p1 = PlatoonLayout("W0", ("W1",), head=head - 2 * gap - TRUCK_LENGTH - MERGE_GAP, policy=policy)
+    return make_platoons(folder, network, [p0, p1], speed=speed, end=end,
+                         formation={"vtypes": '["platoon_truck"]'})  # fmt: skip
+
+
+merges = pytest.mark.parametrize("variant", list(MERGES))
+
+
+@merges
+def test_merge_no_collision_and_the_envelope(runs, variant):
+    s = runs.get(variant).summary
+    assert s["collisions_platoon"] == 0, f"min_gap_m = {s['min_gap_m']}"
+    assert s["fallbacks"] == 0
+    problems = envelope_problems(s)
+    assert not problems, problems
+
+
+@merges
+def test_merge_catches_up_and_joins(runs, variant):
+    """P1 merges into P0's rear at once (its leader 130 m behind V2, within the look-ahead), its
+    leader W0 is taken over and closes the gap under control; its rows name P0 from then on,
+    and at the end both of P1's trucks hold their spacing in P0."""
+    run = runs.get(variant)
+    ev, f = run.events, run.summary["formation"]
+    merged = ev[ev["reason"].str.startswith("merged:")]
+    assert merged["reason"].tolist() == [
+        f"merged: P1 (W0, W1) joins P0 at its rear behind V2 ({MERGE_GAP:.1f} m ahead); "
+        "P0 has 5 vehicles"
+    ], ev.to_string()
+    t_merge = float(merged["t"].iloc[0])
+    (done,) = ev.loc[ev["reason"].str.startswith("join complete: W0 in P0"), "t"]
+    assert (f["merges"], f["joins_completed"], f["joins_aborted"]) == (1, 1, 0), f
+    # it closed 130 m at up to catch_up_margin (3 m/s), and at 33 m/s with the 2 m/s its top
+    # speed leaves: not slower than 1 m/s on average
+    assert done - t_merge <= MERGE_GAP / 1.0, done - t_merge
+    ts = run.ts
+    w = ts[ts["vehicle"].isin(["W0", "W1"]) & (ts["t"] > t_merge + 1e-6)]
+    assert set(w["platoon"]) == {"P0"}
+    assert set(w.loc[w["vehicle"] == "W0", "predecessor"]) == {"V2"}
+    settled = w[w["t"] >= done + 10.0]
+    assert len(settled) and settled["e_x"].abs().max() <= 1.0, settled["e_x"].abs().max()
+
+
+@merges
+def test_merge_trucks_stay_in_their_lane(runs, variant):
+    assert_stays_in_lane(runs.get(variant))
+
+
+@merges
+def test_merge_plain_following_keeps_the_lane_centre(runs, variant):
+    """Catching up is plain following too (vehicle-following, no lane change): within e_y^s."""
+    run = runs.get(variant)
+    ts = run.ts
+    plain = ts[(ts["t"] >= SETTLED_AFTER_S) & ~ts["manoeuvring"].astype(bool)]
+    e_y_s = load_scenario(run.variant).controller.outer_loop.e_y_s
+    worst = plain.loc[plain["e_y"].abs().idxmax()]
+    assert abs(worst["e_y"]) <= e_y_s, (
+        f"{worst['vehicle']} e_y = {worst['e_y']:.3f} m at {worst['t']:.2f} s "
+        f"(v_x = {worst['v_x']:.2f} m/s, kappa = {worst['kappa']:.5f} 1/m)"
+    )
 
 
 # -- the generator ---------------------------------------------------------------------------------

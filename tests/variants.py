@@ -255,8 +255,9 @@ class Run:
 
     @cached_property
     def events(self) -> pd.DataFrame:
-        """``events.csv``, empty cells as ``""``."""
-        return pd.read_csv(self.out / "events.csv").fillna("")
+        """``events.csv``, its text columns as text with empty cells as ``""`` (a column empty
+        in every row, such as the phases of a run without a phase change, included)."""
+        return pd.read_csv(self.out / "events.csv", dtype={"t": float}, keep_default_na=False)
 
     @cached_property
     def ts(self) -> pd.DataFrame:
