@@ -1029,6 +1029,8 @@ class PlatoonController:
         what = {
             "top-speed": f"held at its top speed {v_top:g} m/s",
             "drive-power": f"acceleration limited by the engine's power at {v_x:.1f} m/s",
+            "stopping": f"eases its brakes off to stop at {v_x:.1f} m/s (at most "
+            "sqrt(2 j v) of deceleration, j = 0.8 jerk_max)",
         }
         self._episode(vid, name, t, phase, events, lambda: f"limit: {vid} {what.get(name, name)}")
 

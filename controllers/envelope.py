@@ -59,6 +59,20 @@ _V_Y_MAX = 0.1
 GAP_RECOVERY_S = 4.0
 #: Time constant of the top-speed governor of the inner loop [s].
 _GOVERNOR_S = 1.0
+#: Share of ``jerk_max`` at which a truck braking to a standstill in normal driving eases its
+#: brakes off (:func:`inner_limits`): the bound itself changes at this jerk, and the rest is the
+#: 1 s average's room for the brakes' own fade at the very end.
+STOP_JERK_SHARE = 0.8
+#: Deceleration a truck may always brake at in normal driving, down to the standstill that its
+#: brakes hold [m/s^2]: below ``controllers.vehicle._V_STICTION`` (0.1 m/s) the brakes fade out,
+#: a step this size at most.
+STOP_HOLD = 0.5
+#: Share of the jerk limit the inner loop's command may change at: the truck's own jerk is a
+#: little above its command's, by the resistance fed forward, which falls with the speed, and
+#: at the switch from drive to brakes, whose lag is shorter (0.25 s against 0.3 s for the
+#: default truck): a command at 2.5 m/s^3 gave 2.509 m/s^3 over 1 s, and the applied force
+#: changed at up to 2.53 m/s^3 for a step (measured in the corridor, 10 minutes).
+COMMAND_JERK_SHARE = 0.97
 
 
 @dataclass(frozen=True, slots=True)
@@ -218,7 +232,8 @@ class InnerLimits:
     F_rate: float  # |dF/dt| [N/s]
     delta_rate: float  # |d delta_f / dt| [rad/s]
     u_prev: tuple[float, float] | None  # the previous command [F [N], delta_f [rad]]
-    active: tuple[str, ...] = ()  # limits that bind: "top-speed", "drive-power"
+    active: tuple[str, ...] = ()  # limits that bind at F_max: "top-speed", "drive-power"
+    braking: tuple[str, ...] = ()  # limits that bind at F_min: "stopping"
 
 
 def inner_limits(
@@ -237,8 +252,21 @@ def inner_limits(
     command. So the net force lies in ``[max(F_x_min - R, -d m), min(F_drive(v) - R, a_max m)]``
     with ``d = d_max`` normally and the collision-avoidance deceleration when asked for; above the
     top speed (``v_x_max``, or the speed limit ``v_max`` below it) the drive is governed back to
-    it. Rates: the jerk limit times ``m``
+    it. Rates: :data:`COMMAND_JERK_SHARE` of the jerk limit times ``m``
     (the emergency jerk while braking for a collision), and the steering actuator's rate.
+
+    **Stopping.** A truck that brakes to a standstill at ``d`` stops with its deceleration
+    falling from ``d`` to 0 as its wheels stop, a jerk of several m/s^3 however gently the
+    command changes (3.2 m/s^3 over 1 s measured from 3.3 m/s^2 in the corridor; drivers and
+    full-speed-range ACC ease off the brakes before a stop). In normal driving the deceleration
+    is therefore at most ``sqrt(2 j v)`` with ``j = STOP_JERK_SHARE jerk_max``, and at least
+    :data:`STOP_HOLD`: along that bound the deceleration falls at exactly ``j`` and reaches
+    ``STOP_HOLD`` as the truck stops. ``v`` is the speed the truck will have once its brakes
+    have followed (``v_x - brake_time_constant sqrt(2 j v_x)``): with the default truck's
+    0.25 s lag, a bound at ``v_x`` itself left 3.1 m/s^3 (``tests/test_envelope.py``). It binds
+    from about 4.1 m/s for 3.5 m/s^2 down, and costs about 0.6 m of stopping distance
+    (``"stopping"`` in ``braking`` when it is below ``d``). Collision-avoidance braking is not
+    eased.
 
     Parameters
     ----------
@@ -259,9 +287,17 @@ def inner_limits(
     active: list[str] = []
     d = env.d_max
     jerk = env.jerk_max
+    braking: tuple[str, ...] = ()
     if emergency_deceleration is not None and emergency_deceleration > env.d_max:
         d = min(emergency_deceleration, env.d_emergency)
         jerk = env.jerk_emergency
+    else:
+        j = STOP_JERK_SHARE * env.jerk_max
+        # at the speed the truck has once its brakes follow (their lag): they act that late
+        lag = vehicle.brake_time_constant * math.sqrt(2.0 * j * max(v_x, 0.0))
+        stop = max(math.sqrt(2.0 * j * max(v_x - lag, 0.0)), STOP_HOLD)
+        if stop < d:
+            d, braking = stop, ("stopping",)
     F_min = max(vehicle.F_x_min - R, -d * m)
     drive = vehicle.drive_force_limit(v_x) - R
     F_max = min(drive, env.a_max * m)
@@ -273,8 +309,8 @@ def inner_limits(
         F_max = governor
         active = ["top-speed"]
     F_max = max(F_max, F_min)
-    rate = min(jerk * m, vehicle.F_x_rate_max)
+    rate = min(COMMAND_JERK_SHARE * jerk * m, vehicle.F_x_rate_max)
     delta_rate = vehicle.delta_f_rate_max
     if math.isinf(delta_rate):
         delta_rate = 1e3
-    return InnerLimits(F_min, F_max, rate, delta_rate, u_prev, tuple(active))
+    return InnerLimits(F_min, F_max, rate, delta_rate, u_prev, tuple(active), braking)

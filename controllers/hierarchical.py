@@ -329,11 +329,13 @@ class TruckController:
         self._step += 1
         self._offset += 1
         F_net, delta = float(inner_result.u0[0]), float(inner_result.u0[1])
-        if limits is not None and v_now < HOLD_SPEED and float(zeta[:, 0].max()) < HOLD_SPEED:
+        holding = limits is not None and v_now < HOLD_SPEED and float(zeta[:, 0].max()) < HOLD_SPEED
+        if holding:
             # standstill hold: the brakes hold the truck, applied within the jerk limit. The
             # model (2a) would reverse under a braking force, so the NMPC, bounded to v_x >= 0,
             # cannot brake a standing truck, and the resistance fed forward would creep it on.
             prev = self._u_inner[0] if self._u_inner is not None else 0.0
+            assert limits is not None
             F_net = max(prev - limits.F_rate * self.tau2, -HOLD_DECELERATION * self.inner.vehicle.m)
             feedforward = 0.0
         self._u_inner = (F_net, delta)
@@ -344,7 +346,7 @@ class TruckController:
             inner=inner_result,
             outer=outer_result,
             limits=_speed_names(
-                _binding(limits, F_net, self.inner.vehicle.m) if limits is not None else (),
+                () if limits is None or holding else _binding(limits, F_net, self.inner.vehicle.m),
                 cut,
                 cap < v_top,
             ),
@@ -515,7 +517,9 @@ _CUT_TOLERANCE = 0.01
 
 
 def _binding(limits: InnerLimits, F_net: float, m: float) -> tuple[str, ...]:
-    """The limits on the drive force that the command is at (within 0.01 m/s^2)."""
+    """The limits on the net force that the command is at (within 0.01 m/s^2)."""
+    if F_net <= limits.F_min + _SATURATED * m:
+        return limits.braking
     return limits.active if F_net >= limits.F_max - _SATURATED * m else ()
 
 

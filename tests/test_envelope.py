@@ -5,7 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from controllers.envelope import EnvelopeParams, inner_limits, outer_bounds, outer_params
+from controllers.envelope import (
+    COMMAND_JERK_SHARE,
+    EnvelopeParams,
+    inner_limits,
+    outer_bounds,
+    outer_params,
+)
 from controllers.errors import ParameterError
 from controllers.kinematics import OuterLoopParams
 from controllers.vehicle import VehicleParams
@@ -53,13 +59,60 @@ def test_inner_limits():
     assert lim.F_min == pytest.approx(-ENV.d_max * TRUCK.m)
     assert lim.F_max == pytest.approx(TRUCK.engine_power / 20.0 - R)  # the engine binds
     assert "drive-power" in lim.active
-    assert lim.F_rate == pytest.approx(ENV.jerk_max * TRUCK.m)
+    assert lim.F_rate == pytest.approx(COMMAND_JERK_SHARE * ENV.jerk_max * TRUCK.m)
     assert lim.delta_rate == TRUCK.delta_f_rate_max
     hard = inner_limits(TRUCK, ENV, 20.0, emergency_deceleration=9.0)
     assert hard.F_min == pytest.approx(-ENV.d_emergency * TRUCK.m)
-    assert hard.F_rate == pytest.approx(min(ENV.jerk_emergency * TRUCK.m, TRUCK.F_x_rate_max))
+    assert hard.F_rate == pytest.approx(
+        min(COMMAND_JERK_SHARE * ENV.jerk_emergency * TRUCK.m, TRUCK.F_x_rate_max)
+    )
     top = inner_limits(TRUCK, ENV, TRUCK.v_x_max + 0.5)
     assert top.F_max <= 0 and "top-speed" in top.active
+
+
+def test_a_truck_eases_its_brakes_off_to_stop():
+    """In normal driving the deceleration is at most sqrt(2 j v) (j = 0.8 jerk_max) at the
+    speed v the truck has once its brakes follow, at least STOP_HOLD; collision avoidance is not
+    eased."""
+    from controllers.envelope import STOP_HOLD, STOP_JERK_SHARE
+
+    j, lag = STOP_JERK_SHARE * ENV.jerk_max, TRUCK.brake_time_constant
+    for v in (0.0, 0.01, 0.5, 1.0, 2.0, 3.0, 3.5):
+        lim = inner_limits(TRUCK, ENV, v)
+        ahead = max(v - lag * np.sqrt(2 * j * v), 0.0)
+        d = max(np.sqrt(2 * j * ahead), STOP_HOLD)
+        assert lim.F_min == pytest.approx(-d * TRUCK.m) and lim.braking == ("stopping",)
+    assert inner_limits(TRUCK, ENV, 4.1).braking == ()
+    assert inner_limits(TRUCK, ENV, 4.1).F_min == pytest.approx(-ENV.d_max * TRUCK.m)
+    hard = inner_limits(TRUCK, ENV, 1.0, emergency_deceleration=5.0)
+    assert hard.F_min == pytest.approx(-5.0 * TRUCK.m) and hard.braking == ()
+
+
+def test_braking_to_a_standstill_within_the_jerk_limit():
+    """The plant, braked at d_max from 15 m/s under the stopping bound (the step onto the brakes
+    at 0 s left out), stops with a 1 s mean
+    jerk within jerk_max (at d_max to the end: the wheels' stop is a jerk of several m/s^3),
+    under a metre later."""
+    from controllers.plant import TruckPlant
+
+    def stop(eased: bool) -> tuple[float, float]:
+        plant = TruckPlant(TRUCK, dt=0.01)
+        x = plant.initial_state(0.0, 0.0, 0.0, 15.0)
+        v = [x[3]]
+        for _ in range(1000):
+            vx = float(x[3])
+            d = -inner_limits(TRUCK, ENV, vx).F_min / TRUCK.m if eased else ENV.d_max
+            x = plant.step(x, [-d * TRUCK.m + TRUCK.resistance(vx), 0.0])
+            v.append(float(x[3]))
+        a = np.diff(v) / 0.01
+        jerk = np.abs(a[200:] - a[100:-100])  # change of a_x over 1 s, the brakes applied
+        return float(jerk.max()), float(x[0])
+
+    jerk_hard, x_hard = stop(eased=False)
+    jerk_eased, x_eased = stop(eased=True)
+    assert jerk_hard == pytest.approx(3.5, abs=0.1)  # the wheels' stop (README: 3.5 m/s^3)
+    assert jerk_eased == pytest.approx(1.95, abs=0.1) and jerk_eased <= ENV.jerk_max  # README
+    assert x_eased - x_hard == pytest.approx(0.6, abs=0.1)  # README: about 0.6 m later
 
 
 @pytest.mark.parametrize(
