@@ -19,8 +19,11 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
 * **Cut-in join.** A lone truck in a lane next to a platoon's, beside it (behind its leader,
   at most :data:`CUT_IN_REACH_M` behind its last vehicle), within ``catch_up_margin`` of the
   platoon's speed and above :data:`CUT_IN_SPEED_MIN`, under the same rules, joins by the
-  paper's cut-in (gap generation, then the lane change) behind the platoon vehicle nearest
-  ahead of it.
+  paper's cut-in (gap generation, then the lane change) at the slot nearest to it (:func:`_cut_in`),
+  if its own lane is free up to that slot: the vehicle ahead of it in its lane, if any, at least
+  :data:`CUT_IN_CLEAR_S` at its speed plus :data:`CUT_IN_CLEAR_M` beyond the slot (in the
+  corridor candidates behind a car that kept them from their slots ended by timeout 16-31 m
+  short of them; refused, a truck asks again once the lane ahead of it has cleared).
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
   neither busy, both above :data:`CUT_IN_SPEED_MIN`: in the corridor a merge taken at 12.8 m/s
@@ -56,6 +59,7 @@ from typing import Any
 
 from controllers import _checks
 from controllers.errors import ParameterError
+from controllers.speed_limits import APPROACH_MARGIN_S
 
 
 @dataclass(frozen=True, slots=True)
@@ -192,7 +196,8 @@ class Refusal:
     truck: str
     target: str  # the platoon's name, or the truck ahead
     reason: str
-    kind: str  # "lane", "route", "size", "busy" or "speed": a refusal is reported once per kind
+    # "lane", "route", "size", "busy", "speed" or "blocked": a refusal is reported once per kind
+    kind: str
 
 
 def plan_merges(
@@ -314,6 +319,12 @@ CUT_IN_REACH_M = 50.0
 #: its slot in its own lane, closed on stop-and-go traffic ahead of it faster than collision
 #: avoidance could brake (a collision in the corridor at 2-8 m/s, measured).
 CUT_IN_SPEED_MIN = 15.0
+#: A cut-in candidate whose slot is ahead of it needs its own lane free up to the slot and this
+#: time at its speed [s] plus :data:`CUT_IN_CLEAR_M` beyond it: the time margin it keeps to a
+#: vehicle ahead outside its platoon's lane (``controllers.speed_limits.APPROACH_MARGIN_S``).
+CUT_IN_CLEAR_S = APPROACH_MARGIN_S
+#: The standstill part of that room [m] (``controllers.coordinator.STANDSTILL_GAP``).
+CUT_IN_CLEAR_M = 2.0
 #: A catch-up starts only with its rear at least this close to its front's speed [m/s]: at one
 #: limiter both drive alike; a rear held up behind slower traffic would have the front slow
 #: by far more than ``catch_up_margin`` (measured in the corridor: a front slowed from 25 to
@@ -448,7 +459,15 @@ def plan_catch_ups(
 def _cut_in(
     x: Lone, tails: Iterable[Tail], params: FormationParams, refusals: list[Refusal]
 ) -> Join | None:
-    """A cut-in join of lone truck ``x`` into a platoon in the next lane, beside it, or None."""
+    """A cut-in join of lone truck ``x`` into a platoon in the next lane, beside it, or None.
+
+    It cuts in at the slot nearest to it: behind the platoon vehicle ahead of it whose slot (the
+    place of the vehicle behind that one now, which drops back by a spacing in gap generation;
+    behind the last vehicle, one mean spacing of the chain behind it) is closest to the truck.
+    A truck beside a member cuts in ahead of it, not a whole spacing behind it: in the corridor
+    a truck 1.5 m behind a member's centre, sent behind it, braked from 25 to 16 m/s to drop
+    back 33 m, and the platoon had pulled 35 m away by the end of its lane change.
+    """
     best: tuple[float, Tail, str, float] | None = None
     for t in tails:
         if abs(x.lane - t.lane) != 1 or len(t.chain) < 1 or not t.platoon:
@@ -456,12 +475,17 @@ def _cut_in(
         front, rear = t.chain[0][1], t.chain[-1][1]
         if not rear - CUT_IN_REACH_M <= x.s < front:
             continue  # beyond its leader, or not beside the platoon
-        ahead = min((s - x.s, vid) for vid, s in t.chain if s > x.s)
-        if best is None or ahead[0] < best[0]:
-            best = (ahead[0], t, ahead[1], ahead[0])
+        spacing = (front - rear) / (len(t.chain) - 1) if len(t.chain) > 1 else 0.0
+        slots = [s_next for (_, s_next) in t.chain[1:]] + [rear - spacing]
+        for (vid, s), slot in zip(t.chain, slots, strict=True):
+            if s <= x.s:
+                continue  # it cuts in behind a vehicle ahead of it
+            off = slot - x.s
+            if best is None or abs(off) < abs(best[0]):
+                best = (off, t, vid, s - x.s)
     if best is None:
         return None
-    _, t, behind, dist = best
+    off, t, behind, dist = best
     if min(x.v, t.v) < CUT_IN_SPEED_MIN:  # congestion: the lanes' gaps come and go
         slow = (f"at {x.v:.1f} m/s, the platoon at {t.v:.1f} m/s: no cut-in join below "
                 f"{CUT_IN_SPEED_MIN:g} m/s")  # fmt: skip
@@ -476,6 +500,14 @@ def _cut_in(
     if why:
         refusals.append(Refusal(x.id, t.platoon, *why))
         return None
+    if x.ahead is not None and off > 0.0:  # its slot is ahead: is its own lane free up to it?
+        other, gap = x.ahead
+        room = gap - off  # to that vehicle, once at its slot [m]
+        if room < CUT_IN_CLEAR_S * x.v + CUT_IN_CLEAR_M:
+            blocked = (f"{other}, {gap:.0f} m ahead of it in its lane, leaves {room:.0f} m at its "
+                       f"slot {off:.0f} m ahead: it could not reach it")  # fmt: skip
+            refusals.append(Refusal(x.id, t.platoon, blocked, "blocked"))
+            return None
     return Join(x.id, t.leader, dist, platoon=t.platoon, behind=behind)
 
 

@@ -1140,9 +1140,10 @@ class _Former:
         25 m/s for the default truck). As its platoon's leader, its acceleration is held to
         :data:`LEADER_ACCEL_SHARE` of what a truck delivers at its speed, so that the members
         keep the rest to close their spacing errors (simpla likewise gives a leader its own
-        vType); while a member joins, to :data:`LEADER_ACCEL_MIN`, and its speed to the slowest
-        member's speed limiter (its vType's ``maxSpeed``) less ``catch_up_margin``, so that the
-        member can catch up at ``catch_up_margin``. Behind another platoon, within the
+        vType); while a truck joins (at the rear, or by a cut-in), to :data:`LEADER_ACCEL_MIN`,
+        and its speed to the slowest speed limiter (a vType's ``maxSpeed``) of its members and
+        the joining truck less ``catch_up_margin``, so that the joining truck can catch up at
+        ``catch_up_margin``. Behind another platoon, within the
         look-ahead, its speed is held to that platoon's last vehicle's plus what braking at
         :data:`APPROACH_DECELERATION` takes away by :data:`APPROACH_GAP_M`, and at least plus
         ``catch_up_margin``; it slows at that deceleration at most. A leader slowed for a
@@ -1160,13 +1161,17 @@ class _Former:
             a = LEADER_ACCEL_SHARE * max(
                 (veh.drive_force_limit(v.speed) - veh.resistance(v.speed)) / veh.m, 0.0
             )
-            joining = self._busy(run) == JOINING
-            if joining:  # a member catches up: the leader holds its speed
+            # a truck joins, at its rear or by a cut-in (whose candidate, behind the rear or
+            # beside a member, must reach its slot too: at one limiter with the platoon it
+            # never did, and the cut-ins in the corridor ended by timeout 6 to 24 m short)
+            joiners = [v for v, (name, _) in self.joining.items() if name == run.spec.name]
+            joining = bool(joiners)
+            if joining:  # the joining truck catches up: the leader holds its speed
                 a = 0.0
             self.world.set_accel(run.spec.leader, max(a, LEADER_ACCEL_MIN))
             # and stays catch_up_margin below the slowest member's speed limiter, so that the
             # member can catch up at all (at its limiter it could not)
-            members = run.controller.state.members
+            members = [*run.controller.state.members, *joiners]
             limiter = min((self.st.max_speeds.get(m, math.inf) for m in members), default=math.inf)
             hold = limiter - self.formation.rules.catch_up_margin
             slowed = self.slowed.get(run.spec.leader)

@@ -71,12 +71,24 @@ def test_platoons_form_join_and_leave(corridor):
 
 
 def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
+    """A platoon's manoeuvres: the paper's (its phases other than vehicle-following) and its
+    joins (from ``joined:``, ``join requested:`` or ``merged:`` to ``join complete:`` or
+    ``join aborted:``),
+    each of which makes the platoon busy (Remark 2, one at a time). Two platoons' overlap."""
     ts = corridor.ts
     busy = ts[ts["phase"] != "vehicle-following"].groupby("platoon")["t"].agg(["min", "max"])
-    spans = sorted(busy.itertuples())
-    overlap = any(a.max > b.min and b.max > a.min for i, a in enumerate(spans)
-                  for b in spans[i + 1:])  # fmt: skip
-    assert overlap, busy
+    spans = [(p, r["min"], r["max"]) for p, r in busy.iterrows()]
+    started: dict[str, tuple[float, str]] = {}
+    for t, vid, reason, platoon in reasons(corridor, ""):
+        if reason.startswith(("joined:", "join requested:", "merged:")):
+            started[vid] = (t, platoon)
+        elif vid in started and reason.startswith(("join complete:", "join aborted:")):
+            t0, p = started.pop(vid)
+            spans.append((p, t0, t))
+    spans += [(p, t0, END) for t0, p in started.values()]  # still joining at the end
+    overlap = [(a, b) for i, a in enumerate(spans) for b in spans[i + 1:]
+               if a[0] != b[0] and a[2] > b[1] and b[2] > a[1]]  # fmt: skip
+    assert overlap, spans
 
 
 def test_no_collision_and_the_envelope(corridor):

@@ -84,8 +84,12 @@ def test_a_platoon_in_another_lane_is_no_rear_join():
 
 
 @pytest.mark.parametrize(("s", "behind", "dist"), [(460.0, "V1", 15.0), (410.0, "V3", 40.0),
-                                                    (470.0, "V1", 5.0), (490.0, "V0", 10.0)])  # fmt: skip
-def test_a_truck_beside_a_platoon_cuts_in_behind_the_vehicle_nearest_ahead(s, behind, dist):
+                                                    (470.0, "V0", 30.0), (490.0, "V0", 10.0),
+                                                    (440.0, "V1", 35.0)])  # fmt: skip
+def test_a_truck_beside_a_platoon_cuts_in_at_the_slot_nearest_to_it(s, behind, dist):
+    """The slots (25 m apart): behind V0 at V1's place (475 m), behind V1 at V3's (450 m),
+    behind V3 one spacing further back (425 m). A truck beside V1 (470 m) takes V1's slot: V1
+    drops back, rather than the truck a whole spacing."""
     joins, refusals = plan_joins([lone("T1", lane=1, s=s)], [tail()], RULES)
     assert joins == [Join("T1", "V0", dist, platoon="P0", behind=behind)] and refusals == []
     # one cut-in at a time: a second truck beside it waits (Remark 2)
@@ -93,6 +97,19 @@ def test_a_truck_beside_a_platoon_cuts_in_behind_the_vehicle_nearest_ahead(s, be
     joins, refusals = plan_joins(two, [tail()], RULES)
     assert [j.truck for j in joins] == ["T1"]
     assert [(r.truck, r.kind) for r in refusals] == [("T2", "busy")]
+
+
+def test_a_cut_in_waits_while_its_own_lane_is_blocked_short_of_its_slot():
+    """T1 at 440 m takes V1's slot at 450 m, 10 m ahead: a car 30 m ahead of it in its lane
+    leaves 20 m there, less than 2 s at 22 m/s plus 2 m: refused (it could not reach the slot);
+    at 60 m ahead it joins."""
+    car = Lone("T1", 1, 22.0, 440.0, ("car7", 30.0), FAR)
+    joins, refusals = plan_joins([car], [tail()], RULES)
+    assert joins == [] and [(r.kind, r.target) for r in refusals] == [("blocked", "P0")]
+    assert refusals[0].reason == ("car7, 30 m ahead of it in its lane, leaves 20 m at its slot "
+                                  "10 m ahead: it could not reach it")  # fmt: skip
+    joins, _ = plan_joins([replace(car, ahead=("car7", 60.0))], [tail()], RULES)
+    assert [(j.truck, j.behind) for j in joins] == [("T1", "V1")]
 
 
 @pytest.mark.parametrize(("lane", "s"), [(1, 510.0), (1, 390.0), (2, 460.0)])

@@ -11,8 +11,8 @@ the straight highway and on the 600 m curve drawn every 20 m, with background tr
   up.
 * ``join-merge-curve``: the same on the curve, with everything on the arc from 20 s on.
 * ``max-size``: the same with ``max_size = 3``: T1 fills P0, P1 may not merge.
-* ``cut-in-join``: T1, beside P0 (V0, V1, V3) in the next lane, joins by the paper's cut-in
-  behind V1.
+* ``cut-in-join``: T1, beside P0 (V0, V1, V3) in the next lane between V1 and V3, 8 m behind
+  V1, joins by the paper's cut-in at the slot nearest to it: behind V0, V1 dropping back.
 * ``split``: P0 with four members and ``max_size = 3``: V3's successor V4 leads the rest as a
   platoon of its own.
 * ``intruder-split``: a car between V1 and V3 keeps the platoon's speed; V3 follows it and,
@@ -65,7 +65,8 @@ CASES: dict[str, dict[str, Any]] = {
                              formation={"vtypes": '["platoon_truck"]'}),
     "max-size": dict(road="straight", lone=TRUCKS,
                      formation={"vtypes": '["platoon_truck"]', "max_size": 3}),
-    # T1 beside P0 in the next lane, between V1 and V3: it cuts in behind V1
+    # T1 beside P0 in the next lane, between V1 and V3, 8 m behind V1 (12 m ahead of V3): the
+    # slot nearest to it is V1's, behind V0
     "cut-in-join": dict(road="straight", lone=(("T1", 972.0, 1),), members=("V1", "V3"),
                         formation={"vtypes": '["platoon_truck"]'}),
     # a configured platoon of five vehicles, max_size 3: it splits at once
@@ -395,7 +396,7 @@ def test_a_leader_that_exits_hands_its_platoon_to_its_first_member(exits):
 def test_a_truck_beside_a_platoon_joins_by_a_cut_in(runs):
     run = runs.get("cut-in-join")
     (asked,) = reasons(run, "join requested:")
-    assert asked[0] == "T1" and asked[1].startswith("join requested: T1 cuts into P0 behind V1")
+    assert asked[0] == "T1" and asked[1].startswith("join requested: T1 cuts into P0 behind V0")
     ev = run.events
     phases = ev[(ev["vehicle"] == "T1") & (ev["from_phase"] != ev["to_phase"])]
     assert list(phases["to_phase"]) == ["gap-generation", "lane-changing", "vehicle-following"]
@@ -404,8 +405,9 @@ def test_a_truck_beside_a_platoon_joins_by_a_cut_in(runs):
     assert done[0] == "T1"
     ts = run.ts
     last = ts[ts["t"] >= END - 1.0]
-    assert set(last.loc[last["vehicle"] == "V3", "predecessor"]) == {"T1"}
-    assert set(last.loc[last["vehicle"] == "T1", "predecessor"]) == {"V1"}
+    assert set(last.loc[last["vehicle"] == "V1", "predecessor"]) == {"T1"}
+    assert set(last.loc[last["vehicle"] == "T1", "predecessor"]) == {"V0"}
+    assert set(last.loc[last["vehicle"] == "V3", "predecessor"]) == {"V1"}
     f = run.summary["formation"]
     assert f["joins_cut_in"] == 1 and f["joins_aborted"] == 0
 
