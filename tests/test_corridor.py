@@ -48,11 +48,11 @@ def test_the_corridor_is_platoons_from_traffic():
 
 def test_platoons_form_join_and_leave(corridor):
     f = corridor.summary["formation"]
-    assert f["capable_trucks"] >= 30  # README: 35
-    assert f["platoons_formed"] >= 3, f  # README: 3
-    assert f["joins_completed"] >= 3, f  # README: 6 rear joins, each done in 4-20 s
+    assert f["capable_trucks"] >= 30  # README: 39
+    assert f["platoons_formed"] >= 3, f  # README: 5
+    assert f["joins_completed"] >= 3, f  # README: 6 rear joins, each done in 5-10 s
     # a rear join from within look_ahead (200 m) closes at up to catch_up_margin (3 m/s)
-    assert f["join_time_s"]["max"] < 200.0 / 3.0, f  # README: 5-20 s
+    assert f["join_time_s"]["max"] < 200.0 / 3.0, f  # README: 5-10 s
     # cut-in joins from the next lane are requested; each ends completed or handed back
     asked = reasons(corridor, "join requested:")
     assert len(asked) >= 1
@@ -66,7 +66,7 @@ def test_platoons_form_join_and_leave(corridor):
     ]
     assert left, corridor.events.to_string()
     assert reasons(corridor, "handed over:")  # a leader that took its exit
-    assert f["share_km_in_platoon"] == pytest.approx(0.27, abs=0.05)  # README: 27 %
+    assert f["share_km_in_platoon"] == pytest.approx(0.29, abs=0.05)  # README: 29 %
     assert f["catch_ups"] == 0  # off by default (README, "Catch-up")
 
 
@@ -94,9 +94,9 @@ def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
 def test_no_collision_and_the_envelope(corridor):
     s = corridor.summary
     assert s["collisions_platoon"] == 0, s["collisions"]
-    assert s["min_gap_m"] >= 2.0  # README: 2.4 m
+    assert s["min_gap_m"] >= 2.0  # README: 18.2 m
     # collision avoidance may brake beyond the normal envelope (cars squeeze into the gaps of
     # dense traffic): allowed, as events; the rest of the envelope holds
     assert not envelope_problems(s, emergency_braking=True), envelope_problems(s)
-    assert s["envelope"]["events"]["emergency_braking"] <= 2  # README: one
+    assert s["envelope"]["events"]["emergency_braking"] <= 2  # README: none
     assert s["fallbacks"] == 0
