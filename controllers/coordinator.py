@@ -26,7 +26,7 @@ from numpy.typing import NDArray
 
 from controllers import decision as fsm
 from controllers.dmpc import Dmpc, OuterStatus
-from controllers.envelope import EnvelopeParams, outer_params
+from controllers.envelope import STOP_JERK_SHARE, EnvelopeParams, outer_params
 from controllers.hierarchical import TruckCommand, TruckController, TruckMeasurement
 from controllers.kinematics import OuterLoopParams, Spacing
 from controllers.nmpc import InnerLoopParams, InnerStatus, Nmpc
@@ -1030,7 +1030,7 @@ class PlatoonController:
             "top-speed": f"held at its top speed {v_top:g} m/s",
             "drive-power": f"acceleration limited by the engine's power at {v_x:.1f} m/s",
             "stopping": f"eases its brakes off to stop at {v_x:.1f} m/s (at most "
-            "sqrt(2 j v) of deceleration, j = 0.8 jerk_max)",
+            f"sqrt(2 j v) of deceleration, j = {STOP_JERK_SHARE:g} jerk_max)",
         }
         self._episode(vid, name, t, phase, events, lambda: f"limit: {vid} {what.get(name, name)}")
 

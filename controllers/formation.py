@@ -22,7 +22,7 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
   paper's cut-in (gap generation, then the lane change) at the slot nearest to it (:func:`_cut_in`),
   if its own lane is free up to that slot: the vehicle ahead of it in its lane, if any, at least
   :data:`CUT_IN_CLEAR_S` at its speed plus :data:`CUT_IN_CLEAR_M` beyond the slot (in the
-  corridor candidates behind a car that kept them from their slots ended by timeout 16-31 m
+  corridor candidates behind a car that kept them from their slots ended by timeout 18-32 m
   short of them; refused, a truck asks again once the lane ahead of it has cleared).
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
@@ -475,6 +475,9 @@ def _cut_in(
         front, rear = t.chain[0][1], t.chain[-1][1]
         if not rear - CUT_IN_REACH_M <= x.s < front:
             continue  # beyond its leader, or not beside the platoon
+        # (a platoon of its leader alone has no spacing to read: its one slot is taken as the
+        # leader's place, which overstates how far ahead the slot is, so the blocked-lane check
+        # below errs on the safe side; the choice, of one, is the same)
         spacing = (front - rear) / (len(t.chain) - 1) if len(t.chain) > 1 else 0.0
         slots = [s_next for (_, s_next) in t.chain[1:]] + [rear - spacing]
         for (vid, s), slot in zip(t.chain, slots, strict=True):
