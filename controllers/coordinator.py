@@ -590,9 +590,14 @@ class PlatoonController:
             requests=tuple(requests),
             faulted=tuple((vid, f.reason) for vid, f in self.faults.items()),
         )
+        outside = {o[0] for o in self.state.outsiders}
         self.state, decision = fsm.step(
-            self.state, obs, p.safety, e_x_s=p.outer.e_x_s, e_y_s=p.outer.e_y_s
-        )
+            self.state, obs, p.safety, e_x_s=p.outer.e_x_s, e_y_s=p.outer.e_y_s,
+            e_x_max=p.outer.e_x_max,
+        )  # fmt: skip
+        # a candidate that merged behind its slot (a rear slot's, fsm.step's Notes) closes up
+        # along a formation ramp, as a truck taken over at the rear does (_start_formations)
+        self._formed.difference_update(outside.intersection(self.state.members))
         commands, errors = {}, {}
         if self.faults:  # a minimal-risk manoeuvre keeps the lane the truck was in at its fault
             decision = replace(decision, assignments={

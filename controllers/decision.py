@@ -291,6 +291,7 @@ def step(
     *,
     e_x_s: float = 0.5,
     e_y_s: float = 0.05,
+    e_x_max: float = math.inf,
 ) -> tuple[FsmState, Decision]:
     """One transition of the FSM (Fig. 4) from ``state`` given ``obs``.
 
@@ -304,6 +305,9 @@ def step(
         Lane-change gating parameters and the supervisor's timeouts.
     e_x_s, e_y_s
         Tolerances of the switching set (20) [m].
+    e_x_max
+        The outer loop's upper bound on the spacing error (22) [m]: how far behind a slot at
+        the platoon's rear a candidate held at its cap may begin its lane change (see Notes).
 
     Returns
     -------
@@ -333,6 +337,16 @@ def step(
     manoeuvre of its own queued, the cut-in is aborted instead: ``"abort: <manoeuvre>: intruder
     <id> stayed in the gap <t> s (gap_intruder_wait <wait> s): the slot cannot move behind
     <member>, which has a manoeuvre of its own queued"``.
+
+    A cut-in at the platoon's rear (no member behind the slot, so no gap to open) whose
+    candidate is held at its speed cap behind its slot (its own lane blocked ahead of it, or
+    its limiter) by less than ``e_x_max`` does not wait for (20)'s spacing: it changes lanes
+    behind its slot once the target lane is safe, and closes the rest in the platoon's lane as
+    a rear join does (beyond the paper: in the corridor such candidates stayed 10-14 m behind
+    a rear slot, 2 s behind a car in their own lane, until their manoeuvre timed out). It
+    merges once in the platoon's lane within e_y^s, behind its slot by less than ``e_x_max``;
+    the events say so (``"...; V3 10.52 m behind its slot at the platoon's rear, held at its
+    speed cap: it closes up in the platoon's lane"``).
     """
     params = params or SafetyParams()
     events: list[Event] = []
@@ -365,6 +379,24 @@ def step(
     def capped(*vids: str | None) -> str:
         """What (20) let pass for trucks held at their cap: ``""`` if nothing."""
         return _cap_note(obs, [v for v in vids if v], e_x_s)
+
+    def behind_rear(req: Request, *, cap: bool) -> bool:
+        """Whether a cut-in's candidate may close up behind a rear slot in the platoon's lane."""
+        v = obs.vehicle(req.vehicle)
+        return (
+            v is not None
+            and _member_after(st.members, req.behind) is None
+            and abs(v.e_y) <= e_y_s
+            and e_x_s < v.e_x < e_x_max
+            and (v.at_cap or not cap)
+        )
+
+    def closes_up(req: Request) -> str:
+        """The event's note on a candidate that closes up behind a rear slot."""
+        v = obs.vehicle(req.vehicle)
+        assert v is not None
+        return (f"; {v.id} {v.e_x:.2f} m behind its slot at the platoon's rear, held at its "
+                "speed cap: it closes up in the platoon's lane")  # fmt: skip
 
     reason = ""
     if fault and st.active is not None:  # the manoeuvre stops: aborted, or done if crossed
@@ -436,11 +468,18 @@ def step(
         hold = detail = ""
         plan = ""  # the reason of a new plan (or an abort) after an intruder took the gap
         safe, why = _target_safe(obs, req.vehicle, params)
+        rear, behind_c = False, None  # a cut-in's: closing up behind a rear slot; V_{c+1}
         if req.kind is Kind.CUT_IN:
             behind_c = _member_after(st.members, req.behind)
             in_gap = dict(obs.intruders).get(behind_c or "")
             st, events, plan = _gap_intruder(st, obs, behind_c, in_gap, params, events)
-            waiting = [v for v in (req.vehicle, behind_c) if v is not None and not in_c(v)]
+            rear = behind_rear(req, cap=True)
+            # (a rear slot's candidate at its cap does not wait for (20)'s spacing)
+            waiting = [
+                v
+                for v in (req.vehicle, behind_c)
+                if v is not None and not in_c(v) and not (rear and v == req.vehicle)
+            ]
             followed = dict(st.intruder_of).get(behind_c or "")
             if in_gap is not None or followed is not None:
                 # the gap holds a foreign vehicle (or just did: behind_c's errors are stale)
@@ -468,7 +507,7 @@ def step(
                 obs.t,
                 req.vehicle,
                 "gap generated, (20) holds, target lane safe"
-                + capped(req.vehicle, _member_after(st.members, req.behind or ""))
+                + (closes_up(req) if rear else capped(req.vehicle, behind_c))
                 if req.kind is Kind.CUT_IN
                 else "target lane safe",
                 events,
@@ -477,7 +516,9 @@ def step(
         req = st.active
         veh = obs.vehicle(req.vehicle)
         if req.kind is Kind.CUT_IN:
-            if veh is not None and veh.lane == obs.platoon_lane and in_c(req.vehicle):
+            rear = behind_rear(req, cap=False)
+            if veh is not None and veh.lane == obs.platoon_lane and (in_c(req.vehicle) or rear):
+                closing = not in_c(req.vehicle)  # (a rear slot's candidate, behind it)
                 st = _merge(st, req)
                 nxt = _member_after(st.members, req.vehicle)
                 if nxt is None or in_c(nxt):
@@ -487,7 +528,10 @@ def step(
                         obs.t,
                         req.vehicle,
                         f"{req.vehicle} in the platoon's lane, (20) holds"
-                        + capped(req.vehicle, nxt),
+                        + capped(req.vehicle, nxt)
+                        if not closing
+                        else f"{req.vehicle} in the platoon's lane, {veh.e_x:.2f} m behind its "
+                        "slot at the platoon's rear: it closes up as a rear join does",
                         events,
                     )
                     st = _done(st)

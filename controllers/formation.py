@@ -23,7 +23,10 @@ The rules (``[formation]`` in ``platoon.toml``, :class:`FormationParams`):
   if its own lane is free up to that slot: the vehicle ahead of it in its lane, if any, at least
   :data:`CUT_IN_CLEAR_S` at its speed plus :data:`CUT_IN_CLEAR_M` beyond the slot (in the
   corridor candidates behind a car that kept them from their slots ended by timeout 18-32 m
-  short of them; refused, a truck asks again once the lane ahead of it has cleared).
+  short of them; refused, a truck asks again once the lane ahead of it has cleared). A slot at
+  the platoon's rear needs its lane free only up to ``rear_shortfall`` behind it: the candidate
+  may change lanes that far behind it and close up in the platoon's lane
+  (``controllers.decision.step``'s Notes).
 * **Merge.** A platoon whose leader's vehicle directly ahead is the last vehicle of another
   platoon, under the same conditions (the two platoons' sizes together at most ``max_size``,
   neither busy, both above :data:`CUT_IN_SPEED_MIN`: in the corridor a merge taken at 12.8 m/s
@@ -243,7 +246,10 @@ def plan_merges(
 
 
 def plan_joins(
-    lone: Sequence[Lone], tails: Iterable[Tail], params: FormationParams
+    lone: Sequence[Lone],
+    tails: Iterable[Tail],
+    params: FormationParams,
+    rear_shortfall: float = 0.0,
 ) -> tuple[list[Join], list[Refusal]]:
     """The joins to start at this instant, and the refusals (rules in the module docstring).
 
@@ -255,6 +261,10 @@ def plan_joins(
         Every platoon's rear end.
     params
         The rules.
+    rear_shortfall
+        How far behind a slot at a platoon's rear a cut-in candidate may change lanes and close
+        up in the platoon's lane [m] (the outer loop's e_x^max of (22)); 0: it must reach the
+        slot in its own lane.
 
     Returns
     -------
@@ -273,7 +283,7 @@ def plan_joins(
             continue
         if x.ahead is None or (x.ahead[0] not in by_last and x.ahead[0] not in loners):
             # nothing to join at its rear ahead: a platoon beside it, in the next lane?
-            cut = _cut_in(x, by_last.values(), params, refusals)
+            cut = _cut_in(x, by_last.values(), params, refusals, rear_shortfall)
             if cut is not None:
                 joins.append(cut)
                 taken.add(x.id)
@@ -457,7 +467,11 @@ def plan_catch_ups(
 
 
 def _cut_in(
-    x: Lone, tails: Iterable[Tail], params: FormationParams, refusals: list[Refusal]
+    x: Lone,
+    tails: Iterable[Tail],
+    params: FormationParams,
+    refusals: list[Refusal],
+    rear_shortfall: float = 0.0,
 ) -> Join | None:
     """A cut-in join of lone truck ``x`` into a platoon in the next lane, beside it, or None.
 
@@ -503,12 +517,18 @@ def _cut_in(
     if why:
         refusals.append(Refusal(x.id, t.platoon, *why))
         return None
-    if x.ahead is not None and off > 0.0:  # its slot is ahead: is its own lane free up to it?
+    # a rear slot: the candidate may change lanes up to rear_shortfall behind it
+    short = rear_shortfall if behind == t.chain[-1][0] else 0.0
+    if x.ahead is not None:  # is its own lane free up to where it must be?
         other, gap = x.ahead
-        room = gap - off  # to that vehicle, once at its slot [m]
+        room = gap - (off - short)  # to that vehicle, once there [m]
         if room < CUT_IN_CLEAR_S * x.v + CUT_IN_CLEAR_M:
-            blocked = (f"{other}, {gap:.0f} m ahead of it in its lane, leaves {room:.0f} m at its "
-                       f"slot {off:.0f} m ahead: it could not reach it")  # fmt: skip
+            side = "ahead" if off >= 0.0 else "behind"
+            where = f"at its slot {abs(off):.0f} m {side}"
+            if short:
+                where = f"{short:.0f} m behind its slot {abs(off):.0f} m {side}"
+            blocked = (f"{other}, {gap:.0f} m ahead of it in its lane, leaves {room:.0f} m "
+                       f"{where}: it could not reach it")  # fmt: skip
             refusals.append(Refusal(x.id, t.platoon, blocked, "blocked"))
             return None
     return Join(x.id, t.leader, dist, platoon=t.platoon, behind=behind)

@@ -613,7 +613,8 @@ class _Former:
             tails = [t for r in self.runs if (t := self._tail(r, step)) is not None]
         lone = [x for vid in sorted(self.lone) if self.retry.get(vid, -math.inf) <= step.time
                 and (x := self._lone(vid, step)) is not None]  # fmt: skip
-        joins, more = plan_joins(lone, tails, f.rules)
+        # a rear slot's candidate may close up behind it within (22)'s e_x^max
+        joins, more = plan_joins(lone, tails, f.rules, self.run.controller.outer_loop.e_x_max)
         for r in [*refusals, *more]:
             key = (r.truck, r.target, r.kind)
             if key not in self.refused:

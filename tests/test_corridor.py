@@ -5,7 +5,7 @@ An 11 km motorway with two on- and two off-ramps and two arcs drawn every 20 m
 ``hgv``, half of them platoon-capable (``[formation]``, no vehicle id in ``platoon.toml``). The
 test runs its first 320 s (the whole run is 600 s) with the suite's seed 1 and checks what a
 traffic engineer would look at first: platoons formed, joins at the rear and from the next
-lane, a member leaving at its exit, manoeuvres of different platoons at the same time, and the
+lane (one of them completed), a member leaving at its exit, manoeuvres of different platoons at the same time, and the
 platoon trucks' safety and envelope.
 """
 
@@ -50,7 +50,7 @@ def test_platoons_form_join_and_leave(corridor):
     f = corridor.summary["formation"]
     assert f["capable_trucks"] >= 30  # README: 39
     assert f["platoons_formed"] >= 3, f  # README: 5
-    assert f["joins_completed"] >= 3, f  # README: 6 rear joins, each done in 5-10 s
+    assert f["joins_completed"] >= 3, f  # README: 5 rear joins done in 5-10 s, 1 cut-in in 25 s
     # a rear join from within look_ahead (200 m) closes at up to catch_up_margin (3 m/s)
     assert f["join_time_s"]["max"] < 200.0 / 3.0, f  # README: 5-10 s
     # cut-in joins from the next lane are requested; each ends completed or handed back
@@ -66,8 +66,25 @@ def test_platoons_form_join_and_leave(corridor):
     ]
     assert left, corridor.events.to_string()
     assert reasons(corridor, "handed over:")  # a leader that took its exit
-    assert f["share_km_in_platoon"] == pytest.approx(0.29, abs=0.05)  # README: 29 %
+    assert f["share_km_in_platoon"] == pytest.approx(0.30, abs=0.05)  # README: 30 %
     assert f["catch_ups"] == 0  # off by default (README, "Catch-up")
+
+
+def test_a_cut_in_join_completes(corridor):
+    """A truck in the next lane joins a platoon by the paper's cut-in, to its end: gap
+    generation, the lane change, vehicle-following, ``join complete:`` (README: the second of
+    one truck's two requests; held 2 s behind a car in its own lane, it changes lanes behind
+    the platoon's rear slot and closes up there)."""
+    asked = {v for _, v, _, _ in reasons(corridor, "join requested:")}
+    done = {v for _, v, _, _ in reasons(corridor, "join complete:")} & asked
+    assert done, reasons(corridor, "join")
+    ev = corridor.events
+    for vid in done:
+        phases = ev[(ev["vehicle"] == vid) & (ev["from_phase"] != ev["to_phase"])]
+        assert ["gap-generation", "lane-changing", "vehicle-following"] == list(phases["to_phase"])[
+            -3:
+        ], phases.to_string()
+    assert corridor.summary["formation"]["joins_cut_in"] >= 1
 
 
 def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
@@ -94,7 +111,7 @@ def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
 def test_no_collision_and_the_envelope(corridor):
     s = corridor.summary
     assert s["collisions_platoon"] == 0, s["collisions"]
-    assert s["min_gap_m"] >= 2.0  # README: 18.2 m
+    assert s["min_gap_m"] >= 2.0  # README: 15.3 m
     # collision avoidance may brake beyond the normal envelope (cars squeeze into the gaps of
     # dense traffic): allowed, as events; the rest of the envelope holds
     assert not envelope_problems(s, emergency_braking=True), envelope_problems(s)

@@ -82,6 +82,7 @@ class Sim:
     speeds: dict[str, float] = field(init=False)
     t: float = 0.0
     capped: set[str] = field(default_factory=set)  # trucks held at their speed cap
+    e_x_max: float = math.inf  # the outer loop's (22), passed to step()
 
     def __post_init__(self) -> None:
         self.state = initial_state(self.members, self.candidates)
@@ -117,8 +118,9 @@ class Sim:
         self.lanes |= lanes or {}
         self.errors |= errors or {}
         self.state, d = step(
-            self.state, self.obs(requests=requests, **kw), (self.params or CLASSIC)
-        )
+            self.state, self.obs(requests=requests, **kw), (self.params or CLASSIC),
+            e_x_max=self.e_x_max,
+        )  # fmt: skip
         self.t += 0.05
         return d
 
@@ -1676,3 +1678,39 @@ def test_a_truck_held_at_its_cap_behind_its_slot_does_not_hold_up_20(who: str) -
         assert (d.phase is LC) is switches, (errors, capped, d.reason)
         if switches:
             assert f"{who} 0.75 m behind its spacing, held at its speed cap" in d.events[-1].reason
+
+
+def test_a_candidate_held_at_its_cap_behind_a_rear_slot_closes_up_in_the_platoons_lane() -> None:
+    """Its own lane blocked (a car 2 s ahead of it at the platoon's speed), a candidate cannot
+    reach a slot at the platoon's rear: within (22)'s e_x_max behind it, it changes lanes behind
+    the slot and closes up there, with no member behind to open a gap (fsm.step's Notes). A slot
+    with a member behind, a candidate that is not at its cap, or one beyond e_x_max, still
+    waits for (20)."""
+    for behind, e_x, capped, switches in (
+        ("V3", 10.0, {"C"}, True),  # the rear slot, held at its cap
+        ("V3", 10.0, set(), False),  # not at its cap: it can drive to its slot
+        ("V3", 25.0, {"C"}, False),  # beyond e_x_max 20.1: the outer loop's bound
+        ("V3", -10.0, {"C"}, False),  # ahead of its slot: it can always drop back
+        ("V1", 10.0, {"C"}, False),  # V2 behind the slot: the gap is opened by it, for C
+    ):
+        sim = Sim(candidates=(("C", behind),), e_x_max=20.1)
+        assert sim.step(cut_in("C", behind)).phase is GG
+        sim.capped = capped
+        d = sim.step(errors={"C": (e_x, 0.0)})
+        assert (d.phase is LC) is switches, (behind, e_x, capped, d.reason)
+        if not switches:
+            assert "waiting for (20): C" in d.reason
+            continue
+        assert d.events[-1].reason.endswith(
+            "C 10.00 m behind its slot at the platoon's rear, held at its speed cap: it closes up "
+            "in the platoon's lane"
+        )
+        sim.capped = set()  # in the platoon's lane no car holds it back
+        d = sim.step(lanes={"C": PL}, errors={"C": (8.0, 0.5)})
+        assert d.phase is LC  # still changing lanes: e_y beyond e_y^s
+        d = sim.step(errors={"C": (7.9, 0.01)})
+        assert d.phase is VF and sim.state.members == ("V1", "V2", "V3", "C")
+        assert d.events[-1].reason == (
+            "C in the platoon's lane, 7.90 m behind its slot at the platoon's rear: it closes up "
+            "as a rear join does"
+        )

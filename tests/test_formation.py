@@ -112,6 +112,28 @@ def test_a_cut_in_waits_while_its_own_lane_is_blocked_short_of_its_slot():
     assert [(j.truck, j.behind) for j in joins] == [("T1", "V1")]
 
 
+def test_a_rear_slot_needs_its_own_lane_free_only_up_to_the_shortfall_it_may_close_up():
+    """T1 at 420 m takes the rear slot behind V3 (at 425 m, 5 m ahead of it); it keeps 2 s at
+    22 m/s plus 2 m (46 m) to a car ahead in its lane. A car 40 m ahead blocks that slot for a
+    candidate that must reach it in its own lane (35 m left there), but not for one that may
+    change lanes up to 20.1 m (e_x^max) behind a rear slot and close up in the platoon's lane
+    (55 m left there); a car 10 m ahead blocks even that. A slot with a member behind it needs
+    its lane free up to the slot itself whatever the shortfall allowed."""
+    car = Lone("T1", 1, 22.0, 420.0, ("car7", 40.0), FAR)
+    joins, refusals = plan_joins([car], [tail()], RULES)
+    assert joins == [] and [r.kind for r in refusals] == ["blocked"]
+    joins, refusals = plan_joins([car], [tail()], RULES, rear_shortfall=20.1)
+    assert [(j.truck, j.behind) for j in joins] == [("T1", "V3")] and refusals == []
+    joins, refusals = plan_joins([replace(car, ahead=("car7", 10.0))], [tail()], RULES, 20.1)
+    assert joins == [] and [r.kind for r in refusals] == ["blocked"]
+    # (10 - (5 - 20.1) = 25.1 m left 20.1 m behind the slot)
+    assert refusals[0].reason == ("car7, 10 m ahead of it in its lane, leaves 25 m 20 m behind "
+                                  "its slot 5 m ahead: it could not reach it")  # fmt: skip
+    mid = Lone("T1", 1, 22.0, 440.0, ("car7", 50.0), FAR)  # V1's slot at 450 m, V3 behind it
+    joins, refusals = plan_joins([mid], [tail()], RULES, rear_shortfall=20.1)
+    assert joins == [] and [r.kind for r in refusals] == ["blocked"]
+
+
 @pytest.mark.parametrize(("lane", "s"), [(1, 510.0), (1, 390.0), (2, 460.0)])
 def test_no_cut_in_ahead_of_the_leader_far_behind_or_two_lanes_away(lane, s):
     assert plan_joins([lone("T1", lane=lane, s=s)], [tail()], RULES) == ([], [])
