@@ -172,6 +172,8 @@ class PlatoonController:
         # e_x^min lowered by the gap a candidate opens after its slot moved back (ratchets up)
         self._opening: dict[str, float] = {}
         self._episodes: dict[tuple[str, str], float] = {}  # (truck, limit) -> last seen [s]
+        # a vehicle ahead of a truck -> (t [s], speed [m/s], filtered deceleration [m/s^2])
+        self._speeds: dict[str, tuple[float, float, float]] = {}
         self.faults: dict[str, Fault] = {}  # trucks in their minimal-risk manoeuvre
         self._monitor = (
             FaultMonitor(veh, params.supervisor, inner.tau2) if params.supervisor else None
@@ -623,6 +625,8 @@ class PlatoonController:
             else:
                 errors[vid] = self.error_state(vid, a, all_states, lane_offsets)
         self._start_formations(drivable, errors, all_states)
+        if outer_instant:  # the vehicles no longer seen ahead of a truck: forgotten
+            self._speeds = {k: e for k, e in self._speeds.items() if e[0] >= t - 1.0}
         active = self.state.active.vehicle if self.state.active is not None else None
         manoeuvring: set[str] = set()
         for vid, a in drivable.items():
@@ -668,10 +672,10 @@ class PlatoonController:
             if top.n_neighbours and steady and a.member and outer_instant:
                 ids = neighbours(top.topology, self.state.members, self.leader, vid, a.predecessor)
                 nbrs = neighbour_trajectories(ids, assumed, self.leader, h)
-            emergency = None
+            emergency = braking = None
             if p.envelope is not None:
-                emergency = self._collision_avoidance(vid, all_states, extra_events, t,
-                                                      decision.phase.value)  # fmt: skip
+                emergency, braking = self._collision_avoidance(vid, all_states, extra_events, t,
+                                                               decision.phase.value)  # fmt: skip
             commands[vid] = cmd = self.trucks[vid].step(
                 TruckMeasurement(
                     x=(float(x[0]), float(x[1]), float(x[2])),
@@ -684,6 +688,7 @@ class PlatoonController:
                     x_max=(float(x_max[0]), float(x_max[1]), float(x_max[2])),
                     neighbours=nbrs,
                     emergency_deceleration=emergency,
+                    braking_ahead=braking,
                     gap_manoeuvre=gap_manoeuvre,
                     v_y_steady=self._steady_sideslip(me, slip),
                     minimal_risk=self._minimal_risk(vid),
@@ -974,14 +979,44 @@ class PlatoonController:
         events: list[fsm.Event],
         t: float,
         phase: str,
-    ) -> float | None:
-        """Deceleration [m/s^2] truck ``vid`` needs not to hit the vehicle ahead of it, or None.
+    ) -> tuple[float | None, float | None]:
+        """``(emergency, braking)``: the deceleration [m/s^2] ``vid`` needs behind the one ahead.
+
+        ``emergency`` above the envelope's ``d_max`` (collision-avoidance braking), ``braking``
+        within it (else None each).
 
         The nearest vehicle ahead whose body overlaps the truck's laterally (any platoon vehicle
-        or intruder): at the closing speed ``dv`` and gap ``g``, stopping the closing within
-        ``g - g_0`` needs ``dv^2 / (2 (g - g_0))``, ``g_0`` = :data:`STANDSTILL_GAP`. Above the
-        envelope's ``d_max`` this is collision-avoidance braking, reported as an event at the
-        start of each episode.
+        or intruder), at gap ``g``, speed ``v_f`` and closing speed ``dv = v_x - v_f``; ``g_0``
+        = :data:`STANDSTILL_GAP`, ``r = g - g_0``:
+
+        * **At its speed** (deceleration ``b`` below :data:`BRAKING_SEEN`; its speed's, low-pass
+          filtered over :data:`BRAKING_FILTER_S`): stopping the closing within ``r`` needs
+          ``dv^2 / (2 r)``.
+        * **Braking** (``b`` from :data:`BRAKING_SEEN` up, its body wholly ahead): it keeps
+          braking at ``b`` for ``T = min(`` :data:`BRAKING_AHEAD_S` ``, v_f / b)``, then holds
+          its speed ``v_e = v_f - b T`` (re-read at every step: a braking that goes on is met
+          as it goes on). The truck's own braking comes after its lag ``L`` (its
+          brakes' time constant, a step, half the build-up of ``d_emergency`` at
+          ``jerk_emergency``). At ``L``, with the vehicle ahead at ``v_L`` and braking ``T_L``
+          longer, the room ``r_L`` and the closing speed ``dv_L = v_x - v_L``: it needs
+          ``b + dv_L^2 / (2 r_L)`` if the two speeds so meet while it still brakes
+          (``2 r_L / dv_L <= T_L``), else ``(v_x - v_e)^2 / (2 (r_L + b T_L^2 / 2))``: behind a
+          vehicle at ``v_e``, ``b T_L^2 / 2`` further ahead than it is at ``L`` (exact once it
+          holds its speed). The outer loop predicts the vehicle ahead at its speed, and the
+          closing speed alone rises only once the gap has gone: in the corridor a platoon's
+          SUMO-driven leader braked at about 5 m/s^2 from 11 m/s and its first member, which
+          read the closing speed only, passed ``d_max`` 1 s later and hit it.
+
+        Above ``d_max`` this is collision-avoidance braking, an ``emergency braking:`` event at
+        the start of each episode; behind a vehicle that brakes at most at
+        :data:`BRAKING_HARD` only the closing speed's need counts for it, the rest at most
+        ``d_max``: such a braking, often a moment's, is followed within the normal envelope,
+        the spacing's gap taking the truck's lag (with its 2 s counted in full, SUMO's driver
+        braking at 3.5 m/s^2 for a moment after taking a split-off platoon over asked its
+        member for 4.3 m/s^2, which the closing speed's need never reached). Behind a braking
+        vehicle, from :data:`BRAKING_AHEAD_MIN` up to ``d_max``, it is a floor on the truck's
+        braking within the normal envelope (``TruckMeasurement.braking_ahead``), a
+        ``braking ahead:`` event per episode.
         """
         me = states[vid]
         ahead: RoadState | None = None
@@ -992,20 +1027,72 @@ class PlatoonController:
             if ahead is None or o.s < ahead.s:
                 ahead, ahead_id = o, oid
         if ahead is None:
-            return None
-        gap = ahead.s - me.s - 0.5 * (ahead.length + me.length)
-        closing = me.v_x - ahead.v_x
-        if closing <= 0:
-            return None
-        need = closing**2 / (2.0 * max(gap - STANDSTILL_GAP, 0.1))
+            return None, None
         env = self.params.envelope
         assert env is not None
-        if need <= env.d_max:
-            return None
-        self._episode(vid, "emergency", t, phase, events, lambda: (
-            f"emergency braking: {vid} needs {need:.1f} m/s^2 (above {env.d_max:g}) behind "
-            f"{ahead_id}: gap {gap:.1f} m, closing at {closing:.1f} m/s"))  # fmt: skip
-        return need
+        b = self._deceleration(ahead_id, ahead.v_x, t)
+        gap = ahead.s - me.s - 0.5 * (ahead.length + me.length)
+        room = max(gap - STANDSTILL_GAP, 0.1)
+        v, v_f = me.v_x, ahead.v_x
+        dv = v - v_f
+        braking = b >= BRAKING_SEEN and v > 0.0 and gap > 0.0
+        closing = dv**2 / (2.0 * room) if dv > 0.0 else 0.0  # at its speed
+        if not braking:
+            if dv <= 0.0:
+                return None, None
+            need = closing
+        else:
+            lag = (self.params.vehicle.brake_time_constant + self.params.inner.tau2
+                   + 0.5 * env.d_emergency / env.jerk_emergency)  # fmt: skip
+            t_b = min(BRAKING_AHEAD_S, v_f / b)
+            tau = min(lag, t_b)  # of its braking, within the truck's lag
+            v_l = v_f - b * tau  # its speed at the end of the lag
+            room_l = room + v_f * lag - 0.5 * b * tau**2 - b * tau * (lag - tau) - v * lag
+            t_l = t_b - tau  # how much longer it brakes
+            dv_l, v_e = v - v_l, v_l - b * t_l
+            room_l = max(room_l, 0.1)
+            if dv_l > 0.0 and 2.0 * room_l / dv_l <= t_l:  # they meet while it brakes
+                need = b + dv_l**2 / (2.0 * room_l)
+            elif v > v_e:  # behind it once it holds its speed (or stands)
+                need = (v - v_e) ** 2 / (2.0 * (room_l + 0.5 * b * t_l**2))
+            else:
+                need = closing
+            if b <= BRAKING_HARD:  # followed within the normal envelope, the gap taking the lag
+                need = closing if closing > env.d_max else min(need, env.d_max)
+        if need > env.d_max:
+            needs = (f"{need:.1f} m/s^2" if need <= env.d_emergency else
+                     f"more than its d_emergency {env.d_emergency:g} m/s^2")  # fmt: skip
+            self._episode(vid, "emergency", t, phase, events, lambda: (
+                f"emergency braking: {vid} needs {needs} (above {env.d_max:g}) behind "
+                f"{ahead_id}: gap {gap:.1f} m, closing at {dv:.1f} m/s"
+                + (f", it brakes at {b:.1f} m/s^2" if braking else "")))  # fmt: skip
+            return need, None
+        if braking and need >= BRAKING_AHEAD_MIN:  # a floor on its braking
+            self._episode(vid, "braking ahead", t, phase, events, lambda: (
+                f"braking ahead: {vid} brakes at {need:.1f} m/s^2 at least (within d_max "
+                f"{env.d_max:g}) for {ahead_id}, which brakes at {b:.1f} m/s^2 {gap:.1f} m "
+                f"ahead, closing at {dv:.1f} m/s"))  # fmt: skip
+            return None, need
+        return None, None
+
+    def _deceleration(self, vid: str, v: float, t: float) -> float:
+        """Vehicle ``vid``'s deceleration [m/s^2] (>= 0), its speed's low-pass filtered.
+
+        A first-order filter of the speed's differences, time constant
+        :data:`BRAKING_FILTER_S` (SUMO's drivers change speed by whole steps); a vehicle not
+        seen at the previous step starts from 0.
+        """
+        last = self._speeds.get(vid)
+        b = 0.0
+        if last is not None:
+            t0, v0, b0 = last
+            dt = t - t0
+            if dt <= 0.0:
+                return max(b0, 0.0)
+            if dt <= 2.0 * self.params.inner.tau2 + 1e-9:
+                b = b0 + min(dt / BRAKING_FILTER_S, 1.0) * ((v0 - v) / dt - b0)
+        self._speeds[vid] = (t, v, b)
+        return max(b, 0.0)
 
     def _limit(
         self,
@@ -1063,6 +1150,25 @@ class PlatoonController:
 AT_CAP_TOLERANCE = 0.1
 #: Bumper-to-bumper gap collision avoidance keeps at standstill [m].
 STANDSTILL_GAP = 2.0
+#: How long collision avoidance takes a vehicle ahead that brakes to keep braking [s]: about
+#: the length of a driver's braking in traffic (then it holds its speed).
+BRAKING_AHEAD_S = 2.0
+#: Behind a vehicle braking at most this hard [m/s^2] a truck brakes at most at d_max unless
+#: the closing speed alone asks for more (measured: SUMO's driver taking a split-off platoon
+#: over braked at 3.5-4 m/s^2 for a moment, a car inserted 10 m ahead of a truck at 3.8, and
+#: were each followed within d_max before; the corridor's collision was behind a leader at
+#: about 5, which needs more).
+BRAKING_HARD = 4.5
+#: A vehicle ahead decelerating at this or more [m/s^2] is braking, for collision avoidance:
+#: above the decelerations of SUMO's drivers' dawdling, filtered (``sigma`` 0.5 of an
+#: ``accel`` of 1 m/s^2 for the corridor's trucks).
+BRAKING_SEEN = 1.0
+#: Time constant of the filter on the vehicle ahead's deceleration [s] (five steps of tau2).
+BRAKING_FILTER_S = 0.25
+#: Collision avoidance within d_max floors a truck's braking from this deceleration up [m/s^2]:
+#: below it the outer loop's own braking behind a braking predecessor is enough (behind one
+#: braking at 2 m/s^2, 8 m ahead at the same speed, it needs 0.8 m/s^2).
+BRAKING_AHEAD_MIN = 1.0
 #: Lateral offset below which two vehicles' bodies overlap [m] (a truck's width).
 _OVERLAP = 2.5
 #: How long a truck whose assignment changed keeps its spacing error within e_x^s before it

@@ -91,6 +91,9 @@ class TruckMeasurement:
     neighbours: tuple[NDArray[np.float64], ...] = field(default=(), compare=False)
     # deceleration [m/s^2] collision avoidance needs now (above the envelope's d_max), else None
     emergency_deceleration: float | None = None
+    # deceleration [m/s^2] collision avoidance asks for within d_max (a vehicle ahead that
+    # brakes hard: the outer loop predicts it at its speed), else None: a floor on the braking
+    braking_ahead: float | None = None
     gap_manoeuvre: bool = False  # a gap is being opened or closed (gap-generation, a cut-out)
     # lateral speed of the steady turn the road asks for [m/s] (vehicle.steady_sideslip): the
     # reference (33) is v_y^r = v_y_steady + u2, and e_psi is taken from the heading of that turn
@@ -179,6 +182,8 @@ class TruckController:
         self._u_inner: tuple[float, float] | None = None  # previous inner command (net force)
         self._u_prev2: FloatArray | None = None  # u(k-2), for the outer loop's jerk bound
         self._emergency = False
+        # an emergency ended between outer instants: the realised input is held until the next
+        self._restart = False
         self._mrm: tuple[float, int] | None = None  # minimal-risk stop: (v0 [m/s], steps since)
         self.tau1, self.tau2 = tau1, tau2
         self.ratio = round(ratio)
@@ -203,6 +208,7 @@ class TruckController:
         self._u_inner = None
         self._u_prev2 = None
         self._emergency = False
+        self._restart = False
         self._mrm = None
         self._cap = None
 
@@ -220,7 +226,11 @@ class TruckController:
         net force the NMPC plans (its model (2a) has none). When ``m.emergency_deceleration`` is
         given (the coordinator's collision avoidance: above the envelope's ``d_max``), the speed
         reference becomes a braking ramp at that deceleration (at most ``d_emergency``) and the
-        outer loop restarts bumplessly from the realised input once the emergency is over. With
+        outer loop restarts bumplessly from the realised input once the emergency is over (at
+        the next outer instant, the instant of the other trucks' solves (38): the realised input
+        is held until then);
+        ``m.braking_ahead`` (collision avoidance within ``d_max``) bounds the reference by such a
+        ramp too, within the normal envelope. With
         ``m.minimal_risk``, the speed reference is at most a jerk-limited stop from the speed at
         its start (:func:`controllers.supervisor.braking_profile`); both loops keep the lane.
         With the envelope the truck keeps ``m.v_x_limit`` and ``v_x_max`` (module docstring).
@@ -239,11 +249,23 @@ class TruckController:
             cut = v_pred < m.v_x_pred - _CUT_TOLERANCE  # followed at the cap, not at its speed
         a_e = m.emergency_deceleration if env is not None else None
         emergency = a_e is not None
-        if self._emergency and not emergency:  # over: restart from what the truck does
-            self.u_prev = None
-        self._emergency = emergency
         k = self._step if k is None else k
-        if k % self.ratio == 0 or self._u_fine is None or self.u_prev is None:
+        holding = False  # the realised input held until the next outer instant
+        if self._emergency and not emergency:  # over: restart from what the truck does,
+            if k % self.ratio == 0:  # at the outer instants the other trucks solve at (38)
+                self.u_prev = None
+            else:
+                holding = self._restart = True
+        elif self._restart and k % self.ratio == 0:
+            self.u_prev, self._restart = None, False
+        elif self._restart:
+            holding = not emergency
+        self._emergency = emergency
+        if holding and self._u_fine is not None:
+            u_now = kinematic_input(v_pred, v_now, m.xhat[1], m.gamma_des, m.xhat[2])
+            self._u_fine = np.tile(u_now, (len(self._u_fine), 1))
+            self._offset = 0
+        elif k % self.ratio == 0 or self._u_fine is None or self.u_prev is None:
             x = np.asarray(m.x, dtype=float)
             # u2 = -lever u3: the sideslip of the planned turn (Dmpc(sideslip=True)), if tied
             lever = None
@@ -308,9 +330,11 @@ class TruckController:
             near = v_now >= cap - WINDUP_LEAD
             cut = cut or (near and bool(np.any(zeta[:, 0] > caps + _CUT_TOLERANCE)))
             zeta[:, 0] = np.minimum(zeta[:, 0], caps)
-            if a_e is not None:  # brake along a ramp at the needed deceleration
-                a = min(a_e, env.d_emergency)
-                ramp = v_now - a * self.tau2 * np.arange(zeta.shape[0])
+            brake = min(a_e, env.d_emergency) if a_e is not None else None
+            if brake is None and m.braking_ahead is not None:  # within the normal envelope
+                brake = min(m.braking_ahead, env.d_max)
+            if brake is not None:  # brake along a ramp at the needed deceleration
+                ramp = v_now - brake * self.tau2 * np.arange(zeta.shape[0])
                 zeta[:, 0] = np.minimum(zeta[:, 0], np.maximum(ramp, 0.0))
         if m.minimal_risk is not None:
             if self._mrm is None:

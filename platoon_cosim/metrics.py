@@ -107,6 +107,7 @@ EVENT_PREFIXES = {
     "abort:": "abort",
     "fault:": "fault",
     "emergency braking:": "emergency_braking",
+    "braking ahead:": "braking_ahead",
     "injected:": "injected_fault",
     "trigger:": "trigger_not_fired",
     "replan:": "replan",

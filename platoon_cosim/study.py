@@ -745,7 +745,7 @@ def run_metrics(summary: Mapping[str, Any]) -> dict[str, Any]:
     }
     for k in ("a_x_min_mps2", "a_x_max_mps2", "jerk_1s_max_mps3", "lateral_excess_05s_max_mps2"):
         out[k] = overall.get(k)
-    for k in ("abort", "fault", "emergency_braking", "limit", "limit_speed_lane",
+    for k in ("abort", "fault", "emergency_braking", "braking_ahead", "limit", "limit_speed_lane",
               "limit_speed_vtype", "limit_speed_truck", "limit_speed_curve",
               "limit_speed_vehicle", "replan"):  # fmt: skip
         out[f"events_{k}"] = events.get(k)

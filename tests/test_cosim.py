@@ -375,10 +375,10 @@ def assert_envelope_holds(name: str, scenario, out: Path, summary: dict) -> None
 
 def test_collision_avoidance_braking_within_the_emergency_envelope(tmp_path):
     """README, "The co-simulation, measured": aggressive_traffic with seed 2 needs
-    collision-avoidance braking once (V4 at 39.8 s, for 0.4 s, an intruder 2.5 m ahead): that
-    interval is held to the emergency envelope, the rest of the run to the normal one. Its 1 s
-    jerk (measured 3.3 m/s^3) is beyond the normal 2.5 m/s^3: the normal limits on the whole run
-    would fail here; without the interval, 2.0 m/s^3."""
+    collision-avoidance braking once (V4 at 39.35 s, for 0.25 s, a braking intruder 3.3 m
+    ahead): that interval is held to the emergency envelope, the rest of the run to the normal
+    one. Its 1 s jerk (measured 3.1 m/s^3) is beyond the normal 2.5 m/s^3: the normal limits on
+    the whole run would fail here; without the interval, 2.3 m/s^3."""
     out = tmp_path / "out"
     summary = run_cli(ROOT / "aggressive_traffic", out, 45.0, seed=2)
     env = summary["envelope"]
@@ -444,8 +444,9 @@ def test_the_readmes_intrusion_counts(tmp_path_factory):
     """README, "The co-simulation, measured": aggressive_traffic (seed 1, 180 s) has N
     ``intruder ... ahead`` events and M ``increment_violations``, each within 20 % of the
     README's figure. Traffic counts, not physics: SUMO's seeded drivers react to the trucks, so
-    the same tree on one machine repeats them exactly (measured 32 and 41, twice), the outer
-    loop's Q[0] 1 % higher gave 32 and 40, another seed 19 and 24 (seed 2). The band admits the
+    the same tree on one machine repeats them exactly (measured 32 and 41, twice; 33 and 45 since
+    collision avoidance reads the braking ahead), the outer loop's Q[0] 1 % higher gave 32
+    and 40, another seed 19 and 24 (seed 2). The band admits the
     few lane changes another machine's last bits may turn the other way; a change that makes the
     gaps twice as inviting or half as, or another seed, fails."""
     readme = (ROOT.parent / "README.md").read_text()

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -199,6 +201,80 @@ def test_collision_avoidance_brakes_harder_and_says_so():
     assert "behind V0" in emergency[0]
     assert min(forces) < -ENV.d_max * TRUCK.m  # harder than normal driving
     assert min(forces) >= -ENV.d_emergency * TRUCK.m + TRUCK.resistance(20.0) - 1.0
+
+
+def _behind_a_braking_leader(v0: float, b: float, floor: float = 0.0, cs: bool = False):
+    """V1 on the plant, at its spacing (the corridor's constant time headway, d0 = 15 m and
+    0.8 s, or the constant spacing of 20 m) behind V0 at ``v0``, which from 2 s on brakes at
+    ``b`` down to ``floor``. Returns V1's smallest bumper gap [m], its hardest deceleration
+    [m/s^2] and the events' reasons."""
+    from controllers.coordinator import CoordinatorParams, PlatoonController, RoadState
+    from controllers.kinematics import Spacing, SpacingPolicy
+    from controllers.plant import TruckPlant
+
+    c = ControllerConfig.truck()
+    spacing = Spacing() if cs else Spacing(SpacingPolicy.CONSTANT_TIME_HEADWAY, 15.0, 0.8)
+    params = CoordinatorParams(vehicle=c.vehicle, outer=c.outer_loop, inner=c.inner_loop,
+                               envelope=c.envelope, spacing=spacing)  # fmt: skip
+    pc = PlatoonController(params, "V0", ["V1"])
+    dt = c.inner_loop.tau2
+    plant = TruckPlant(c.vehicle, dt)
+    x = plant.initial_state(100.0 - spacing.desired_distance(v0, 1), 0.0, 0.0, v0)
+    s0, v, gaps, speeds, reasons = 100.0, v0, [], [v0], []
+    for k in range(240):
+        t = k * dt
+        states = {"V0": RoadState(s=s0, d=0.0, psi=0.0, v_x=v),
+                  "V1": RoadState(s=float(x[0]), d=float(x[1]), psi=float(x[2]), v_x=float(x[3]),
+                                  v_y=float(x[4]), gamma=float(x[5]),
+                                  actuators=(float(x[6]), float(x[7])))}  # fmt: skip
+        out = pc.step(t, states, [0.0], 0)
+        reasons += [e.reason for e in out.decision.events]
+        cmd = out.commands["V1"]
+        x = plant.step(x, [cmd.F_x, cmd.delta_f])
+        speeds.append(float(x[3]))
+        gaps.append(s0 - float(x[0]) - 12.0)
+        if t >= 2.0:
+            v = max(floor, v - b * dt)
+        s0 += v * dt
+    return min(gaps), -float(np.min(np.diff(speeds))) / dt, reasons
+
+
+@pytest.mark.parametrize(
+    ("v0", "b", "floor"), [(11.0, 5.0, 0.0), (25.0, 5.0, 0.0), (15.0, 6.0, 0.0), (20.0, 4.0, 10.0)]
+)
+def test_a_truck_brakes_in_time_behind_a_leader_that_brakes_hard(v0, b, floor):
+    """A SUMO-driven leader braking at 4-6 m/s^2 (the corridor's collision: 5 m/s^2 from
+    11 m/s): collision avoidance reads its deceleration and brakes in time at the corridor's
+    spacing, within the truck's brakes: beyond BRAKING_HARD with an ``emergency braking:``
+    event, up to it within d_max. Read from the closing speed alone (as before), V1 hits the
+    leader at 11 m/s."""
+    from controllers.coordinator import BRAKING_HARD
+
+    gap, decel, reasons = _behind_a_braking_leader(v0, b, floor)
+    assert gap >= 1.0, (gap, reasons)
+    emergency = [r for r in reasons if r.startswith("emergency braking: V1")]
+    if b > BRAKING_HARD:
+        assert [r for r in emergency if "it brakes at" in r], reasons
+        assert decel <= ENV.d_emergency + 0.1
+    else:
+        assert not emergency and decel <= ENV.d_max + 0.1, (decel, reasons)
+
+
+def test_without_the_leaders_deceleration_the_truck_hits_it(monkeypatch):
+    import controllers.coordinator as co
+
+    monkeypatch.setattr(co, "BRAKING_SEEN", math.inf)  # the closing speed alone
+    gap, _, _ = _behind_a_braking_leader(11.0, 5.0)
+    assert gap < 0.0
+
+
+def test_a_leader_braking_within_d_max_floors_the_brakes_without_an_emergency():
+    """At 2 m/s^2, 8 m ahead at 25 m/s (the paper's constant spacing): a ``braking ahead:``
+    floor within d_max, no emergency braking, no collision."""
+    gap, decel, reasons = _behind_a_braking_leader(25.0, 2.0, cs=True)
+    assert gap >= 2.0 and decel <= ENV.d_max + 0.1
+    assert [r for r in reasons if r.startswith("braking ahead: V1 brakes at")]
+    assert not [r for r in reasons if r.startswith("emergency braking:")]
 
 
 def test_a_leader_faster_than_the_top_speed_is_reported():

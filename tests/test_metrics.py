@@ -314,6 +314,7 @@ def test_event_counts():
         (3.0, "V2", "lane-changing", "vehicle-following", "abort: gap closed"),
         (4.0, "V3", "", "", "fault: V2 link lost"),
         (5.0, "V3", "", "", "emergency braking: gap below 5 m"),
+        (5.5, "V3", "", "", "braking ahead: V3 brakes at 1.2 m/s^2 at least"),
         (6.0, "V2", "vehicle-following", "gap-generation", "cut-in of V2 behind V1 requested"),
         (7.0, "X1", "", "", "limit: an intruder"),
         (8.0, "V1", "", "", "a limit: not a prefix"),
@@ -326,11 +327,11 @@ def test_event_counts():
     speeds = {"limit_speed_lane": 0, "limit_speed_vtype": 0, "limit_speed_truck": 0,
               "limit_speed_curve": 0, "limit_speed_vehicle": 0}  # fmt: skip
     assert c["overall"] == {"limit": 5, "abort": 1, "fault": 1, "emergency_braking": 1,
-                            "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
+                            "braking_ahead": 1, "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
                             "queued": 1, **speeds, "limit_speed_lane": 1,
                             "limit_speed_truck": 1}  # fmt: skip
     assert c["per_truck"]["V1"] == {"limit": 2, "abort": 0, "fault": 0, "emergency_braking": 0,
-                                    "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
+                                    "braking_ahead": 0, "injected_fault": 0, "trigger_not_fired": 0, "replan": 0,
                                     "queued": 0, **speeds}  # fmt: skip
     assert c["per_truck"]["V2"]["limit_speed_lane"] == 1 and c["per_truck"]["V2"]["limit"] == 1
     assert c["per_truck"]["V4"]["limit_speed_truck"] == 1 and c["per_truck"]["V4"]["limit"] == 1

@@ -603,7 +603,8 @@ def envelope_problems(summary: dict[str, Any], *, emergency_braking: bool = Fals
     summary
         The run's ``summary.json``.
     emergency_braking
-        Whether collision-avoidance braking (an ``emergency braking:`` event) is acceptable.
+        Whether collision-avoidance braking (an ``emergency braking:`` event) is acceptable;
+        then the longitudinal figures are those of normal driving, its intervals left out.
 
     Returns
     -------
@@ -612,6 +613,10 @@ def envelope_problems(summary: dict[str, Any], *, emergency_braking: bool = Fals
     """
     env = summary["envelope"]
     o = env["overall"]
+    if emergency_braking and env["events"]["emergency_braking"]:
+        # its intervals are held to the emergency envelope (d_emergency, jerk_emergency, by the
+        # controller's own bounds): the normal one applies to the rest (README, "normal_driving")
+        o = env["normal_driving"]["overall"]
     out = []
 
     def check(name: str, value: float | None, ok: bool) -> None:
