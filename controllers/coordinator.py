@@ -1011,9 +1011,7 @@ class PlatoonController:
         the start of each episode; behind a vehicle that brakes at most at
         :data:`BRAKING_HARD` only the closing speed's need counts for it, the rest at most
         ``d_max``: such a braking, often a moment's, is followed within the normal envelope,
-        the spacing's gap taking the truck's lag (with its 2 s counted in full, SUMO's driver
-        braking at 3.5 m/s^2 for a moment after taking a split-off platoon over asked its
-        member for 4.3 m/s^2, which the closing speed's need never reached). Behind a braking
+        the spacing's gap taking the truck's lag (see :data:`BRAKING_HARD`). Behind a braking
         vehicle, from :data:`BRAKING_AHEAD_MIN` up to ``d_max``, it is a floor on the truck's
         braking within the normal envelope (``TruckMeasurement.braking_ahead``), a
         ``braking ahead:`` event per episode.
@@ -1154,10 +1152,10 @@ STANDSTILL_GAP = 2.0
 #: the length of a driver's braking in traffic (then it holds its speed).
 BRAKING_AHEAD_S = 2.0
 #: Behind a vehicle braking at most this hard [m/s^2] a truck brakes at most at d_max unless
-#: the closing speed alone asks for more (measured: SUMO's driver taking a split-off platoon
-#: over braked at 3.5-4 m/s^2 for a moment, a car inserted 10 m ahead of a truck at 3.8, and
-#: were each followed within d_max before; the corridor's collision was behind a leader at
-#: about 5, which needs more).
+#: the closing speed alone asks for more (measured: in aggressive_traffic a car that cut in
+#: 11 m ahead of a truck, 3.9 m/s slower and braking at 2.4 m/s^2, counted for 2 s asked
+#: 4.3 m/s^2 of it, where the closing speed asked 0.8 and the truck had followed it within
+#: d_max; the corridor's collision was behind a leader braking at about 5, which needs more).
 BRAKING_HARD = 4.5
 #: A vehicle ahead decelerating at this or more [m/s^2] is braking, for collision avoidance:
 #: above the decelerations of SUMO's drivers' dawdling, filtered (``sigma`` 0.5 of an
