@@ -472,6 +472,8 @@ def step(
         if req.kind is Kind.CUT_IN:
             behind_c = _member_after(st.members, req.behind)
             in_gap = dict(obs.intruders).get(behind_c or "")
+            if behind_c is None:  # the rear slot: a foreign vehicle in it, ahead of the candidate
+                in_gap = _in_rear_slot(obs, req, st.members)
             st, events, plan = _gap_intruder(st, obs, behind_c, in_gap, params, events)
             rear = behind_rear(req, cap=True)
             # (a rear slot's candidate at its cap does not wait for (20)'s spacing)
@@ -485,7 +487,7 @@ def step(
                 # the gap holds a foreign vehicle (or just did: behind_c's errors are stale)
                 hold = detail = f"intruder {in_gap.id if in_gap else followed} in the gap"
                 if in_gap is not None:
-                    detail += f" ({in_gap.gap:.1f} m ahead of {behind_c})"
+                    detail += f" ({in_gap.gap:.1f} m ahead of {behind_c or req.vehicle})"
             elif waiting:
                 hold = f"waiting for (20): {', '.join(waiting)}"
                 detail = _outside_20(obs, waiting, e_x_s, e_y_s)
@@ -800,12 +802,16 @@ def _gap_intruder(
     """An intruder in the gap being opened for the active cut-in: wait for it, then a new plan.
 
     ``in_gap`` is the foreign vehicle that V_{c+1} (``behind_c``, the member that drops back) has
-    ahead of it in the platoon's lane, behind the slot's front member. An intruder's first
+    ahead of it in the platoon's lane, behind the slot's front member; at the platoon's rear
+    (``behind_c`` None) the one the candidate has ahead of it in the platoon's lane, short of
+    the slot's front member (a car that follows the platoon). An intruder's first
     instant there is an event (the cut-in waits up to ``gap_intruder_wait`` for the gap to
     clear), and so is a gap that clears. Once the gap has held an intruder (or one after another)
     for ``gap_intruder_wait``, the plan changes: the slot moves behind ``behind_c``
     (:func:`_move_slot`), with a ``"replan: "`` event, or, if ``behind_c`` has a manoeuvre of its
-    own queued (it may not become the slot's front member), the cut-in is aborted.
+    own queued (it may not become the slot's front member), or at the platoon's rear (no member
+    behind the slot can open a gap: the candidate would wait out ``manoeuvre_timeout`` and hold
+    up the platoon's queue, measured in the corridor), the cut-in is aborted.
 
     Returns
     -------
@@ -815,7 +821,7 @@ def _gap_intruder(
     req = st.active
     assert req is not None and req.kind is Kind.CUT_IN
     phase, what, wait = st.phase.value, _manoeuvre(req), params.gap_intruder_wait
-    if in_gap is None or behind_c is None:
+    if in_gap is None:
         if st.gap_intruder is not None:
             iid, since = st.gap_intruder
             why = (f"{what}: intruder {iid} left the gap after {obs.t - since:.2f} s: "
@@ -825,9 +831,11 @@ def _gap_intruder(
         return st, events, ""
     since = obs.t if st.gap_intruder is None else st.gap_intruder[1]
     held = obs.t - since
+    where = (f"in the gap ({in_gap.gap:.1f} m ahead of {behind_c})" if behind_c is not None
+             else f"in the rear slot ({in_gap.gap:.1f} m ahead of {req.vehicle})")  # fmt: skip
     if st.gap_intruder is None or st.gap_intruder[0] != in_gap.id:
         why = (
-            f"{what}: intruder {in_gap.id} in the gap ({in_gap.gap:.1f} m ahead of {behind_c}): "
+            f"{what}: intruder {in_gap.id} {where}: "
             f"waiting up to {max(wait - held, 0.0):.2f} s for it to leave (gap_intruder_wait "
             f"{wait:g} s)"
         )
@@ -836,6 +844,10 @@ def _gap_intruder(
     if held < wait - _T_TOL:
         return st, events, ""
     stayed = f"intruder {in_gap.id} stayed in the gap {held:.2f} s (gap_intruder_wait {wait:g} s)"
+    if behind_c is None:
+        stayed = stayed.replace("in the gap", "in the rear slot")
+        cannot = "at the platoon's rear no member can open a gap"
+        return _abort(st, obs, f"{what}: {stayed}", cannot, events)
     if behind_c in {r.vehicle for r in st.queue}:
         cannot = f"the slot cannot move behind {behind_c}, which has a manoeuvre of its own queued"
         return _abort(st, obs, f"{what}: {stayed}", cannot, events)
@@ -844,6 +856,20 @@ def _gap_intruder(
     opens = f"{after} opens the gap" if after is not None else "at the back of the platoon"
     why = f"replan: {what}: {stayed}; slot moved behind {behind_c}, {opens}"
     return st, [*events, Event(obs.t, req.vehicle, phase, phase, why)], why
+
+
+def _in_rear_slot(obs: Observation, req: Request, members: tuple[str, ...]) -> Neighbour | None:
+    """The foreign vehicle in a rear slot, or None.
+
+    Ahead of the candidate in the target lane, short of the slot's front vehicle
+    (``req.behind``, if observed).
+    """
+    lead, me = obs.target_leader, obs.vehicle(req.vehicle)
+    front = obs.vehicle(req.behind or obs.leader)
+    if lead is None or me is None or front is None or lead.id in {*members, obs.leader}:
+        return None
+    short = front.s - me.s - 0.5 * (front.length + me.length)  # the candidate to that vehicle
+    return lead if lead.gap < short else None
 
 
 def _move_slot(st: FsmState, behind: str, t: float) -> FsmState:

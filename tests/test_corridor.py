@@ -49,8 +49,8 @@ def test_the_corridor_is_platoons_from_traffic():
 def test_platoons_form_join_and_leave(corridor):
     f = corridor.summary["formation"]
     assert f["capable_trucks"] >= 30  # README: 39
-    assert f["platoons_formed"] >= 3, f  # README: 5
-    assert f["joins_completed"] >= 3, f  # README: 5 rear joins done in 5-10 s, 1 cut-in in 25 s
+    assert f["platoons_formed"] >= 3, f  # README: 4
+    assert f["joins_completed"] >= 3, f  # README: 4 rear joins done in 5-10 s, 1 cut-in in 12.5 s
     # a rear join from within look_ahead (200 m) closes at up to catch_up_margin (3 m/s)
     assert f["join_time_s"]["max"] < 200.0 / 3.0, f  # README: 5-10 s
     # cut-in joins from the next lane are requested; each ends completed or handed back
@@ -66,15 +66,15 @@ def test_platoons_form_join_and_leave(corridor):
     ]
     assert left, corridor.events.to_string()
     assert reasons(corridor, "handed over:")  # a leader that took its exit
-    assert f["share_km_in_platoon"] == pytest.approx(0.30, abs=0.05)  # README: 30 %
+    assert f["share_km_in_platoon"] == pytest.approx(0.27, abs=0.05)  # README: 27 %
     assert f["catch_ups"] == 0  # off by default (README, "Catch-up")
 
 
 def test_a_cut_in_join_completes(corridor):
     """A truck in the next lane joins a platoon by the paper's cut-in, to its end: gap
-    generation, the lane change, vehicle-following, ``join complete:`` (README: the second of
-    one truck's two requests; held 2 s behind a car in its own lane, it changes lanes behind
-    the platoon's rear slot and closes up there)."""
+    generation, the lane change, vehicle-following, ``join complete:`` (README: the third of
+    one truck's requests; held 2 s behind a car in its own lane, it changes lanes behind the
+    platoon's rear slot and closes up there)."""
     asked = {v for _, v, _, _ in reasons(corridor, "join requested:")}
     done = {v for _, v, _, _ in reasons(corridor, "join complete:")} & asked
     assert done, reasons(corridor, "join")
@@ -111,7 +111,7 @@ def test_manoeuvres_of_different_platoons_at_the_same_time(corridor):
 def test_no_collision_and_the_envelope(corridor):
     s = corridor.summary
     assert s["collisions_platoon"] == 0, s["collisions"]
-    assert s["min_gap_m"] >= 2.0  # README: 15.3 m
+    assert s["min_gap_m"] >= 2.0  # README: 18.4 m
     # collision avoidance may brake beyond the normal envelope (cars squeeze into the gaps of
     # dense traffic): allowed, as events; the rest of the envelope holds
     assert not envelope_problems(s, emergency_braking=True), envelope_problems(s)

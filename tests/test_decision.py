@@ -1680,6 +1680,41 @@ def test_a_truck_held_at_its_cap_behind_its_slot_does_not_hold_up_20(who: str) -
             assert f"{who} 0.75 m behind its spacing, held at its speed cap" in d.events[-1].reason
 
 
+def test_a_car_that_stays_in_the_rear_slot_aborts_the_cut_in() -> None:
+    """At the platoon's rear no member can open a gap: a car in the platoon's lane between the
+    candidate and the last member (one that follows the platoon) holds the cut-in, and once it
+    has stayed gap_intruder_wait (2 s) the cut-in is aborted, with the reason, instead of
+    waiting out manoeuvre_timeout (the corridor's first cut-in join, measured: 60 s, with a
+    member's exit cut-out queued behind it). A car that leaves sooner only holds it; the last
+    member ahead in the target lane is no intruder."""
+    car = Neighbour("car7", 3.0, SPEED)
+    sim = Sim(candidates=(("C", "V3"),), params=SafetyParams())
+    assert sim.step(cut_in("C", "V3")).phase is GG
+    d = sim.step(errors={"C": (1.0, 0.0)}, target_leader=car)
+    assert d.phase is GG and d.events[-1].reason == (
+        "cut-in of C behind V3: intruder car7 in the rear slot (3.0 m ahead of C): waiting up to "
+        "2.00 s for it to leave (gap_intruder_wait 2 s)"
+    )
+    for _ in range(39):  # 1.95 s more: still held
+        d = sim.step(target_leader=car)
+        assert d.phase is GG and d.reason == "intruder car7 in the gap", d.reason
+    d = sim.step(target_leader=car)
+    assert d.phase is VF and d.reason == (
+        "abort: cut-in of C behind V3: intruder car7 stayed in the rear slot 2.00 s "
+        "(gap_intruder_wait 2 s): at the platoon's rear no member can open a gap"
+    )
+    assert sim.state.members == MEMBERS and sim.state.active is None
+    # the last member ahead of it in the target lane, or a car beyond it (C is 13 m behind V3,
+    # bumper to bumper): no intruder, the cut-in goes on
+    for lead, phase in ((Neighbour("V3", 13.0, SPEED), GG), (Neighbour("car7", 60.0, SPEED), LC)):
+        sim = Sim(candidates=(("C", "V3"),), params=SafetyParams())
+        sim.step(cut_in("C", "V3"))
+        for _ in range(60):
+            d = sim.step(target_leader=lead)
+            assert not [e for e in d.events if "rear slot" in e.reason]
+        assert d.phase is phase, (lead, d.reason)  # (13 m to V3 is short of a safe gap)
+
+
 def test_a_candidate_held_at_its_cap_behind_a_rear_slot_closes_up_in_the_platoons_lane() -> None:
     """Its own lane blocked (a car 2 s ahead of it at the platoon's speed), a candidate cannot
     reach a slot at the platoon's rear: within (22)'s e_x_max behind it, it changes lanes behind
