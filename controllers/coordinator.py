@@ -1156,6 +1156,8 @@ BRAKING_AHEAD_S = 2.0
 #: 11 m ahead of a truck, 3.9 m/s slower and braking at 2.4 m/s^2, counted for 2 s asked
 #: 4.3 m/s^2 of it, where the closing speed asked 0.8 and the truck had followed it within
 #: d_max; the corridor's collision was behind a leader braking at about 5, which needs more).
+#: Too high still: with catch-ups on, a leader braking at about 4 m/s^2 at the corridor's first
+#: diverge was hit (README, "The corridor"); d_max is the next value to measure.
 BRAKING_HARD = 4.5
 #: A vehicle ahead decelerating at this or more [m/s^2] is braking, for collision avoidance:
 #: above the decelerations of SUMO's drivers' dawdling, filtered (``sigma`` 0.5 of an

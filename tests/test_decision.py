@@ -1481,10 +1481,15 @@ def _check_step(
         )
         # or an intruder stayed in the gap being opened and the slot could not move back
         stuck = aborted and " stayed in the gap " in why and why.endswith("of its own queued")
-        assert expired or stuck, (why, obs.t, before)
-        if stuck:
+        # or a foreign vehicle stayed in a rear slot, where no member can open a gap
+        rear = aborted and " stayed in the rear slot " in why
+        assert expired or stuck or rear, (why, obs.t, before)
+        if stuck or rear:
             assert before.phase is GG and before.active.kind is Kind.CUT_IN
             assert before.gap_intruder is not None or params.gap_intruder_wait == 0.0
+        if rear:
+            assert why.endswith("at the platoon's rear no member can open a gap"), why
+            assert not before.members or before.active.behind == before.members[-1], before
 
     # an intruder in the gap being opened: never held beyond gap_intruder_wait; a new plan moves
     # the slot one member back, on its own clock, while an intruder is in the gap
